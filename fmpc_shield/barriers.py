@@ -1,0 +1,448 @@
+"""Barrier functions in flat coordinates (paper eq. 7, 8, 17).
+
+A barrier ``h(z) >= 0`` means safe. All barriers act on the flat state ``z``; the planar ones
+(circles, ellipses, capsules, the keep-in arena) read only the position ``p = z[..., :2]``, so
+they work with any flat state whose first two entries are the position. Every method is
+vectorised over leading axes: ``h`` maps ``(..., n) -> (...)``, ``grad`` ``(..., n) -> (..., n)``
+and ``hess`` ``(..., n) -> (..., n, n)``.
+
+Kinds (math.md section 4):
+
+* keep-out: the unsafe region ``{h < 0}`` is convex (``Circle``, ``Ellipse``, ``Capsule``,
+  ``KeepOut`` given by ``h``, its gradient and Hessian). The paper calls these "concave".
+* keep-in: ``h = 1 - (z - p)^T W (z - p)`` with ``W`` PSD of any rank (``KeepInEllipsoid``,
+  eq. 8), and its planar special case ``KeepInEllipse``.
+
+``MovingBarrier`` moves a planar keep-out barrier back and forth along a segment; its
+``envelope()`` is the region it can ever occupy, which the backup certificate clears.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield._validate import finite_array, positive_float, real_float
+
+__all__ = [
+    "Barrier",
+    "Capsule",
+    "Circle",
+    "Ellipse",
+    "KeepInEllipse",
+    "KeepInEllipsoid",
+    "KeepOut",
+    "MovingBarrier",
+    "QuadraticKeepOut",
+    "rotation",
+]
+
+Array = NDArray[np.float64]
+
+
+def rotation(angle: float) -> Array:
+    """2-D rotation matrix by ``angle`` (rad)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _ellipse_matrix(semi_axes: Array, angle: float) -> Array:
+    """``E = R diag(1/a^2, 1/b^2) R^T`` so that ``(p - c)^T E (p - c) = 1`` is the ellipse."""
+    R = rotation(angle)
+    return R @ np.diag(1.0 / semi_axes**2) @ R.T
+
+
+def _semi_axes(value: ArrayLike, owner: str) -> Array:
+    axes = finite_array(value, f"{owner}: semi_axes", shape=(2,))
+    if np.any(axes <= 0.0):
+        raise ValueError(f"{owner}: semi_axes must be > 0, got {axes}")
+    return axes
+
+
+def _embed(grad_p: Array, z: Array) -> Array:
+    """Pad a position gradient ``(..., 2)`` with zeros to the flat dimension of ``z``."""
+    out = np.zeros(z.shape, dtype=float)
+    out[..., :2] = grad_p
+    return out
+
+
+class Barrier(ABC):
+    """A barrier ``h(z)`` on the flat state; ``h >= 0`` is safe."""
+
+    #: True for keep-in sets (convex safe region), False for keep-out (convex unsafe region).
+    keep_in: bool = False
+
+    @abstractmethod
+    def h(self, z: ArrayLike) -> Array:
+        """Barrier value(s) at ``z``."""
+
+    @abstractmethod
+    def grad(self, z: ArrayLike) -> Array:
+        """Gradient of ``h`` with respect to ``z``."""
+
+    @abstractmethod
+    def hess(self, z: ArrayLike) -> Array:
+        """Hessian of ``h`` with respect to ``z``."""
+
+    def is_safe(self, z: ArrayLike) -> Array:
+        """``h(z) >= 0``."""
+        return self.h(z) >= 0.0
+
+
+class QuadraticKeepOut(Barrier):
+    """Planar keep-out ellipse ``h = scale * ((p - c)^T E (p - c) - 1)``, ``E`` positive definite.
+
+    Circles and ellipses share this form, which lets the safe-set approximation batch them.
+
+    Attributes:
+        center: ``c`` (m), shape ``(2,)``.
+        E: shape matrix (1/m^2), symmetric positive definite ``(2, 2)``.
+        scale: positive factor on ``h`` (``r^2`` for a circle, so ``h = |p - c|^2 - r^2``).
+    """
+
+    keep_in = False
+    center: Array
+    E: Array
+    scale: float
+
+    def h(self, z: ArrayLike) -> Array:
+        d = np.asarray(z, float)[..., :2] - self.center
+        return self.scale * (np.einsum("...i,ij,...j->...", d, self.E, d) - 1.0)
+
+    def grad(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        d = z[..., :2] - self.center
+        return _embed(2.0 * self.scale * d @ self.E, z)
+
+    def hess(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        out = np.zeros(z.shape + (z.shape[-1],))
+        out[..., :2, :2] = 2.0 * self.scale * self.E
+        return out
+
+    @property
+    def bounding_radius(self) -> float:
+        """Radius (m) of the smallest circle about ``center`` that contains the region."""
+        return float(1.0 / np.sqrt(np.linalg.eigvalsh(self.E)[0]))
+
+    @abstractmethod
+    def translated(self, offset: ArrayLike) -> QuadraticKeepOut:
+        """The same region moved by ``offset`` (m)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Circle(QuadraticKeepOut):
+    """Keep-out disc ``h = |p - c|^2 - r^2``.
+
+    Attributes:
+        center: centre (m), shape ``(2,)``.
+        radius: radius (m), ``> 0``.
+    """
+
+    center: Array
+    radius: float
+    E: Array = field(init=False, repr=False)
+    scale: float = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", finite_array(self.center, "Circle: center", shape=(2,)))
+        r = positive_float(self.radius, "Circle: radius")
+        object.__setattr__(self, "radius", r)
+        object.__setattr__(self, "E", np.eye(2) / r**2)
+        object.__setattr__(self, "scale", r**2)
+
+    def translated(self, offset: ArrayLike) -> Circle:
+        return Circle(self.center + np.asarray(offset, float), self.radius)
+
+
+@dataclass(frozen=True, eq=False)
+class Ellipse(QuadraticKeepOut):
+    """Rotated keep-out ellipse ``h = (p - c)^T E (p - c) - 1``.
+
+    Attributes:
+        center: centre (m), shape ``(2,)``.
+        semi_axes: ``(a, b)`` semi-axes (m), both ``> 0``, ``a`` along the rotated x-axis.
+        angle: rotation of the ``a`` axis from the x-axis (rad).
+    """
+
+    center: Array
+    semi_axes: Array
+    angle: float = 0.0
+    E: Array = field(init=False, repr=False)
+    scale: float = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", finite_array(self.center, "Ellipse: center", shape=(2,)))
+        axes = _semi_axes(self.semi_axes, "Ellipse")
+        angle = real_float(self.angle, "Ellipse: angle")
+        object.__setattr__(self, "semi_axes", axes)
+        object.__setattr__(self, "angle", angle)
+        object.__setattr__(self, "E", _ellipse_matrix(axes, angle))
+        object.__setattr__(self, "scale", 1.0)
+
+    def translated(self, offset: ArrayLike) -> Ellipse:
+        return Ellipse(self.center + np.asarray(offset, float), self.semi_axes, self.angle)
+
+
+@dataclass(frozen=True, eq=False)
+class Capsule(Barrier):
+    """Keep-out capsule: points within ``radius`` of the segment ``[start, end]``.
+
+    ``h = dist(p, segment)^2 - radius^2``. It is the region swept by a disc moving along the
+    segment, which the backup certificate uses as the envelope of a moving barrier.
+
+    Attributes:
+        start, end: segment end points (m), shape ``(2,)``.
+        radius: radius (m), ``> 0``.
+    """
+
+    start: Array
+    end: Array
+    radius: float
+    keep_in = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "start", finite_array(self.start, "Capsule: start", shape=(2,)))
+        object.__setattr__(self, "end", finite_array(self.end, "Capsule: end", shape=(2,)))
+        object.__setattr__(self, "radius", positive_float(self.radius, "Capsule: radius"))
+
+    def _offset(self, p: Array) -> tuple[Array, Array]:
+        """Vector from the closest segment point to ``p``, and the clamped parameter."""
+        seg = self.end - self.start
+        length2 = float(seg @ seg)
+        t = np.zeros(p.shape[:-1]) if length2 == 0.0 else ((p - self.start) @ seg) / length2
+        t = np.clip(t, 0.0, 1.0)
+        return p - (self.start + t[..., None] * seg), t
+
+    def h(self, z: ArrayLike) -> Array:
+        d, _ = self._offset(np.asarray(z, float)[..., :2])
+        return np.einsum("...i,...i->...", d, d) - self.radius**2
+
+    def grad(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        d, _ = self._offset(z[..., :2])
+        return _embed(2.0 * d, z)
+
+    def hess(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        _, t = self._offset(z[..., :2])
+        seg = self.end - self.start
+        length2 = float(seg @ seg)
+        u = seg / np.sqrt(length2) if length2 > 0.0 else np.zeros(2)
+        interior = ((t > 0.0) & (t < 1.0))[..., None, None]
+        block = np.where(interior, 2.0 * (np.eye(2) - np.outer(u, u)), 2.0 * np.eye(2))
+        out = np.zeros(z.shape + (z.shape[-1],))
+        out[..., :2, :2] = block
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class KeepOut(Barrier):
+    """General keep-out barrier given by callables on a single flat state ``z`` of shape ``(n,)``.
+
+    The unsafe region ``{h < 0}`` must be convex (``h`` quasi-convex near it) so that the
+    contact-point problem (eq. 9) has a unique solution.
+
+    Attributes:
+        h_fn: ``z -> float``.
+        grad_fn: ``z -> (n,)``.
+        hess_fn: ``z -> (n, n)``.
+        name: label used in reports.
+    """
+
+    h_fn: Callable[[Array], float]
+    grad_fn: Callable[[Array], Array]
+    hess_fn: Callable[[Array], Array]
+    name: str = "keep-out"
+    keep_in = False
+
+    def __post_init__(self) -> None:
+        for attr in ("h_fn", "grad_fn", "hess_fn"):
+            if not callable(getattr(self, attr)):
+                raise TypeError(f"KeepOut: {attr} must be callable, got {getattr(self, attr)!r}")
+
+    def _map(self, fn: Callable[[Array], object], z: ArrayLike, tail: tuple[int, ...]) -> Array:
+        z = np.asarray(z, float)
+        flat = z.reshape(-1, z.shape[-1])
+        out = np.array([np.asarray(fn(zi), float).reshape(tail) for zi in flat])
+        return out.reshape(z.shape[:-1] + tail)
+
+    def h(self, z: ArrayLike) -> Array:
+        return self._map(self.h_fn, z, ())
+
+    def grad(self, z: ArrayLike) -> Array:
+        n = np.asarray(z).shape[-1]
+        return self._map(self.grad_fn, z, (n,))
+
+    def hess(self, z: ArrayLike) -> Array:
+        n = np.asarray(z).shape[-1]
+        return self._map(self.hess_fn, z, (n, n))
+
+
+@dataclass(frozen=True, eq=False)
+class KeepInEllipsoid(Barrier):
+    """Keep-in ellipsoid ``h = 1 - (z - p)^T W (z - p)`` (eq. 8), ``W`` symmetric PSD of any rank.
+
+    Attributes:
+        W: symmetric positive semi-definite ``(n, n)``; a rank-deficient ``W`` leaves the
+            directions of its null space unconstrained.
+        p: centre, shape ``(n,)``.
+    """
+
+    W: Array
+    p: Array
+    keep_in = True
+
+    def __post_init__(self) -> None:
+        W = finite_array(self.W, "KeepInEllipsoid: W")
+        if W.ndim != 2 or W.shape[0] != W.shape[1]:
+            raise ValueError(f"KeepInEllipsoid: W must be a square matrix, got shape {W.shape}")
+        if not np.allclose(W, W.T, rtol=1e-10, atol=1e-12):
+            raise ValueError("KeepInEllipsoid: W must be symmetric")
+        eig = np.linalg.eigvalsh(W)
+        if eig[0] < -1e-10 * max(1.0, eig[-1]):
+            raise ValueError(
+                f"KeepInEllipsoid: W must be positive semi-definite, smallest eigenvalue {eig[0]:.3g}"
+            )
+        if eig[-1] <= 0.0:
+            raise ValueError("KeepInEllipsoid: W must not be zero (it would constrain nothing)")
+        p = finite_array(self.p, "KeepInEllipsoid: p", shape=(W.shape[0],))
+        object.__setattr__(self, "W", 0.5 * (W + W.T))
+        object.__setattr__(self, "p", p)
+
+    def ellipsoid(self, n: int) -> tuple[Array, Array]:
+        """``(W, p)`` in a flat space of dimension ``n``."""
+        if n != self.W.shape[0]:
+            raise ValueError(
+                f"KeepInEllipsoid: W is {self.W.shape[0]}x{self.W.shape[0]} but the flat state "
+                f"has dimension {n}"
+            )
+        return self.W, self.p
+
+    def h(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        W, p = self.ellipsoid(z.shape[-1])
+        d = z - p
+        return 1.0 - np.einsum("...i,ij,...j->...", d, W, d)
+
+    def grad(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        W, p = self.ellipsoid(z.shape[-1])
+        return -2.0 * (z - p) @ W
+
+    def hess(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        W, _ = self.ellipsoid(z.shape[-1])
+        return np.broadcast_to(-2.0 * W, z.shape + (z.shape[-1],)).copy()
+
+
+@dataclass(frozen=True, eq=False)
+class KeepInEllipse(KeepInEllipsoid):
+    """Planar keep-in ellipse on the position: ``h = 1 - (p - c)^T E (p - c)``.
+
+    In a flat space of dimension ``n`` it is the rank-2 ellipsoid ``W = diag(E, 0)``; the paper's
+    arena is ``KeepInEllipse((40, 0), (60, 45))``.
+
+    Attributes:
+        center: centre (m), shape ``(2,)``.
+        semi_axes: ``(a, b)`` semi-axes (m), both ``> 0``.
+        angle: rotation of the ``a`` axis from the x-axis (rad).
+    """
+
+    center: Array = field(default=None)  # type: ignore[assignment]
+    semi_axes: Array = field(default=None)  # type: ignore[assignment]
+    angle: float = 0.0
+    W: Array = field(init=False, repr=False)
+    p: Array = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        center = finite_array(self.center, "KeepInEllipse: center", shape=(2,))
+        axes = _semi_axes(self.semi_axes, "KeepInEllipse")
+        angle = real_float(self.angle, "KeepInEllipse: angle")
+        object.__setattr__(self, "center", center)
+        object.__setattr__(self, "semi_axes", axes)
+        object.__setattr__(self, "angle", angle)
+        object.__setattr__(self, "W", _ellipse_matrix(axes, angle))
+        object.__setattr__(self, "p", center)
+
+    @property
+    def E(self) -> Array:
+        """Planar shape matrix (1/m^2)."""
+        return self.W
+
+    def ellipsoid(self, n: int) -> tuple[Array, Array]:
+        if n < 2:
+            raise ValueError(f"KeepInEllipse needs a flat state of dimension >= 2, got {n}")
+        W = np.zeros((n, n))
+        W[:2, :2] = self.W
+        p = np.zeros(n)
+        p[:2] = self.center
+        return W, p
+
+    def h(self, z: ArrayLike) -> Array:
+        d = np.asarray(z, float)[..., :2] - self.center
+        return 1.0 - np.einsum("...i,ij,...j->...", d, self.W, d)
+
+    def grad(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        return _embed(-2.0 * (z[..., :2] - self.center) @ self.W, z)
+
+    def hess(self, z: ArrayLike) -> Array:
+        z = np.asarray(z, float)
+        out = np.zeros(z.shape + (z.shape[-1],))
+        out[..., :2, :2] = -2.0 * self.W
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class MovingBarrier:
+    """A planar keep-out barrier that moves back and forth along a segment.
+
+    The centre follows ``start + (end - start) * (1 - cos(2 pi t / period + phase)) / 2``: a
+    smooth shuttle whose region over all time is ``envelope()``.
+
+    Attributes:
+        base: the barrier placed with its centre at ``start``.
+        end: the far end of the centre's segment (m), shape ``(2,)``.
+        period: time (s) of one full back-and-forth cycle, ``> 0``.
+        phase: phase offset (rad).
+    """
+
+    base: QuadraticKeepOut
+    end: Array
+    period: float
+    phase: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.base, QuadraticKeepOut):
+            raise TypeError(
+                f"MovingBarrier: base must be a Circle or Ellipse, got {type(self.base).__name__}"
+            )
+        object.__setattr__(self, "end", finite_array(self.end, "MovingBarrier: end", shape=(2,)))
+        object.__setattr__(self, "period", positive_float(self.period, "MovingBarrier: period"))
+        object.__setattr__(self, "phase", real_float(self.phase, "MovingBarrier: phase"))
+
+    @property
+    def start(self) -> Array:
+        return self.base.center
+
+    def center_at(self, t: float) -> Array:
+        frac = 0.5 * (1.0 - np.cos(2.0 * np.pi * t / self.period + self.phase))
+        return self.start + frac * (self.end - self.start)
+
+    def at(self, t: float) -> QuadraticKeepOut:
+        """The static barrier occupied at time ``t`` (s)."""
+        return self.base.translated(self.center_at(t) - self.start)
+
+    @property
+    def max_speed(self) -> float:
+        """Largest speed (m/s) of the centre."""
+        return float(np.pi * np.linalg.norm(self.end - self.start) / self.period)
+
+    def envelope(self) -> Capsule:
+        """A keep-out capsule containing every position the barrier can occupy."""
+        return Capsule(self.start, self.end, self.base.bounding_radius)
