@@ -227,7 +227,12 @@ class Ackermann(FlatSystem):
     def from_flat(self, z: ArrayLike) -> Array:
         z = finite_array(z, "z", last_dim=4)
         return np.stack(
-            [z[..., 0], z[..., 1], np.arctan2(z[..., 3], z[..., 2]), np.hypot(z[..., 2], z[..., 3])],
+            [
+                z[..., 0],
+                z[..., 1],
+                np.arctan2(z[..., 3], z[..., 2]),
+                np.hypot(z[..., 2], z[..., 3]),
+            ],
             axis=-1,
         )
 
@@ -247,7 +252,9 @@ class Ackermann(FlatSystem):
         z3, z4 = z[..., 2], z[..., 3]
         s = np.hypot(z3, z4)
         if np.any(s <= 0.0):
-            raise ValueError("physical_input: the flat map is singular at zero speed (|z[2:4]| = 0)")
+            raise ValueError(
+                "physical_input: the flat map is singular at zero speed (|z[2:4]| = 0)"
+            )
         v1, v2 = v[..., 0], v[..., 1]
         s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
         kappa = (z3 * v2 - z4 * v1) / s**3

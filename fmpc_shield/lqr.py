@@ -37,7 +37,9 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[Array,
     Q = _check_weight(finite_array(Q, "Q"), "Q", definite=False)
     R = _check_weight(finite_array(R, "R"), "R", definite=True)
     if A.shape != Q.shape or B.shape != (A.shape[0], R.shape[0]):
-        raise ValueError(f"dlqr: shapes A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape} disagree")
+        raise ValueError(
+            f"dlqr: shapes A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape} disagree"
+        )
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     return K, P

@@ -1,0 +1,127 @@
+"""Flat Ackermann model: maps, exact discretisation and the input polytope (eq. 13-16)."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fmpc_shield.flat import Ackermann, discretize_chain, integrator_chain
+
+MODEL = Ackermann()
+finite = st.floats(-100, 100, allow_nan=False)
+heading = st.floats(-np.pi + 1e-6, np.pi - 1e-6)
+speed = st.floats(0.5, 20.0)
+s_cmd = st.floats(3.0, 12.0)
+kappa = st.floats(-0.1, 0.1)
+
+
+@settings(max_examples=50, deadline=None)
+@given(finite, finite, heading, speed)
+def test_flat_state_round_trip(px, py, theta, s):
+    x = np.array([px, py, theta, s])
+    np.testing.assert_allclose(MODEL.from_flat(MODEL.to_flat(x)), x, atol=1e-9)
+
+
+@settings(max_examples=50, deadline=None)
+@given(finite, finite, heading, speed, s_cmd, kappa)
+def test_flat_input_inverse(px, py, theta, s, sc, k):
+    x = np.array([px, py, theta, s])
+    u = np.array([sc, k])
+    z = MODEL.to_flat(x)
+    np.testing.assert_allclose(MODEL.physical_input(z, MODEL.flat_input(x, u)), u, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(heading, speed, s_cmd, kappa)
+def test_flat_input_is_the_second_derivative_of_position(theta, s, sc, k):
+    """psi(x, u) must equal d^2/dt^2 of the position under eq. 13 (central differences)."""
+    x = np.array([1.0, -2.0, theta, s])
+    u = np.array([sc, k])
+    h = 1e-4
+    xp = MODEL.step(x, u, h)
+    xm = MODEL.step(x, u, -h)
+    accel = (xp[:2] - 2 * x[:2] + xm[:2]) / h**2
+    np.testing.assert_allclose(MODEL.flat_input(x, u), accel, rtol=1e-4, atol=1e-4)
+
+
+def test_maps_are_vectorised():
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.normal(size=(7, 2)), rng.uniform(-3, 3, 7), rng.uniform(3, 12, 7)])
+    u = np.column_stack([rng.uniform(3, 12, 7), rng.uniform(-0.1, 0.1, 7)])
+    z = MODEL.to_flat(x)
+    assert z.shape == (7, 4)
+    np.testing.assert_allclose(MODEL.physical_input(z, MODEL.flat_input(x, u)), u, atol=1e-10)
+    np.testing.assert_allclose(z[3], MODEL.to_flat(x[3]))
+
+
+@pytest.mark.parametrize("m,q", [(1, 1), (2, 2), (3, 2), (2, 3), (1, 4)])
+def test_zoh_matches_matrix_exponential(m, q):
+    dt = 0.05
+    F, G = integrator_chain(m, q)
+    n = m * q
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = F
+    block[:n, n:] = G
+    expm = scipy.linalg.expm(block * dt)
+    Fd, Gd = discretize_chain(m, q, dt)
+    np.testing.assert_allclose(Fd, expm[:n, :n], atol=1e-14)
+    np.testing.assert_allclose(Gd, expm[:n, n:], atol=1e-14)
+
+
+@settings(max_examples=30, deadline=None)
+@given(heading, st.floats(1.0, 15.0))
+def test_input_polytope_is_the_image_of_the_box(theta, s):
+    """Sampled flat inputs lie in V(z) exactly when their physical input lies in the box."""
+    x = np.array([0.0, 0.0, theta, s])
+    z = MODEL.to_flat(x)
+    H, g = MODEL.input_polytope(z)
+    rng = np.random.default_rng(1)
+    u = np.column_stack([rng.uniform(0.0, 15.0, 400), rng.uniform(-0.2, 0.2, 400)])
+    v = MODEL.flat_input(np.broadcast_to(x, (400, 4)), u)
+    in_box = np.all((u >= MODEL.input_lower) & (u <= MODEL.input_upper), axis=1)
+    in_poly = np.all(v @ H.T <= g + 1e-9, axis=1)
+    slack = np.min(np.abs(v @ H.T - g), axis=1)
+    decided = slack > 1e-7  # points on a face are decided by rounding; skip them
+    np.testing.assert_array_equal(in_box[decided], in_poly[decided])
+    corners = np.array([[3.0, -0.1], [3.0, 0.1], [12.0, -0.1], [12.0, 0.1]])
+    vc = MODEL.flat_input(np.broadcast_to(x, (4, 4)), corners)
+    assert np.all(vc @ H.T <= g + 1e-8 * max(1.0, s**3))
+
+
+def test_input_helpers():
+    assert MODEL.min_turn_radius == pytest.approx(10.0)
+    np.testing.assert_allclose(MODEL.clip_input([20.0, -1.0]), [12.0, -0.1])
+    assert MODEL.input_violation([12.5, 0.0]) == pytest.approx(0.5)
+    assert MODEL.input_violation([5.0, 0.05]) == 0.0
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"b_s": 0.0}, "b_s must be > 0"),
+        ({"b_s": -1.0}, "b_s must be > 0"),
+        ({"a_s": float("nan")}, "a_s must be finite"),
+        ({"speed_range": (0.0, 12.0)}, "speed_range"),
+        ({"speed_range": (5.0, 4.0)}, "speed_range"),
+        ({"curvature_range": (0.1, -0.1)}, "curvature_range"),
+    ],
+)
+def test_model_parameters_are_validated(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Ackermann(**kwargs)
+
+
+def test_map_inputs_are_validated():
+    with pytest.raises(ValueError, match="x must be finite"):
+        MODEL.to_flat([0.0, np.nan, 0.0, 5.0])
+    with pytest.raises(ValueError, match="last dimension 4"):
+        MODEL.to_flat([0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="u must be finite"):
+        MODEL.flat_input([0, 0, 0, 5.0], [np.inf, 0.0])
+    with pytest.raises(ValueError, match="zero speed"):
+        MODEL.physical_input([0, 0, 0, 0.0], [1.0, 0.0])
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        discretize_chain(2, 2, -0.1)
+    with pytest.raises(TypeError, match="x must be an array of real numbers"):
+        MODEL.to_flat(["a", "b", "c", "d"])
