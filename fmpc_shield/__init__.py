@@ -1,0 +1,1 @@
+"""fmpc-shield (public surface assembled once all modules land)."""

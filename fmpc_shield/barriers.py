@@ -306,7 +306,8 @@ class KeepInEllipsoid(Barrier):
         eig = np.linalg.eigvalsh(W)
         if eig[0] < -1e-10 * max(1.0, eig[-1]):
             raise ValueError(
-                f"KeepInEllipsoid: W must be positive semi-definite, smallest eigenvalue {eig[0]:.3g}"
+                "KeepInEllipsoid: W must be positive semi-definite, "
+                f"smallest eigenvalue {eig[0]:.3g}"
             )
         if eig[-1] <= 0.0:
             raise ValueError("KeepInEllipsoid: W must not be zero (it would constrain nothing)")

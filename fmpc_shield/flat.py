@@ -159,7 +159,8 @@ class Ackermann(FlatSystem):
 
         px' = s cos(theta),  py' = s sin(theta),  theta' = s kappa_c,  s' = a_s s + b_s s_c
 
-    Flat output ``y = [px, py]`` (``q = 2``), so ``z = [px, py, px', py']`` and ``v = [px'', py'']``.
+    Flat output ``y = [px, py]`` (``q = 2``), so ``z = [px, py, px', py']`` and
+    ``v = [px'', py'']``.
     The flat maps are singular at ``s = 0``; ``speed_range[0] > 0`` keeps the car away from it.
 
     Attributes:
@@ -263,8 +264,9 @@ class Ackermann(FlatSystem):
     def input_polytope(self, z: ArrayLike) -> tuple[Array, Array]:
         """Exact image of the input box at ``z`` (math.md eq. 16, corrected).
 
-        With ``w = z[2:4]`` and ``s = |w|``: ``(s_min b_s + a_s s) s <= w.v <= (s_max b_s + a_s s) s``
-        and ``kappa_min s^3 <= z3 v2 - z4 v1 <= kappa_max s^3``. Returns ``H (4x2)``, ``g (4,)``
+        With ``w = z[2:4]`` and ``s = |w|``:
+        ``(s_min b_s + a_s s) s <= w.v <= (s_max b_s + a_s s) s`` and
+        ``kappa_min s^3 <= z3 v2 - z4 v1 <= kappa_max s^3``. Returns ``H (4x2)``, ``g (4,)``
         with ``H v <= g``.
         """
         z = finite_array(z, "z", shape=(4,))
