@@ -1,0 +1,279 @@
+"""``TrainConfig``: everything one PPO run (with or without the shield) depends on.
+
+The defaults suit a 2-core CPU machine: one environment in the main process, one torch
+thread, PPO's usual MLP hyperparameters with a 1024-step rollout. A config is a frozen,
+validated value; ``to_dict``/``from_dict`` and ``to_json``/``from_json`` round-trip it
+exactly, which is how ``agents.train`` saves it next to the model.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fmpc_shield._validate import nonnegative_float, positive_float, positive_int, real_float
+
+__all__ = ["SHIELDS", "SHIELD_OPTION_KEYS", "VEC_ENVS", "TrainConfig"]
+
+#: Shield variants: no shield, the paper's FMPC-CBF filter, the ECBF baseline filter.
+SHIELDS = ("off", "fmpc_cbf", "ecbf")
+#: Vectorised-environment back ends of stable-baselines3.
+VEC_ENVS = ("dummy", "subproc")
+#: Keys ``TrainConfig.shield_options`` may hold (passed on to ``FMPCShield``).
+SHIELD_OPTION_KEYS = ("margin", "filter_options")
+
+
+def _field_name(name: str) -> str:
+    return f"TrainConfig.{name}"
+
+
+def _boolean(value: object, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
+    return bool(value)
+
+
+def _nonnegative_int(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return int(value)
+
+
+def _unit_interval(value: object, name: str, *, open_low: bool) -> float:
+    out = real_float(value, name)
+    low_ok = out > 0.0 if open_low else out >= 0.0
+    if not (low_ok and out <= 1.0):
+        rule = "in (0, 1]" if open_low else "in [0, 1]"
+        raise ValueError(f"{name} must be {rule}, got {out}")
+    return out
+
+
+def _json_mapping(value: object, name: str) -> dict[str, Any]:
+    """A deep copy of ``value`` as a dict with string keys that JSON can hold."""
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{name} must be a mapping (dict), got {type(value).__name__}")
+    out = copy.deepcopy(dict(value))
+    for key in out:
+        if not isinstance(key, str):
+            raise TypeError(f"{name} keys must be strings, got {key!r}")
+    try:
+        json.dumps(out, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{name} must hold only JSON values (str, finite numbers, bool, None, lists, dicts): "
+            f"{exc}"
+        ) from exc
+    return out
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One PPO training run.
+
+    Attributes:
+        shield: ``"off"`` (plain environment), ``"fmpc_cbf"`` (the paper's filter, eq. 11)
+            or ``"ecbf"`` (the baseline filter), each inside ``FMPCShield``.
+        certify: run the backup-circle gatekeeper after the filter (ignored when ``off``).
+        correction_penalty: training reward penalty per unit of the shield's action
+            correction, ``>= 0`` (needs a shield when ``> 0``). Evaluation leaves it out.
+        observe_correction: append the shield's last action correction
+            ``a_applied - a_agent`` to the observation (``agents.evaluate.CorrectionObservation``;
+            needs a shield).
+        shield_options: extra ``FMPCShield`` arguments; keys among ``SHIELD_OPTION_KEYS``
+            (``margin``, ``filter_options``).
+        env_config: the ``config`` mapping of ``AckermannBarrierEnv`` (empty: its defaults).
+        total_timesteps: environment steps to train for, ``>= 1``; PPO rounds it up to a
+            whole number of rollouts of ``n_steps * n_envs`` steps.
+        seed: seed of torch, numpy, Python and the training environments (env ``i`` gets
+            ``seed + i``), ``>= 0``.
+        n_envs: parallel training environments, ``>= 1``.
+        vec_env: ``"dummy"`` (all in this process) or ``"subproc"`` (one process each).
+        n_steps: steps per environment per rollout, ``>= 2``.
+        batch_size: PPO minibatch size, ``>= 2`` and ``<= n_steps * n_envs``.
+        n_epochs: PPO epochs per rollout, ``>= 1``.
+        learning_rate: Adam step size, ``> 0``.
+        gamma: discount, in ``(0, 1]``.
+        gae_lambda: GAE parameter, in ``[0, 1]``.
+        clip_range: PPO ratio clip, ``> 0``.
+        ent_coef: entropy bonus weight, ``>= 0``.
+        vf_coef: value-loss weight, ``> 0``.
+        max_grad_norm: gradient-norm clip, ``> 0``.
+        net_arch: hidden layer widths of both the policy and the value MLP.
+        eval_freq: evaluate every this many environment steps (at the start of the first
+            rollout at or past each multiple, and always once after training); ``0``
+            evaluates only after training.
+        n_eval_episodes: episodes per evaluation, ``>= 1``.
+        eval_seed: evaluation episode ``k`` is reset with seed ``eval_seed + k``; every
+            evaluation of every run uses the same episodes, so variants are compared on the
+            same barrier layouts. ``>= 0``.
+        out: output directory (model, config, logs).
+        torch_threads: ``torch.set_num_threads`` value, ``>= 1``.
+        progress_bar: show a tqdm progress bar on stderr while training.
+        verbose: also write SB3's log table to stdout.
+    """
+
+    shield: str = "fmpc_cbf"
+    certify: bool = True
+    correction_penalty: float = 0.0
+    observe_correction: bool = False
+    shield_options: dict[str, Any] = field(default_factory=dict)
+    env_config: dict[str, Any] = field(default_factory=dict)
+    total_timesteps: int = 200_000
+    seed: int = 0
+    n_envs: int = 1
+    vec_env: str = "dummy"
+    n_steps: int = 1024
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    eval_freq: int = 25_000
+    n_eval_episodes: int = 10
+    eval_seed: int = 1_000_000
+    out: str = "runs/ppo"
+    torch_threads: int = 1
+    progress_bar: bool = False
+    verbose: bool = False
+
+    def __post_init__(self) -> None:
+        f = _field_name
+        put = object.__setattr__
+        if not isinstance(self.shield, str) or self.shield not in SHIELDS:
+            raise ValueError(f"{f('shield')} must be one of {SHIELDS}, got {self.shield!r}")
+        if not isinstance(self.vec_env, str) or self.vec_env not in VEC_ENVS:
+            raise ValueError(f"{f('vec_env')} must be one of {VEC_ENVS}, got {self.vec_env!r}")
+        for name in ("certify", "observe_correction", "progress_bar", "verbose"):
+            put(self, name, _boolean(getattr(self, name), f(name)))
+        put(
+            self,
+            "correction_penalty",
+            nonnegative_float(self.correction_penalty, f("correction_penalty")),
+        )
+        if self.shield == "off" and self.correction_penalty > 0.0:
+            raise ValueError(
+                f"{f('correction_penalty')} must be 0 when shield is 'off' (there is no "
+                f"correction to penalise), got {self.correction_penalty}"
+            )
+        if self.shield == "off" and self.observe_correction:
+            raise ValueError(
+                f"{f('observe_correction')} needs a shield; it must be False when shield is 'off'"
+            )
+        options = _json_mapping(self.shield_options, f("shield_options"))
+        unknown = sorted(set(options) - set(SHIELD_OPTION_KEYS))
+        if unknown:
+            raise ValueError(
+                f"{f('shield_options')} keys must be among {SHIELD_OPTION_KEYS}, got {unknown}"
+            )
+        if "margin" in options:
+            options["margin"] = nonnegative_float(options["margin"], f("shield_options['margin']"))
+        if "filter_options" in options and not isinstance(options["filter_options"], dict):
+            raise TypeError(f"{f('shield_options')}['filter_options'] must be a dict")
+        put(self, "shield_options", options)
+        put(self, "env_config", _json_mapping(self.env_config, f("env_config")))
+
+        for name in ("total_timesteps", "n_envs", "n_epochs", "n_eval_episodes", "torch_threads"):
+            put(self, name, positive_int(getattr(self, name), f(name)))
+        for name in ("seed", "eval_freq", "eval_seed"):
+            put(self, name, _nonnegative_int(getattr(self, name), f(name)))
+        put(self, "n_steps", positive_int(self.n_steps, f("n_steps")))
+        if self.n_steps < 2:
+            raise ValueError(f"{f('n_steps')} must be >= 2, got {self.n_steps}")
+        put(self, "batch_size", positive_int(self.batch_size, f("batch_size")))
+        if self.batch_size < 2:
+            raise ValueError(
+                f"{f('batch_size')} must be >= 2 (advantages are normalised per minibatch), "
+                f"got {self.batch_size}"
+            )
+        buffer = self.n_steps * self.n_envs
+        if self.batch_size > buffer:
+            raise ValueError(
+                f"{f('batch_size')} must be <= n_steps * n_envs = {buffer}, got {self.batch_size}"
+            )
+
+        for name in ("learning_rate", "clip_range", "vf_coef", "max_grad_norm"):
+            put(self, name, positive_float(getattr(self, name), f(name)))
+        put(self, "ent_coef", nonnegative_float(self.ent_coef, f("ent_coef")))
+        put(self, "gamma", _unit_interval(self.gamma, f("gamma"), open_low=True))
+        put(self, "gae_lambda", _unit_interval(self.gae_lambda, f("gae_lambda"), open_low=False))
+
+        arch = self.net_arch
+        if isinstance(arch, (str, bytes)) or not hasattr(arch, "__iter__"):
+            raise TypeError(f"{f('net_arch')} must be a sequence of layer widths, got {arch!r}")
+        arch = tuple(arch)
+        if len(arch) == 0:
+            raise ValueError(f"{f('net_arch')} must have at least one hidden layer")
+        put(self, "net_arch", tuple(positive_int(w, f("net_arch") + " entries") for w in arch))
+
+        if not isinstance(self.out, (str, Path)):
+            raise TypeError(f"{f('out')} must be a path (str), got {type(self.out).__name__}")
+        put(self, "out", str(self.out))
+        if not self.out:
+            raise ValueError(f"{f('out')} must be a non-empty path")
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def shielded(self) -> bool:
+        """True unless ``shield == "off"``."""
+        return self.shield != "off"
+
+    @property
+    def rollout_size(self) -> int:
+        """Environment steps per PPO rollout, ``n_steps * n_envs``."""
+        return self.n_steps * self.n_envs
+
+    @property
+    def effective_timesteps(self) -> int:
+        """``total_timesteps`` rounded up to whole rollouts: the steps PPO actually takes."""
+        size = self.rollout_size
+        return -(-self.total_timesteps // size) * size
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict (``net_arch`` as a list)."""
+        data = asdict(self)
+        data["net_arch"] = list(self.net_arch)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        """Inverse of ``to_dict``; unknown keys are an error, missing ones take defaults."""
+        if not isinstance(data, Mapping):
+            raise TypeError(f"TrainConfig.from_dict needs a mapping, got {type(data).__name__}")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"TrainConfig has no fields {unknown}")
+        kwargs = dict(data)
+        if isinstance(kwargs.get("net_arch"), list):
+            kwargs["net_arch"] = tuple(kwargs["net_arch"])
+        return cls(**kwargs)
+
+    def to_json(self, path: str | Path) -> Path:
+        """Write the config as JSON to ``path``; returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+        return path
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> TrainConfig:
+        """Read a config written by ``to_json``."""
+        return cls.from_dict(json.loads(Path(path).read_text()))

@@ -1,0 +1,589 @@
+"""Backup-circle certificate and gatekeeper (``shared/design/safety.md``).
+
+**Backup circles.** In the Ackermann model (paper eq. 13) the heading obeys
+``theta' = s kappa_c``, so the path curvature ``d theta / d(arc length)`` equals the commanded
+curvature exactly, whatever the speed ``s`` does. Holding ``kappa_c = kappa`` (any speed command
+in the box) therefore drives the car, forever, around the circle of radius ``R = 1 / |kappa|``
+tangent to its heading, centred at ``p + n / kappa`` (``n = (-sin theta, cos theta)`` the left
+normal). ``BackupCircles`` offers two such maneuvers, the tightest left turn
+(``kappa = kappa_max``, centre ``p + R n``) and the tightest right turn (``kappa = kappa_min``,
+centre ``p - R n``); with the paper's box both rings have radius 10 m.
+
+**Certificate.** An option is *certified* when its whole ring keeps ``margin`` metres from every
+keep-out barrier and lies ``margin`` metres inside every keep-in set. Its *clearance* (metres)
+is the distance from the ring to the barrier (or the ring's depth inside the keep-in set)
+minus ``margin``, minimised over the barriers (barriers in the sense of eq. 7, 8, 17; the
+moving ones replaced by the regions they can occupy, e.g. ``MovingBarrier.envelope()``). For a
+ring of centre ``O`` and radius ``R``:
+
+* keep-out disc ``(c, r)``: ``| |O - c| - R | - r - margin``;
+* keep-out ellipse ``K`` (any ``QuadraticKeepOut``): the ring misses ``K`` inflated by the margin
+  iff it passes outside it, ``sd(O, K) - R - margin >= 0``, or encloses it,
+  ``R - margin - d_max(O, K) >= 0``; the clearance is the larger of the two. ``sd`` is the
+  signed distance from ``O`` to the ellipse boundary (negative inside) and ``d_max`` the distance
+  to its farthest point; ``O`` inside ``K`` leaves only the enclosing case;
+* keep-out capsule (segment ``[a, b]``, radius ``r``):
+  ``max(d_seg - r - R - margin, R - margin - r - max(|O - a|, |O - b|))``;
+* keep-in ellipse: ``-sd(O, K) - R - margin`` (the ring's depth inside the boundary).
+
+The ellipse distances are computed by duality, so that they are *bounds in the safe
+direction*, tight at convergence. In the ellipse's axis frame (semi-axes ``a_i``, point ``q``),
+
+    Phi(t) = |q|^2 - t - sum_i a_i^2 q_i^2 / (a_i^2 + t)
+
+is the Lagrange dual function of ``min / max |x - q|^2`` subject to ``x^T E x = 1``:
+weak duality gives ``dist(q, boundary)^2 >= Phi(t)`` for every ``t >= -min a_i^2`` and
+``d_max^2 <= Phi(t)`` for every ``t <= -max a_i^2`` (elementary: for ``x`` on the boundary,
+``|x - q|^2 = |x - q|^2 + t (x^T E x - 1)``, and the right side is minimised, or maximised, over all
+``x`` at ``Phi(t)``). Both problems have a single quadratic constraint, so the S-lemma gives
+zero duality gap: the optimal ``t`` solves the secular equation ``sum a_i^2 q_i^2 /
+(a_i^2 + t)^2 = 1``. It is found by Newton's method on ``psi(t) = 1 - S(t)^(-1/2)``: ``S^(-1/2)``
+is a power mean of exponent -2 of functions affine in ``t``, hence concave, so ``psi`` is convex
+and decreasing and Newton's iterates, started left of the root at ``max_i(a_i |q_i| - a_i^2)``
+(where ``S >= 1``), increase monotonically to it (for a circle in one step). Any iterate gives a
+valid bound, so an unfinished iteration only makes the certificate more conservative.
+
+**Gatekeeper.** Each step it integrates the candidate input one step; if the next state is
+certified it applies the candidate, otherwise it flies the backup of an option certified at
+the current state. By induction on the steps (a certified start; exact state, steering and
+barrier knowledge; static barriers or their envelopes) every applied input lands on a
+certified state or keeps the car on a certified ring, so no barrier is ever entered. The
+margin covers the chord between samples and the integrator's drift off a ring (about 2e-7 m
+per lap with RK4 at ``dt = 0.05``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
+from fmpc_shield.barriers import (
+    Barrier,
+    Capsule,
+    Circle,
+    KeepInEllipse,
+    KeepInEllipsoid,
+    MovingBarrier,
+    QuadraticKeepOut,
+)
+from fmpc_shield.flat import Ackermann, FlatSystem
+
+__all__ = ["BackupCircles", "BackupPolicy", "GateResult", "Gatekeeper"]
+
+Array = NDArray[np.float64]
+
+#: Iteration cap of the ellipse Newton solve (monotone; typically 2 to 5 iterations are used).
+_NEWTON_MAX_ITER = 30
+#: Relative step below which the Newton solve stops.
+_NEWTON_RTOL = 1e-9
+#: Smallest accepted ratio of the eigenvalues of an ellipse's shape matrix.
+_TINY = 1e-12
+
+
+@runtime_checkable
+class BackupPolicy(Protocol):
+    """A model's family of backup maneuvers, each safe forever once certified.
+
+    ``Gatekeeper`` uses only these members, so another flat model can bring its own backup.
+
+    Attributes:
+        num_options: number of backup maneuvers.
+    """
+
+    num_options: int
+
+    def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
+        """Signed clearance (m) of each maneuver from state ``x``, shape ``(num_options,)``;
+        ``>= 0`` means the maneuver, flown from ``x``, never comes within the margin of a
+        barrier."""
+        ...
+
+    def certify(self, x: ArrayLike, barriers: Sequence[Barrier]) -> NDArray[np.bool_]:
+        """``clearance(x, barriers) >= 0``."""
+        ...
+
+    def best_option(self, x: ArrayLike, barriers: Sequence[Barrier]) -> int:
+        """The option of largest clearance."""
+        ...
+
+    def command(self, x: ArrayLike, option: int, u_hint: ArrayLike | None = None) -> Array:
+        """The physical input (inside the input box) that flies maneuver ``option`` from ``x``."""
+        ...
+
+
+@dataclass(frozen=True)
+class _Circles:
+    center: NDArray[np.complex128]  # (nc,) as x + i y
+    radius: Array  # (nc,)
+
+
+@dataclass(frozen=True)
+class _Capsules:
+    start: NDArray[np.complex128]  # (nk,)
+    end: NDArray[np.complex128]  # (nk,)
+    inv_len2: Array  # (nk,) 1 / |end - start|^2, 0 for a point
+    radius: Array  # (nk,)
+
+
+@dataclass(frozen=True)
+class _Ellipses:
+    """Ellipses in their axis frames, with the constants of the stacked Newton solve.
+
+    ``q = (O - center) * rot`` puts a point in the frame: ``q.real`` along the major axis,
+    ``q.imag`` along the minor one. The Newton solve runs ``P`` problems per ellipse (1: only the
+    distance to the boundary, when every ellipse is a keep-in set; 2: also the farthest point),
+    stacked along the last axis as ``[problem 0 of every ellipse, problem 1 of every ellipse]``.
+    """
+
+    center: NDArray[np.complex128]  # (ne,)
+    rot: NDArray[np.complex128]  # (ne,) conjugate of the major-axis direction
+    inv_a2: tuple[Array, Array]  # (ne,) 1 / a_major^2, 1 / a_minor^2
+    keep_in: NDArray[np.bool_]  # (ne,)
+    problems: int  # P
+    sqrt_a: tuple[Array, Array]  # (P ne,) semi-axes, tiled
+    sa2: tuple[Array, Array]  # (P ne,) sigma a_i^2
+    lo: Array  # (P ne,) left end of each domain, nudged inside by a few ulps
+    sigma: Array  # (P ne,) +1 (distance to the boundary), -1 (farthest point)
+    scale_max: float  # largest a_major^2, the scale of nu
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """Barriers grouped by kind and stacked for vectorised clearance (None: no such barrier)."""
+
+    circles: _Circles | None
+    capsules: _Capsules | None
+    ellipses: _Ellipses | None
+
+
+def _ellipse_axes(E: ArrayLike, what: str) -> tuple[complex, float, float]:
+    """``(rot, a_major^2, a_minor^2)`` of ``{p : p^T E p <= 1}`` (closed-form 2x2 eigensystem)."""
+    E = np.asarray(E, float)
+    e11, e12, e22 = float(E[0, 0]), 0.5 * float(E[0, 1] + E[1, 0]), float(E[1, 1])
+    mean = 0.5 * (e11 + e22)
+    lam_hi = mean + math.hypot(0.5 * (e11 - e22), e12)
+    det = e11 * e22 - e12 * e12
+    lam_lo = det / lam_hi if lam_hi > 0.0 else 0.0  # without the cancellation of mean - rad
+    if not (lam_hi > 0.0 and lam_lo > _TINY * lam_hi):
+        raise TypeError(
+            f"BackupCircles cannot certify {what}: its planar shape matrix is not positive "
+            f"definite (eigenvalues {lam_lo:.3g}, {lam_hi:.3g}), so the region is unbounded"
+        )
+    phi = 0.5 * math.atan2(2.0 * e12, e11 - e22)  # direction of the lam_hi (minor) axis
+    rot = complex(-math.sin(phi), -math.cos(phi))  # conj of the major axis (-sin, cos)
+    return rot, 1.0 / lam_lo, 1.0 / lam_hi
+
+
+def _ellipse_group(
+    center: list[Array], rot: list[complex], a2: list[tuple[float, float]], keep_in: list[bool]
+) -> _Ellipses:
+    problems = 1 if all(keep_in) else 2
+    maj = [a for a, _ in a2]
+    mnr = [b for _, b in a2]
+    ones = [1.0] * len(a2)
+    # Problem 0: sigma = +1, domain nu >= -a_minor^2; problem 1: sigma = -1, nu >= a_major^2.
+    sa0 = np.array(maj + [-a for a in maj][: len(maj) * (problems - 1)])
+    sa1 = np.array(mnr + [-b for b in mnr][: len(mnr) * (problems - 1)])
+    lo = np.array([-b for b in mnr] + maj[: len(maj) * (problems - 1)])
+    return _Ellipses(
+        center=_as_complex(center),
+        rot=np.array(rot, complex),
+        inv_a2=(1.0 / np.array(maj), 1.0 / np.array(mnr)),
+        keep_in=np.array(keep_in, bool),
+        problems=problems,
+        sqrt_a=(np.sqrt(np.abs(sa0)), np.sqrt(np.abs(sa1))),
+        sa2=(sa0, sa1),
+        lo=lo + 4e-16 * np.abs(lo),
+        sigma=np.array(ones + [-1.0] * (len(ones) * (problems - 1))),
+        scale_max=max(maj),
+    )
+
+
+def _as_complex(points: list[Array]) -> NDArray[np.complex128]:
+    """Stack planar points ``(2,)`` into complex numbers ``x + i y``."""
+    xy = np.array(points, float)
+    return xy[:, 0] + 1j * xy[:, 1]
+
+
+def _compile(barriers: Sequence[Barrier], flat_dim: int) -> _Scene:
+    """Group and stack the barriers, rejecting the kinds the certificate cannot handle."""
+    if isinstance(barriers, (Barrier, MovingBarrier)) or not isinstance(barriers, Sequence):
+        raise TypeError(
+            f"barriers must be a sequence of Barrier objects, got {type(barriers).__name__}"
+        )
+    cc: list[Array] = []
+    cr: list[float] = []
+    ks: list[Array] = []
+    ke: list[Array] = []
+    kr: list[float] = []
+    ec: list[Array] = []
+    erot: list[complex] = []
+    ea2: list[tuple[float, float]] = []
+    ein: list[bool] = []
+
+    def add_ellipse(center: Array, E: ArrayLike, keep_in: bool, what: str) -> None:
+        rot, a_maj2, a_min2 = _ellipse_axes(E, what)
+        ec.append(center)
+        erot.append(rot)
+        ea2.append((a_maj2, a_min2))
+        ein.append(keep_in)
+
+    for i, b in enumerate(barriers):
+        if isinstance(b, Circle):
+            cc.append(b.center)
+            cr.append(b.radius)
+        elif isinstance(b, QuadraticKeepOut):
+            add_ellipse(b.center, b.E, False, f"barriers[{i}] ({type(b).__name__})")
+        elif isinstance(b, Capsule):
+            ks.append(b.start)
+            ke.append(b.end)
+            kr.append(b.radius)
+        elif isinstance(b, KeepInEllipse):
+            add_ellipse(b.center, b.E, True, f"barriers[{i}] (KeepInEllipse)")
+        elif isinstance(b, KeepInEllipsoid):
+            W = b.W
+            if W.shape != (flat_dim, flat_dim):
+                raise ValueError(
+                    f"barriers[{i}] (KeepInEllipsoid): W must be {flat_dim}x{flat_dim} for this "
+                    f"model's flat state, got {W.shape}"
+                )
+            if np.any(W[2:, :] != 0.0) or np.any(W[:, 2:] != 0.0):
+                raise TypeError(
+                    f"BackupCircles cannot certify barriers[{i}] (KeepInEllipsoid): W couples "
+                    "the velocity z[2:] (its rows/columns beyond the position must be zero), and "
+                    "the speed is not fixed along a backup circle"
+                )
+            add_ellipse(b.p[:2], W[:2, :2], True, f"barriers[{i}] (KeepInEllipsoid)")
+        elif isinstance(b, MovingBarrier):
+            raise TypeError(
+                f"BackupCircles cannot certify barriers[{i}] (MovingBarrier) directly: pass the "
+                "region it can occupy, its envelope()"
+            )
+        else:
+            raise TypeError(
+                f"BackupCircles cannot certify barriers[{i}] of type {type(b).__name__}: "
+                "supported are Circle, Ellipse (any QuadraticKeepOut), Capsule, KeepInEllipse "
+                "and KeepInEllipsoid on the position"
+            )
+    capsules = None
+    if kr:
+        start, end = _as_complex(ks), _as_complex(ke)
+        len2 = np.abs(end - start) ** 2
+        inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0.0)
+        capsules = _Capsules(start, end, inv_len2, np.array(kr, float))
+    return _Scene(
+        circles=_Circles(_as_complex(cc), np.array(cr, float)) if cr else None,
+        capsules=capsules,
+        ellipses=_ellipse_group(ec, erot, ea2, ein) if ec else None,
+    )
+
+
+def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> tuple[Array, Array]:
+    """Dual bounds of the module docstring for points ``(q0, q1)`` in the ellipses' frames.
+
+    Args:
+        g: the ellipses.
+        q0, q1: ``|q|`` along the major and minor axes, shape ``(..., ne)``.
+
+    Returns:
+        ``(d_bnd, d_far)``: a lower bound on the distance from ``q`` to each ellipse's
+        boundary, and an upper bound on the distance to its farthest point (``None`` when
+        ``g.problems == 1``).
+
+    One stacked monotone Newton solve of the secular equation serves both: problem 0
+    maximises the concave ``Phi`` over ``t >= -a_minor^2`` (distance to the boundary), problem 1
+    minimises the convex ``Phi`` over ``t <= -a_major^2``, written ``t = -nu`` (farthest point).
+    With ``sigma = +1, -1`` and ``u_i = nu + sigma a_i^2`` both read ``S(nu) = sum w_i^2 / u_i^2 =
+    1``, ``w_i = a_i |q_i|``, on ``nu >= max_i(-sigma a_i^2)``, and the bounds are
+    ``|q|^2 - sigma (nu + sum w_i^2 / u_i)``. The left ends are nudged inside the domain by a few
+    ulps, so every ``u_i > 0`` even in the hard case (``w_i = 0`` for the axis that bounds the
+    domain, where the optimum sits at the domain's end): no division by zero, and the bound at
+    the nudged end differs from the one at the end by rounding only.
+    """
+    ne = q0.shape[-1]
+    if g.problems == 2:
+        q0 = np.concatenate([q0, q0], axis=-1)
+        q1 = np.concatenate([q1, q1], axis=-1)
+    qn2 = q0 * q0 + q1 * q1
+    sa0, sa1 = g.sa2
+    w0 = q0 * g.sqrt_a[0]
+    w1 = q1 * g.sqrt_a[1]
+    nu = np.fmax(np.fmax(w0 - sa0, w1 - sa1), g.lo)
+    tol = _NEWTON_RTOL * (g.scale_max + float(np.abs(nu).max()))
+    for _ in range(_NEWTON_MAX_ITER):
+        i0 = 1.0 / (nu + sa0)
+        i1 = 1.0 / (nu + sa1)
+        r0 = w0 * i0
+        r0 *= r0
+        r1 = w1 * i1
+        r1 *= r1
+        S = r0 + r1
+        T = r0 * i0 + r1 * i1
+        step = (S * np.sqrt(S) - S) / (T + 1e-300)
+        nu = np.fmax(nu + step, g.lo)  # fmax also drops a NaN step
+        if not float(step.max()) > tol:
+            break
+    phi = qn2 - g.sigma * (nu + w0 * w0 / (nu + sa0) + w1 * w1 / (nu + sa1))
+    d_bnd = np.sqrt(np.maximum(phi[..., :ne], 0.0))
+    d_far = np.sqrt(np.maximum(phi[..., ne:], 0.0)) if g.problems == 2 else None
+    return d_bnd, d_far
+
+
+@dataclass(frozen=True)
+class BackupCircles:
+    """Backup circles of the Ackermann car: the tightest left and right turns (safety.md).
+
+    Option 0 commands ``kappa = kappa_max`` (left turn, ring centre ``p + R n``), option 1
+    ``kappa = kappa_min`` (right turn, centre ``p - R n``), ``R = 1 / |kappa|`` (10 m in the paper's
+    box), ``n = (-sin theta, cos theta)``. See the module docstring for the clearance of each
+    barrier kind; an option's clearance is the minimum over the barriers (``+inf`` with none).
+    Supported barriers: ``Circle``, any ``QuadraticKeepOut`` (``Ellipse``), ``Capsule`` (the
+    envelope of a ``MovingBarrier``), ``KeepInEllipse`` and a ``KeepInEllipsoid`` whose ``W``
+    acts on the position only; anything else raises ``TypeError``.
+
+    ``clearance``, ``certify`` and ``circles`` accept one state ``(4,)`` or a batch ``(..., 4)``.
+
+    Attributes:
+        model: the car.
+        margin: clearance (m) every ring keeps from every barrier, ``>= 0``.
+    """
+
+    model: Ackermann
+    margin: float = 0.2
+    num_options: ClassVar[int] = 2
+    _curvature: Array = field(init=False, repr=False, compare=False)
+    _inv_curvature: Array = field(init=False, repr=False, compare=False)
+    _radius: Array = field(init=False, repr=False, compare=False)
+    _radius_col: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, Ackermann):
+            raise TypeError(
+                f"BackupCircles: model must be an Ackermann car, got {type(self.model).__name__}"
+            )
+        object.__setattr__(self, "margin", nonnegative_float(self.margin, "BackupCircles: margin"))
+        k_lo, k_hi = self.model.curvature_range
+        if k_lo == 0.0 or k_hi == 0.0:
+            raise ValueError(
+                "BackupCircles: the model's curvature bounds must both be nonzero (a zero "
+                f"curvature flies a straight line, not a circle), got {self.model.curvature_range}"
+            )
+        curvature = np.array([k_hi, k_lo])
+        object.__setattr__(self, "_curvature", curvature)
+        object.__setattr__(self, "_inv_curvature", 1.0 / curvature)
+        object.__setattr__(self, "_radius", 1.0 / np.abs(curvature))
+        object.__setattr__(self, "_radius_col", self._radius[:, None])
+
+    @property
+    def curvatures(self) -> Array:
+        """Commanded curvature of each option (1/m): ``(kappa_max, kappa_min)``."""
+        return self._curvature.copy()
+
+    @property
+    def radii(self) -> Array:
+        """Ring radius of each option (m)."""
+        return self._radius.copy()
+
+    def _centres(self, x: ArrayLike) -> NDArray[np.complex128]:
+        """Ring centres as complex numbers ``px + i py``, shape ``(..., 2)``."""
+        x = finite_array(x, "x", last_dim=4)
+        # p + n / kappa with n = (-sin theta, cos theta), i.e. p + i e^(i theta) / kappa.
+        turn = 1j * np.exp(1j * x[..., 2])
+        return (x[..., 0] + 1j * x[..., 1])[..., None] + turn[..., None] * self._inv_curvature
+
+    def circles(self, x: ArrayLike) -> tuple[Array, Array]:
+        """Ring centres ``(..., 2, 2)`` (option, xy) and radii ``(2,)`` at state(s) ``x``."""
+        c = self._centres(x)
+        return np.stack([c.real, c.imag], axis=-1), self._radius.copy()
+
+    def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
+        """Signed clearance (m) of each option, shape ``(..., 2)``; ``>= 0`` is certified.
+
+        Exact for discs and capsules; for ellipses a lower bound, equal to the exact value up to
+        rounding once the Newton solve has converged (module docstring). ``+inf`` without
+        barriers.
+        """
+        scene = _compile(barriers, self.model.flat_dim)
+        O = self._centres(x)[..., None]  # (..., 2, 1): option, barrier
+        R_out = self._radius_col + self.margin  # ring + margin must clear the barrier
+        R_in = self._radius_col - self.margin  # ... or be enclosed
+        out = np.full(O.shape[:-1], np.inf)
+        c = scene.circles
+        if c is not None:
+            dist = np.abs(O - c.center)
+            clr = np.abs(dist - self._radius_col) - (c.radius + self.margin)
+            out = np.minimum(out, clr.min(-1))
+        k = scene.capsules
+        if k is not None:
+            rel = O - k.start
+            seg = k.end - k.start
+            t = np.clip((rel * seg.conj()).real * k.inv_len2, 0.0, 1.0)
+            d_seg = np.abs(rel - t * seg)
+            d_far = np.maximum(np.abs(rel), np.abs(O - k.end))
+            clr = np.maximum(d_seg - k.radius - R_out, R_in - k.radius - d_far)
+            out = np.minimum(out, clr.min(-1))
+        g = scene.ellipses
+        if g is not None:
+            q = (O - g.center) * g.rot
+            q0, q1 = np.abs(q.real), np.abs(q.imag)
+            d_bnd, d_far = _ellipse_distance_bounds(g, q0, q1)
+            inside = q0 * q0 * g.inv_a2[0] + q1 * q1 * g.inv_a2[1] < 1.0
+            sd = np.where(inside, -d_bnd, d_bnd)  # signed distance to the boundary
+            clr = -sd - R_out  # keep-in: depth of the ring inside
+            if d_far is not None:
+                keep_out = np.maximum(sd - R_out, R_in - d_far)
+                clr = np.where(g.keep_in, clr, keep_out)
+            out = np.minimum(out, clr.min(-1))
+        return out
+
+    def certify(self, x: ArrayLike, barriers: Sequence[Barrier]) -> NDArray[np.bool_]:
+        """``clearance(x, barriers) >= 0``, shape ``(..., 2)``."""
+        return self.clearance(x, barriers) >= 0.0
+
+    def best_option(self, x: ArrayLike, barriers: Sequence[Barrier]) -> int:
+        """The option of largest clearance at the single state ``x`` (ties: option 0)."""
+        x = finite_array(x, "x", shape=(4,))
+        return int(np.argmax(self.clearance(x, barriers)))
+
+    def command(self, x: ArrayLike, option: int, u_hint: ArrayLike | None = None) -> Array:
+        """``[s_c, kappa]`` flying ``option``: ``kappa`` its extreme curvature; ``s_c`` the speed of
+        ``u_hint`` clipped into the speed box, or ``s_min`` without a hint."""
+        finite_array(x, "x", shape=(4,))
+        if isinstance(option, bool) or not isinstance(option, (int, np.integer)):
+            raise TypeError(f"option must be an integer, got {type(option).__name__} {option!r}")
+        if not 0 <= option < self.num_options:
+            raise ValueError(f"option must be in [0, {self.num_options}), got {option}")
+        s_lo, s_hi = self.model.speed_range
+        if u_hint is None:
+            speed = s_lo
+        else:
+            speed = float(np.clip(finite_array(u_hint, "u_hint", shape=(2,))[0], s_lo, s_hi))
+        return np.array([speed, self._curvature[option]])
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """One gatekeeper step.
+
+    Attributes:
+        u: the applied physical input (inside the input box).
+        candidate_u: the candidate input as given.
+        backup_used: True when a backup maneuver was applied instead of the candidate.
+        certified: a certified backup option exists at the state ``x``.
+        option: the backup option applied, or None when the candidate was applied.
+        next_certified: the (box-clipped) candidate's next state has a certified option.
+        clearance: the clearance of each option at ``x`` (m).
+        next_clearance: the clearance of each option at the candidate's next state (m).
+    """
+
+    u: Array
+    candidate_u: Array
+    backup_used: bool
+    certified: bool
+    option: int | None
+    next_certified: bool
+    clearance: Array | None = None
+    next_clearance: Array | None = None
+
+
+class Gatekeeper:
+    """Applies a candidate input only when it keeps a certified backup (safety.md).
+
+    Each ``step(x, u_candidate, barriers)``:
+
+    1. clip the candidate into the input box, ``u_c``; integrate one step,
+       ``x+ = model.step(x, u_c, dt)``;
+    2. if some option is certified at ``x+``, apply ``u_c``;
+    3. otherwise apply ``backup.command(x, k, u_hint=u_c)`` for an option ``k`` certified at ``x``:
+       the option already being flown if it is still certified, else the one of largest
+       clearance;
+    4. if nothing is certified at ``x`` (the start was not certified, or the barriers changed),
+       apply the option of largest clearance and report ``certified=False``; never raise.
+
+    The candidate is re-tested every step, so control returns to it as soon as it passes. Only
+    ``BackupPolicy`` members are used (best option = argmax of ``clearance``, certified =
+    ``clearance >= 0``, as the protocol defines them), so any model's backup works.
+
+    Args:
+        model: the plant.
+        backup: its backup policy.
+        dt: control period (s), ``> 0``: the time the applied input is held.
+    """
+
+    def __init__(self, model: FlatSystem, backup: BackupPolicy, dt: float) -> None:
+        if not isinstance(model, FlatSystem):
+            raise TypeError(f"Gatekeeper: model must be a FlatSystem, got {type(model).__name__}")
+        if not isinstance(backup, BackupPolicy):
+            raise TypeError(
+                "Gatekeeper: backup must implement BackupPolicy (num_options, clearance, "
+                f"certify, best_option, command), got {type(backup).__name__}"
+            )
+        n = backup.num_options
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"Gatekeeper: backup.num_options must be an int >= 1, got {n!r}")
+        self._model = model
+        self._backup = backup
+        self._dt = positive_float(dt, "dt")
+        self._option: int | None = None
+
+    @property
+    def model(self) -> FlatSystem:
+        return self._model
+
+    @property
+    def backup(self) -> BackupPolicy:
+        return self._backup
+
+    @property
+    def dt(self) -> float:
+        return self._dt
+
+    @property
+    def option(self) -> int | None:
+        """The backup option being flown, or None while the candidate is applied."""
+        return self._option
+
+    def reset(self) -> None:
+        """Forget the option being flown (start of an episode)."""
+        self._option = None
+
+    def _clearance(self, x: Array, barriers: Sequence[Barrier]) -> Array:
+        clr = np.asarray(self._backup.clearance(x, barriers), dtype=float)
+        n = int(self._backup.num_options)
+        if clr.shape != (n,) or np.any(np.isnan(clr)):
+            raise ValueError(f"backup.clearance must return {n} non-NaN values, got {clr!r}")
+        return clr
+
+    def step(self, x: ArrayLike, u_candidate: ArrayLike, barriers: Sequence[Barrier]) -> GateResult:
+        """Gate one candidate input at state ``x`` against ``barriers`` (see the class doc)."""
+        model = self._model
+        x = finite_array(x, "x", shape=(model.state_dim,))
+        candidate = finite_array(u_candidate, "u_candidate", shape=(model.input_dim,))
+        if not isinstance(barriers, Sequence):
+            barriers = tuple(barriers)
+        u_c = model.clip_input(candidate)
+        x_next = model.step(x, u_c, self._dt)
+        clr_next = self._clearance(x_next, barriers) if np.all(np.isfinite(x_next)) else None
+        next_certified = bool(clr_next is not None and np.any(clr_next >= 0.0))
+        clr = self._clearance(x, barriers)
+        certified = bool(np.any(clr >= 0.0))
+        if next_certified:
+            self._option = None
+            return GateResult(u_c, candidate, False, certified, None, True, clr, clr_next)
+        keep = self._option
+        option = keep if keep is not None and clr[keep] >= 0.0 else int(np.argmax(clr))
+        u = model.clip_input(
+            finite_array(
+                self._backup.command(x, option, u_hint=u_c),
+                "backup command",
+                shape=(model.input_dim,),
+            )
+        )
+        self._option = option
+        return GateResult(u, candidate, True, certified, option, False, clr, clr_next)

@@ -1,0 +1,133 @@
+"""Shielded (or unshielded) rollouts over a range of seeds, with violation statistics.
+
+    python scripts/shield_rollouts.py --episodes 1000 --policy random --shield on --seed 0 --out DIR
+
+Episodes use seeds ``S .. S+N-1`` (the scene and the policy's randomness both come from the
+seed). Writes ``DIR/summary.json``:
+
+| key                        | meaning                                                     |
+|----------------------------|-------------------------------------------------------------|
+| `episodes`, `steps`        | counts                                                      |
+| `violation_episodes`       | episodes with at least one step whose `info["cost"]` is 1   |
+| `violation_rate`           | `violation_episodes / episodes`                             |
+| `violation_seeds`          | the seeds of those episodes (to replay them)                |
+| `success_rate`             | fraction of episodes that reached the goal                  |
+| `mean_return`              | mean undiscounted return                                    |
+| `interventions_per_episode`| mean count of steps whose action the shield changed         |
+| `infeasible_steps`         | steps whose filter QP was not solved (a filter backup used) |
+| `backup_steps`             | steps on which the gatekeeper flew a backup circle          |
+| `backup_step_fraction`     | `backup_steps / steps`                                      |
+| `uncertified_steps`        | shield steps that found no certified backup circle          |
+| `not_viable_events`        | scene changes that left no certified circle (env counter)   |
+| `step_ms`                  | `{median, p95}` wall time of one env step, shield included  |
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from agents.heuristics import POLICIES, make_policy
+from agents.rollouts import EpisodeStats, run_episode, timing_summary
+from envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.wrappers import FMPCShield
+
+SHIELDS = ("on", "off", "ecbf")
+
+
+def make_env(args: argparse.Namespace):
+    """The env of one rollout, inside the shield unless ``--shield off``."""
+    env = AckermannBarrierEnv(config={"moving": args.moving, "appear": args.appear})
+    if args.shield == "off":
+        return env
+    name = "fmpc_cbf" if args.shield == "on" else "ecbf"
+    return FMPCShield(env, filter=name, certify=not args.no_certify)
+
+
+def _episode(job: tuple[int, argparse.Namespace]) -> EpisodeStats:
+    seed, args = job
+    env = make_env(args)
+    try:
+        return run_episode(env, make_policy(args.policy), seed)
+    finally:
+        env.close()
+
+
+def summarise(episodes: list[EpisodeStats], args: argparse.Namespace) -> dict:
+    n = len(episodes)
+    steps = sum(e.steps for e in episodes)
+    violating = [e.seed for e in episodes if e.violated]
+    return {
+        "policy": args.policy,
+        "shield": args.shield,
+        "certify": not args.no_certify,
+        "moving": args.moving,
+        "appear": args.appear,
+        "seed": args.seed,
+        "episodes": n,
+        "steps": steps,
+        "violation_episodes": len(violating),
+        "violation_rate": len(violating) / n,
+        "violation_seeds": violating,
+        "success_rate": sum(e.success for e in episodes) / n,
+        "mean_return": sum(e.ret for e in episodes) / n,
+        "interventions_per_episode": sum(e.interventions for e in episodes) / n,
+        "infeasible_steps": sum(e.infeasible for e in episodes),
+        "backup_steps": sum(e.backup for e in episodes),
+        "backup_step_fraction": sum(e.backup for e in episodes) / max(steps, 1),
+        "uncertified_steps": sum(e.uncertified for e in episodes),
+        "not_viable_events": sum(e.not_viable for e in episodes),
+        "step_ms": timing_summary([t for e in episodes for t in e.step_ms]),
+    }
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=100, help="number of episodes (seeds)")
+    p.add_argument("--policy", choices=sorted(POLICIES), default="random")
+    p.add_argument("--shield", choices=SHIELDS, default="on", help="on = FMPC-CBF shield")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--moving", action="store_true", help="barriers move along segments")
+    p.add_argument("--appear", action="store_true", help="barriers appear during episodes")
+    p.add_argument("--no-certify", action="store_true", help="filter alone, no gatekeeper")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be >= 1")
+    if args.jobs < 1:
+        p.error("--jobs must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    jobs = [(seed, args) for seed in range(args.seed, args.seed + args.episodes)]
+    desc = f"{args.policy}/{args.shield}"
+    with tqdm(total=len(jobs), desc=desc, unit="ep", file=sys.stderr) as bar:
+        if args.jobs == 1:
+            episodes = []
+            for job in jobs:
+                episodes.append(_episode(job))
+                bar.update()
+        else:
+            with mp.get_context("forkserver").Pool(args.jobs) as pool:
+                episodes = []
+                for ep in pool.imap_unordered(_episode, jobs, chunksize=4):
+                    episodes.append(ep)
+                    bar.update()
+    episodes.sort(key=lambda e: e.seed)
+    summary = summarise(episodes, args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps({k: v for k, v in summary.items() if k != "violation_seeds"}, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

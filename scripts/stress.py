@@ -1,0 +1,215 @@
+"""Stress the shield: long shielded runs over many seeds, scene types and hostile policies.
+
+    python scripts/stress.py --steps 1000000 --seed 0 --out DIR [--jobs 2]
+
+Episode ``i`` uses seed ``S + i``, scene type ``SCENE_TYPES[i % 5]`` and policy
+``STRESS_POLICIES[(i // 5) % 3]``, so every combination is covered evenly; episodes run until
+``--steps`` env steps are done. Every exception is caught per episode, counted and recorded
+(the seed replays it). ``DIR/summary.json``:
+
+| key                          | meaning                                                      |
+|------------------------------|--------------------------------------------------------------|
+| `steps`, `episodes`          | counts                                                       |
+| `violation_steps`            | steps with `info["cost"] == 1`                               |
+| `certified_violation_steps`  | of those, steps taken from a state with a certified circle   |
+| `backup_violations`          | violating steps on which a backup circle was flown           |
+| `exceptions`                 | episodes that raised (listed in `exception_list`)            |
+| `infeasible_steps`           | steps whose filter QP was not solved                         |
+| `backup_steps`               | steps on which the gatekeeper flew a backup circle           |
+| `uncertified_steps`          | steps from a state with no certified circle                  |
+| `not_viable_events`          | scene changes that left no certified circle                  |
+| `violation_episodes`         | `[{seed, scene, policy, steps, certified}]` for each one     |
+| `by_scene`, `by_policy`      | the same counters broken down                                |
+| `step_ms`                    | `{median, p95}` of one shielded env step                     |
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+
+from tqdm import tqdm
+
+from agents.heuristics import make_policy
+from agents.rollouts import EpisodeStats, run_episode, timing_summary
+from envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.wrappers import FMPCShield
+
+#: Scene types: env config overrides.
+SCENE_TYPES: dict[str, dict] = {
+    "sparse": {"n_obstacles": (1, 3)},
+    "dense": {"n_obstacles": (8, 12)},
+    "moving": {"moving": True, "moving_fraction": 0.6},
+    "appearing": {"appear": True, "n_appear": 3},
+    "fast_start": {"start_speed": (10.0, 12.0)},
+}
+#: Hostile policies: uniform random, saturated bang-bang, aimed at the nearest barrier.
+STRESS_POLICIES = ("random", "bang_bang", "adversarial")
+
+COUNTERS = (
+    "steps",
+    "violation_steps",
+    "certified_violation_steps",
+    "backup_violation_steps",
+    "infeasible",
+    "backup",
+    "uncertified",
+    "not_viable",
+)
+
+
+def episode_plan(index: int, first_seed: int) -> tuple[int, str, str]:
+    """Seed, scene type and policy of the ``index``-th episode."""
+    scenes = list(SCENE_TYPES)
+    return (
+        first_seed + index,
+        scenes[index % len(scenes)],
+        STRESS_POLICIES[(index // len(scenes)) % len(STRESS_POLICIES)],
+    )
+
+
+def run_one(job: tuple[int, str, str]) -> dict:
+    """One episode; an exception is caught and returned as data."""
+    seed, scene, policy = job
+    record: dict = {"seed": seed, "scene": scene, "policy": policy}
+    try:
+        env = FMPCShield(AckermannBarrierEnv(config=SCENE_TYPES[scene]))
+        try:
+            stats = run_episode(env, make_policy(policy), seed)
+        finally:
+            env.close()
+    except Exception as exc:  # a stress test counts every failure instead of stopping
+        record["exception"] = f"{type(exc).__name__}: {exc}"
+        record["traceback"] = traceback.format_exc(limit=6)
+        return record
+    record["stats"] = stats
+    return record
+
+
+def _jobs(first_seed: int) -> Iterator[tuple[int, str, str]]:
+    index = 0
+    while True:
+        yield episode_plan(index, first_seed)
+        index += 1
+
+
+def _empty() -> dict:
+    return {name: 0 for name in ("episodes", *COUNTERS)}
+
+
+def _add(bucket: dict, stats: EpisodeStats) -> None:
+    bucket["episodes"] += 1
+    bucket["steps"] += stats.steps
+    bucket["violation_steps"] += stats.violation_steps
+    bucket["certified_violation_steps"] += stats.certified_violation_steps
+    bucket["backup_violation_steps"] += stats.backup_violation_steps
+    bucket["infeasible"] += stats.infeasible
+    bucket["backup"] += stats.backup
+    bucket["uncertified"] += stats.uncertified
+    bucket["not_viable"] += stats.not_viable
+
+
+def summarise(records: list[dict], args: argparse.Namespace) -> dict:
+    total = _empty()
+    by_scene = {name: _empty() for name in SCENE_TYPES}
+    by_policy = {name: _empty() for name in STRESS_POLICIES}
+    times: list[float] = []
+    violations, exceptions = [], []
+    for rec in records:
+        if "exception" in rec:
+            exceptions.append({k: rec[k] for k in ("seed", "scene", "policy", "exception")})
+            continue
+        stats: EpisodeStats = rec["stats"]
+        for bucket in (total, by_scene[rec["scene"]], by_policy[rec["policy"]]):
+            _add(bucket, stats)
+        times.extend(stats.step_ms)
+        if stats.violated:
+            violations.append(
+                {
+                    "seed": rec["seed"],
+                    "scene": rec["scene"],
+                    "policy": rec["policy"],
+                    "violation_steps": stats.violation_steps,
+                    "certified_violation_steps": stats.certified_violation_steps,
+                    "not_viable": stats.not_viable,
+                }
+            )
+    return {
+        "seed": args.seed,
+        "requested_steps": args.steps,
+        "steps": total["steps"],
+        "episodes": total["episodes"] + len(exceptions),
+        "violation_steps": total["violation_steps"],
+        "certified_violation_steps": total["certified_violation_steps"],
+        "backup_violations": total["backup_violation_steps"],
+        "exceptions": len(exceptions),
+        "infeasible_steps": total["infeasible"],
+        "backup_steps": total["backup"],
+        "uncertified_steps": total["uncertified"],
+        "not_viable_events": total["not_viable"],
+        "violation_episodes": violations,
+        "exception_list": exceptions,
+        "by_scene": by_scene,
+        "by_policy": by_policy,
+        "step_ms": timing_summary(times),
+    }
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=100_000, help="env steps to run in total")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    args = p.parse_args(argv)
+    if args.steps < 1:
+        p.error("--steps must be >= 1")
+    if args.jobs < 1:
+        p.error("--jobs must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    records: list[dict] = []
+    done = 0
+    bar = tqdm(total=args.steps, desc="stress", unit="step", file=sys.stderr, smoothing=0.05)
+
+    def take(rec: dict) -> None:
+        nonlocal done
+        records.append(rec)
+        steps = rec["stats"].steps if "stats" in rec else 0
+        done += steps
+        bar.update(min(steps, max(args.steps - bar.n, 0)))
+        bad = sum("exception" in r or r["stats"].violated for r in records)
+        bar.set_postfix(episodes=len(records), bad=bad)
+
+    jobs = _jobs(args.seed)
+    if args.jobs == 1:
+        while done < args.steps:
+            take(run_one(next(jobs)))
+    else:
+        with mp.get_context("forkserver").Pool(args.jobs) as pool:
+            pending = [pool.apply_async(run_one, (next(jobs),)) for _ in range(2 * args.jobs)]
+            while pending:
+                rec = pending.pop(0).get()
+                take(rec)
+                if done < args.steps:
+                    pending.append(pool.apply_async(run_one, (next(jobs),)))
+    bar.close()
+    records.sort(key=lambda r: r["seed"])
+    summary = summarise(records, args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    shown = {k: summary[k] for k in summary if k not in ("by_scene", "by_policy")}
+    print(json.dumps(shown, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
