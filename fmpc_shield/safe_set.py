@@ -271,7 +271,14 @@ def _quadratic_contacts(
     minimiser is its unique positive root of ``q = 1``, bracketed by
     ``(sqrt(q0) - 1) / sigma_max <= mu* <= (sqrt(q0) - 1) / sigma_min``. Newton's method runs on
     ``psi(mu) = 1 - q^{-1/2}`` (convex and nearly linear: exact in one step for a circle in the
-    ``S`` metric), keeping the bracket and bisecting when a step leaves it.
+    ``S`` metric), keeping the bracket and bisecting when a step leaves it, until
+    ``|q - 1| <= 1e-12`` or ``max_iter`` steps.
+
+    A contact is accepted when it is on the boundary (``|q - 1| <= 1e-9``) and its row separates
+    ``d`` (``a^T d < b``). Otherwise the row is the barrier's tangent at the point where the ray
+    from its centre through ``d`` meets the boundary (valid, more conservative), flagged as a
+    fallback with ``lam = nan``. For ``d`` on the boundary (``q0 - 1 <= 1e-10``) the same
+    tangent is the exact limit of eq. 9 (``z* = d``, ``lam = 0``, not a fallback).
     """
     k = centers.shape[0]
     n = d.size

@@ -161,7 +161,8 @@ def test_registration_in_a_fresh_interpreter():
     code = textwrap.dedent(
         f"""
         import gymnasium as gym
-        env = gym.make("fmpc_shield:{SHIELDED_ENV_ID}", filter="ecbf", config={{"n_obstacles": (2, 3)}})
+        cfg = {{"n_obstacles": (2, 3)}}
+        env = gym.make("fmpc_shield:{SHIELDED_ENV_ID}", filter="ecbf", config=cfg)
         obs, info = env.reset(seed=0)
         obs, r, term, trunc, info = env.step(env.action_space.sample())
         assert "shield" in info
