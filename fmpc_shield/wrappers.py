@@ -37,8 +37,10 @@ from fmpc_shield.shield import Shield, ShieldResult
 
 __all__ = ["FMPCShield", "make_shielded_env"]
 
-#: Action-space distance below which the shield counts as not having intervened.
-INTERVENTION_TOL = 1e-6
+#: Action-space distance below which the shield counts as not having intervened: above the QP's
+#: numerical noise and the near-flat trade-offs of its tiny nominal weight (eta = 1e-4), which
+#: move the action by ~1e-5; below any change that matters (the action box is [-1, 1]^2).
+INTERVENTION_TOL = 1e-3
 
 
 class FMPCShield(gym.Wrapper, RecordConstructorArgs):
