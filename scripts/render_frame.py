@@ -14,12 +14,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from agents.heuristics import make_policy  # noqa: E402
-from envs.ackermann_env import AckermannBarrierEnv  # noqa: E402
-from fmpc_shield.wrappers import FMPCShield  # noqa: E402
+from agents.heuristics import make_policy
+from envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.wrappers import FMPCShield
 
 
 def main(argv: list[str] | None = None) -> Path:
