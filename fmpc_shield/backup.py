@@ -41,7 +41,10 @@ zero duality gap: the optimal ``t`` solves the secular equation ``sum a_i^2 q_i^
 is a power mean of exponent -2 of functions affine in ``t``, hence concave, so ``psi`` is convex
 and decreasing and Newton's iterates, started left of the root at ``max_i(a_i |q_i| - a_i^2)``
 (where ``S >= 1``), increase monotonically to it (for a circle in one step). Any iterate gives a
-valid bound, so an unfinished iteration only makes the certificate more conservative.
+valid bound, so an unfinished iteration only makes the certificate more conservative. Before
+it, cheap bounds (the circumscribed disc of a keep-out ellipse; ``(1 - rho) a_minor`` for the
+depth inside a keep-in one) skip the solve when no ellipse can lower the minimum over the
+barriers, which stays exact.
 
 **Gatekeeper.** Each step it integrates the candidate input one step; if the next state is
 certified it applies the candidate, otherwise it flies the backup of an option certified at
@@ -57,7 +60,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Protocol, runtime_checkable
+from typing import ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -80,10 +83,17 @@ Array = NDArray[np.float64]
 
 #: Iteration cap of the ellipse Newton solve (monotone; typically 2 to 5 iterations are used).
 _NEWTON_MAX_ITER = 30
-#: Relative step below which the Newton solve stops.
-_NEWTON_RTOL = 1e-9
+#: The Newton solve stops when the secular function ``S`` is within this of 1 everywhere (each
+#: ``u_i`` is then within about half of it, relatively, of its root value; the bound's gap is
+#: second order in that: measured at most 1e-11 m over eccentricities up to 100).
+_NEWTON_TOL = 1e-8
 #: Smallest accepted ratio of the eigenvalues of an ellipse's shape matrix.
 _TINY = 1e-12
+#: Relative nudge of the Newton domains' ends to their inside (a few ulps).
+_NUDGE = 4e-16
+#: ``sigma`` of the two ellipse problems (distance to the boundary, farthest point); read-only.
+_SIGMA = np.array([1.0, -1.0])
+_SIGMA.flags.writeable = False
 
 
 @runtime_checkable
@@ -117,44 +127,41 @@ class BackupPolicy(Protocol):
         ...
 
 
-@dataclass(frozen=True)
-class _Circles:
+class _Circles(NamedTuple):
     center: NDArray[np.complex128]  # (nc,) as x + i y
     radius: Array  # (nc,)
 
 
-@dataclass(frozen=True)
-class _Capsules:
+class _Capsules(NamedTuple):
     start: NDArray[np.complex128]  # (nk,)
+    seg: NDArray[np.complex128]  # (nk,) end - start
     end: NDArray[np.complex128]  # (nk,)
     inv_len2: Array  # (nk,) 1 / |end - start|^2, 0 for a point
     radius: Array  # (nk,)
 
 
-@dataclass(frozen=True)
-class _Ellipses:
-    """Ellipses in their axis frames, with the constants of the stacked Newton solve.
+class _Ellipses(NamedTuple):
+    """Ellipses in their axis frames, with the constants of the Newton solve.
 
-    ``q = (O - center) * rot`` puts a point in the frame: ``q.real`` along the major axis,
-    ``q.imag`` along the minor one. The Newton solve runs ``P`` problems per ellipse (1: only the
-    distance to the boundary, when every ellipse is a keep-in set; 2: also the farthest point),
-    stacked along the last axis as ``[problem 0 of every ellipse, problem 1 of every ellipse]``.
+    ``q = (O - center) * rot`` puts a point in an ellipse's frame: ``q.real`` along the major
+    axis, ``q.imag`` along the minor one. Arrays ``(ne, P)`` hold one column per problem of
+    ``_ellipse_distance_bounds`` (``P = 1`` when every ellipse is a keep-in set: only the
+    distance to the boundary is needed; ``P = 2`` adds the farthest point).
     """
 
     center: NDArray[np.complex128]  # (ne,)
     rot: NDArray[np.complex128]  # (ne,) conjugate of the major-axis direction
     inv_a2: tuple[Array, Array]  # (ne,) 1 / a_major^2, 1 / a_minor^2
+    axes: tuple[Array, Array]  # (ne,) a_major, a_minor
     keep_in: NDArray[np.bool_]  # (ne,)
-    problems: int  # P
-    sqrt_a: tuple[Array, Array]  # (P ne,) semi-axes, tiled
-    sa2: tuple[Array, Array]  # (P ne,) sigma a_i^2
-    lo: Array  # (P ne,) left end of each domain, nudged inside by a few ulps
-    sigma: Array  # (P ne,) +1 (distance to the boundary), -1 (farthest point)
-    scale_max: float  # largest a_major^2, the scale of nu
+    any_keep_out: bool
+    sa2: tuple[Array, Array]  # (ne, P) sigma a_major^2, sigma a_minor^2
+    lo: Array  # (ne, P) left end of each domain, nudged inside by a few ulps
+    sa2_max: Array  # (ne, P) max(sigma a_major^2, sigma a_minor^2)
+    sigma: Array  # (P,) +1 (distance to the boundary), -1 (farthest point)
 
 
-@dataclass(frozen=True)
-class _Scene:
+class _Scene(NamedTuple):
     """Barriers grouped by kind and stacked for vectorised clearance (None: no such barrier)."""
 
     circles: _Circles | None
@@ -162,46 +169,58 @@ class _Scene:
     ellipses: _Ellipses | None
 
 
-def _ellipse_axes(E: ArrayLike, what: str) -> tuple[complex, float, float]:
-    """``(rot, a_major^2, a_minor^2)`` of ``{p : p^T E p <= 1}`` (closed-form 2x2 eigensystem)."""
+def _ellipse_row(center: Array, E: ArrayLike, keep_in: bool, what: str) -> tuple[float, ...]:
+    """One ellipse's constants, from the closed-form eigensystem of its 2x2 shape matrix.
+
+    Returns ``(cx, cy, rot.real, rot.imag, a_major, a_minor, 1/a_major^2, 1/a_minor^2, keep_in,
+    a_major^2, -a_major^2, a_minor^2, -a_minor^2, lo_0, lo_1)``, the last six being the columns
+    ``(problem 0, problem 1)`` of ``sigma a_major^2``, ``sigma a_minor^2`` and the domain ends.
+    """
     E = np.asarray(E, float)
     e11, e12, e22 = float(E[0, 0]), 0.5 * float(E[0, 1] + E[1, 0]), float(E[1, 1])
-    mean = 0.5 * (e11 + e22)
-    lam_hi = mean + math.hypot(0.5 * (e11 - e22), e12)
-    det = e11 * e22 - e12 * e12
-    lam_lo = det / lam_hi if lam_hi > 0.0 else 0.0  # without the cancellation of mean - rad
+    lam_hi = 0.5 * (e11 + e22) + math.hypot(0.5 * (e11 - e22), e12)
+    lam_lo = (e11 * e22 - e12 * e12) / lam_hi if lam_hi > 0.0 else 0.0  # no cancellation
     if not (lam_hi > 0.0 and lam_lo > _TINY * lam_hi):
         raise TypeError(
             f"BackupCircles cannot certify {what}: its planar shape matrix is not positive "
             f"definite (eigenvalues {lam_lo:.3g}, {lam_hi:.3g}), so the region is unbounded"
         )
     phi = 0.5 * math.atan2(2.0 * e12, e11 - e22)  # direction of the lam_hi (minor) axis
-    rot = complex(-math.sin(phi), -math.cos(phi))  # conj of the major axis (-sin, cos)
-    return rot, 1.0 / lam_lo, 1.0 / lam_hi
+    a_maj2, a_min2 = 1.0 / lam_lo, 1.0 / lam_hi
+    return (
+        float(center[0]),
+        float(center[1]),
+        -math.sin(phi),  # the major axis is (-sin phi, cos phi); rot is its conjugate
+        -math.cos(phi),
+        math.sqrt(a_maj2),
+        math.sqrt(a_min2),
+        lam_lo,
+        lam_hi,
+        float(keep_in),
+        a_maj2,
+        -a_maj2,
+        a_min2,
+        -a_min2,
+        -a_min2 * (1.0 - _NUDGE),  # problem 0: nu >= -a_minor^2, nudged inside
+        a_maj2 * (1.0 + _NUDGE),  # problem 1: nu >= a_major^2, nudged inside
+    )
 
 
-def _ellipse_group(
-    center: list[Array], rot: list[complex], a2: list[tuple[float, float]], keep_in: list[bool]
-) -> _Ellipses:
-    problems = 1 if all(keep_in) else 2
-    maj = [a for a, _ in a2]
-    mnr = [b for _, b in a2]
-    ones = [1.0] * len(a2)
-    # Problem 0: sigma = +1, domain nu >= -a_minor^2; problem 1: sigma = -1, nu >= a_major^2.
-    sa0 = np.array(maj + [-a for a in maj][: len(maj) * (problems - 1)])
-    sa1 = np.array(mnr + [-b for b in mnr][: len(mnr) * (problems - 1)])
-    lo = np.array([-b for b in mnr] + maj[: len(maj) * (problems - 1)])
+def _ellipses(rows: list[tuple[float, ...]]) -> _Ellipses:
+    M = np.array(rows, float)
+    any_keep_out = not all(row[8] for row in rows)
+    P = 2 if any_keep_out else 1
     return _Ellipses(
-        center=_as_complex(center),
-        rot=np.array(rot, complex),
-        inv_a2=(1.0 / np.array(maj), 1.0 / np.array(mnr)),
-        keep_in=np.array(keep_in, bool),
-        problems=problems,
-        sqrt_a=(np.sqrt(np.abs(sa0)), np.sqrt(np.abs(sa1))),
-        sa2=(sa0, sa1),
-        lo=lo + 4e-16 * np.abs(lo),
-        sigma=np.array(ones + [-1.0] * (len(ones) * (problems - 1))),
-        scale_max=max(maj),
+        center=M[:, 0] + 1j * M[:, 1],
+        rot=M[:, 2] + 1j * M[:, 3],
+        axes=(M[:, 4], M[:, 5]),
+        inv_a2=(M[:, 6], M[:, 7]),
+        keep_in=M[:, 8] > 0.5,
+        any_keep_out=any_keep_out,
+        sa2=(M[:, 9 : 9 + P], M[:, 11 : 11 + P]),
+        lo=M[:, 13 : 13 + P],
+        sa2_max=np.maximum(M[:, 9 : 9 + P], M[:, 11 : 11 + P]),
+        sigma=_SIGMA[:P],
     )
 
 
@@ -222,30 +241,19 @@ def _compile(barriers: Sequence[Barrier], flat_dim: int) -> _Scene:
     ks: list[Array] = []
     ke: list[Array] = []
     kr: list[float] = []
-    ec: list[Array] = []
-    erot: list[complex] = []
-    ea2: list[tuple[float, float]] = []
-    ein: list[bool] = []
-
-    def add_ellipse(center: Array, E: ArrayLike, keep_in: bool, what: str) -> None:
-        rot, a_maj2, a_min2 = _ellipse_axes(E, what)
-        ec.append(center)
-        erot.append(rot)
-        ea2.append((a_maj2, a_min2))
-        ein.append(keep_in)
-
+    rows: list[tuple[float, ...]] = []
     for i, b in enumerate(barriers):
         if isinstance(b, Circle):
             cc.append(b.center)
             cr.append(b.radius)
         elif isinstance(b, QuadraticKeepOut):
-            add_ellipse(b.center, b.E, False, f"barriers[{i}] ({type(b).__name__})")
+            rows.append(_ellipse_row(b.center, b.E, False, f"barriers[{i}] ({type(b).__name__})"))
         elif isinstance(b, Capsule):
             ks.append(b.start)
             ke.append(b.end)
             kr.append(b.radius)
         elif isinstance(b, KeepInEllipse):
-            add_ellipse(b.center, b.E, True, f"barriers[{i}] (KeepInEllipse)")
+            rows.append(_ellipse_row(b.center, b.E, True, f"barriers[{i}] (KeepInEllipse)"))
         elif isinstance(b, KeepInEllipsoid):
             W = b.W
             if W.shape != (flat_dim, flat_dim):
@@ -259,7 +267,7 @@ def _compile(barriers: Sequence[Barrier], flat_dim: int) -> _Scene:
                     "the velocity z[2:] (its rows/columns beyond the position must be zero), and "
                     "the speed is not fixed along a backup circle"
                 )
-            add_ellipse(b.p[:2], W[:2, :2], True, f"barriers[{i}] (KeepInEllipsoid)")
+            rows.append(_ellipse_row(b.p, W[:2, :2], True, f"barriers[{i}] (KeepInEllipsoid)"))
         elif isinstance(b, MovingBarrier):
             raise TypeError(
                 f"BackupCircles cannot certify barriers[{i}] (MovingBarrier) directly: pass the "
@@ -274,17 +282,18 @@ def _compile(barriers: Sequence[Barrier], flat_dim: int) -> _Scene:
     capsules = None
     if kr:
         start, end = _as_complex(ks), _as_complex(ke)
-        len2 = np.abs(end - start) ** 2
+        seg = end - start
+        len2 = (seg * seg.conj()).real
         inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0.0)
-        capsules = _Capsules(start, end, inv_len2, np.array(kr, float))
+        capsules = _Capsules(start, seg, end, inv_len2, np.array(kr, float))
     return _Scene(
         circles=_Circles(_as_complex(cc), np.array(cr, float)) if cr else None,
         capsules=capsules,
-        ellipses=_ellipse_group(ec, erot, ea2, ein) if ec else None,
+        ellipses=_ellipses(rows) if rows else None,
     )
 
 
-def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> tuple[Array, Array]:
+def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> Array:
     """Dual bounds of the module docstring for points ``(q0, q1)`` in the ellipses' frames.
 
     Args:
@@ -292,30 +301,31 @@ def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> tuple[Array,
         q0, q1: ``|q|`` along the major and minor axes, shape ``(..., ne)``.
 
     Returns:
-        ``(d_bnd, d_far)``: a lower bound on the distance from ``q`` to each ellipse's
-        boundary, and an upper bound on the distance to its farthest point (``None`` when
-        ``g.problems == 1``).
+        Shape ``(..., ne, P)``: ``[..., 0]`` a lower bound on the distance from ``q`` to each
+        ellipse's boundary; ``[..., 1]`` (when ``P = 2``) an upper bound on the distance to its
+        farthest point.
 
-    One stacked monotone Newton solve of the secular equation serves both: problem 0
+    One monotone Newton solve of the secular equation serves both problems: problem 0
     maximises the concave ``Phi`` over ``t >= -a_minor^2`` (distance to the boundary), problem 1
     minimises the convex ``Phi`` over ``t <= -a_major^2``, written ``t = -nu`` (farthest point).
     With ``sigma = +1, -1`` and ``u_i = nu + sigma a_i^2`` both read ``S(nu) = sum w_i^2 / u_i^2 =
     1``, ``w_i = a_i |q_i|``, on ``nu >= max_i(-sigma a_i^2)``, and the bounds are
-    ``|q|^2 - sigma (nu + sum w_i^2 / u_i)``. The left ends are nudged inside the domain by a few
-    ulps, so every ``u_i > 0`` even in the hard case (``w_i = 0`` for the axis that bounds the
-    domain, where the optimum sits at the domain's end): no division by zero, and the bound at
-    the nudged end differs from the one at the end by rounding only.
+    ``|q|^2 - sigma (nu + sum w_i^2 / u_i)``. Newton's step on ``psi = 1 - S^(-1/2)`` is
+    ``(S^(3/2) - S) / T`` with ``T = sum w_i^2 / u_i^3``; it starts at the largest of
+    ``w_i - sigma a_i^2`` and ``|w| - max_i(sigma a_i^2)``, where ``S >= 1`` (left of the root;
+    exact for a circle). The left ends are nudged inside the domain by a few ulps, so every
+    ``u_i > 0`` even in the hard case (``w_i = 0`` for the axis that bounds the domain, where
+    the optimum may sit at the domain's end and ``S < 1`` there): no division by zero, and the
+    bound at the nudged end differs from the one at the end by rounding only.
     """
-    ne = q0.shape[-1]
-    if g.problems == 2:
-        q0 = np.concatenate([q0, q0], axis=-1)
-        q1 = np.concatenate([q1, q1], axis=-1)
-    qn2 = q0 * q0 + q1 * q1
     sa0, sa1 = g.sa2
-    w0 = q0 * g.sqrt_a[0]
-    w1 = q1 * g.sqrt_a[1]
-    nu = np.fmax(np.fmax(w0 - sa0, w1 - sa1), g.lo)
-    tol = _NEWTON_RTOL * (g.scale_max + float(np.abs(nu).max()))
+    w0 = (q0 * g.axes[0])[..., None]
+    w1 = (q1 * g.axes[1])[..., None]
+    qn2 = (q0 * q0 + q1 * q1)[..., None]
+    # At the root every term of S is at most 1, and S >= |w|^2 / u_max^2 with u_max the largest
+    # u_i, so the root lies right of each of these points: S >= 1 at their maximum.
+    nu = np.fmax(np.fmax(w0 - sa0, w1 - sa1), np.hypot(w0, w1) - g.sa2_max)
+    nu = np.fmax(nu, g.lo)
     for _ in range(_NEWTON_MAX_ITER):
         i0 = 1.0 / (nu + sa0)
         i1 = 1.0 / (nu + sa1)
@@ -324,15 +334,13 @@ def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> tuple[Array,
         r1 = w1 * i1
         r1 *= r1
         S = r0 + r1
+        if float(S.max()) <= 1.0 + _NEWTON_TOL:
+            break
         T = r0 * i0 + r1 * i1
         step = (S * np.sqrt(S) - S) / (T + 1e-300)
         nu = np.fmax(nu + step, g.lo)  # fmax also drops a NaN step
-        if not float(step.max()) > tol:
-            break
     phi = qn2 - g.sigma * (nu + w0 * w0 / (nu + sa0) + w1 * w1 / (nu + sa1))
-    d_bnd = np.sqrt(np.maximum(phi[..., :ne], 0.0))
-    d_far = np.sqrt(np.maximum(phi[..., ne:], 0.0)) if g.problems == 2 else None
-    return d_bnd, d_far
+    return np.sqrt(np.maximum(phi, 0.0))
 
 
 @dataclass(frozen=True)
@@ -405,42 +413,68 @@ class BackupCircles:
     def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
         """Signed clearance (m) of each option, shape ``(..., 2)``; ``>= 0`` is certified.
 
-        Exact for discs and capsules; for ellipses a lower bound, equal to the exact value up to
-        rounding once the Newton solve has converged (module docstring). ``+inf`` without
-        barriers.
+        Exact for discs and capsules. For ellipses every term that can be ``>= 0`` is a bound
+        in the safe direction (module docstring), equal to the exact value up to rounding once
+        the Newton solve has converged (measured: within 1e-11 m of the converged value), so a
+        nonnegative clearance is never above the true one. ``+inf`` without barriers.
         """
         scene = _compile(barriers, self.model.flat_dim)
         O = self._centres(x)[..., None]  # (..., 2, 1): option, barrier
-        R_out = self._radius_col + self.margin  # ring + margin must clear the barrier
-        R_in = self._radius_col - self.margin  # ... or be enclosed
+        R = self._radius_col
+        R_out = R + self.margin  # the ring plus the margin passes outside a keep-out set ...
+        R_in = R - self.margin  # ... or encloses it
         out = np.full(O.shape[:-1], np.inf)
         c = scene.circles
         if c is not None:
-            dist = np.abs(O - c.center)
-            clr = np.abs(dist - self._radius_col) - (c.radius + self.margin)
+            clr = np.abs(np.abs(O - c.center) - R) - (c.radius + self.margin)
             out = np.minimum(out, clr.min(-1))
         k = scene.capsules
         if k is not None:
             rel = O - k.start
-            seg = k.end - k.start
-            t = np.clip((rel * seg.conj()).real * k.inv_len2, 0.0, 1.0)
-            d_seg = np.abs(rel - t * seg)
+            t = np.clip((rel * k.seg.conj()).real * k.inv_len2, 0.0, 1.0)
+            d_seg = np.abs(rel - t * k.seg)
             d_far = np.maximum(np.abs(rel), np.abs(O - k.end))
             clr = np.maximum(d_seg - k.radius - R_out, R_in - k.radius - d_far)
             out = np.minimum(out, clr.min(-1))
         g = scene.ellipses
         if g is not None:
-            q = (O - g.center) * g.rot
-            q0, q1 = np.abs(q.real), np.abs(q.imag)
-            d_bnd, d_far = _ellipse_distance_bounds(g, q0, q1)
-            inside = q0 * q0 * g.inv_a2[0] + q1 * q1 * g.inv_a2[1] < 1.0
-            sd = np.where(inside, -d_bnd, d_bnd)  # signed distance to the boundary
-            clr = -sd - R_out  # keep-in: depth of the ring inside
-            if d_far is not None:
-                keep_out = np.maximum(sd - R_out, R_in - d_far)
-                clr = np.where(g.keep_in, clr, keep_out)
-            out = np.minimum(out, clr.min(-1))
+            out = np.minimum(out, self._ellipse_clearance(g, O, out))
         return out
+
+    def _ellipse_clearance(self, g: _Ellipses, O: NDArray[np.complex128], known: Array) -> Array:
+        """Clearance ``(..., 2)`` of each option from the ellipses, where it can be below
+        ``known`` (the clearance from the other barriers); elsewhere a value ``>= known``.
+
+        Cheap lower bounds come first: for a keep-out ellipse, the clearance of its
+        circumscribed disc (radius ``a_major``); for a keep-in one, ``(1 - rho) a_minor - R -
+        margin`` inside (``rho = sqrt(q^T E q)``: ``q`` lies on ``rho K``, and ``K = rho K +
+        (1 - rho) K`` contains the disc of radius ``(1 - rho) a_minor`` about ``q``), and
+        ``(1 - rho) a_major - R - margin`` outside (``q / rho`` is a boundary point). Only when
+        one of them is below ``known`` is the Newton solve run; the minimum over all barriers is
+        exact either way.
+        """
+        R = self._radius_col
+        R_out = R + self.margin
+        rel = O - g.center
+        q = rel * g.rot
+        q0, q1 = np.abs(q.real), np.abs(q.imag)
+        rho2 = q0 * q0 * g.inv_a2[0] + q1 * q1 * g.inv_a2[1]
+        inside = rho2 < 1.0
+        a_maj, a_min = g.axes
+        one_minus = 1.0 - np.sqrt(rho2)
+        low = one_minus * np.where(inside, a_min, a_maj) - R_out  # keep-in bound
+        if g.any_keep_out:
+            disc = np.abs(np.abs(rel) - R) - (a_maj + self.margin)
+            low = np.where(g.keep_in, low, disc)
+        if np.all(low.min(-1) >= known):
+            return low.min(-1)
+        d = _ellipse_distance_bounds(g, q0, q1)
+        sd = np.where(inside, -d[..., 0], d[..., 0])  # signed distance to the boundary
+        clr = -sd - R_out  # keep-in: depth of the ring inside the boundary
+        if g.any_keep_out:
+            keep_out = np.maximum(sd - R_out, R - self.margin - d[..., 1])
+            clr = np.where(g.keep_in, clr, keep_out)
+        return clr.min(-1)
 
     def certify(self, x: ArrayLike, barriers: Sequence[Barrier]) -> NDArray[np.bool_]:
         """``clearance(x, barriers) >= 0``, shape ``(..., 2)``."""
@@ -497,7 +531,8 @@ class Gatekeeper:
 
     Each ``step(x, u_candidate, barriers)``:
 
-    1. clip the candidate into the input box, ``u_c``; integrate one step,
+    1. clip the candidate into the input box, ``u_c`` (``GateResult.candidate_u`` keeps the
+       unclipped one); integrate one step,
        ``x+ = model.step(x, u_c, dt)``;
     2. if some option is certified at ``x+``, apply ``u_c``;
     3. otherwise apply ``backup.command(x, k, u_hint=u_c)`` for an option ``k`` certified at ``x``:
@@ -529,6 +564,7 @@ class Gatekeeper:
             raise ValueError(f"Gatekeeper: backup.num_options must be an int >= 1, got {n!r}")
         self._model = model
         self._backup = backup
+        self._num_options = int(n)
         self._dt = positive_float(dt, "dt")
         self._option: int | None = None
 
@@ -553,12 +589,15 @@ class Gatekeeper:
         """Forget the option being flown (start of an episode)."""
         self._option = None
 
-    def _clearance(self, x: Array, barriers: Sequence[Barrier]) -> Array:
+    def _clearance(self, x: Array, barriers: Sequence[Barrier]) -> tuple[Array, float]:
+        """The backup's clearance at ``x`` and its largest entry, checked."""
         clr = np.asarray(self._backup.clearance(x, barriers), dtype=float)
-        n = int(self._backup.num_options)
-        if clr.shape != (n,) or np.any(np.isnan(clr)):
-            raise ValueError(f"backup.clearance must return {n} non-NaN values, got {clr!r}")
-        return clr
+        best = float(clr.max()) if clr.shape == (self._num_options,) else math.nan
+        if math.isnan(best):
+            raise ValueError(
+                f"backup.clearance must return {self._num_options} values, none NaN, got {clr!r}"
+            )
+        return clr, best
 
     def step(self, x: ArrayLike, u_candidate: ArrayLike, barriers: Sequence[Barrier]) -> GateResult:
         """Gate one candidate input at state ``x`` against ``barriers`` (see the class doc)."""
@@ -569,21 +608,19 @@ class Gatekeeper:
             barriers = tuple(barriers)
         u_c = model.clip_input(candidate)
         x_next = model.step(x, u_c, self._dt)
-        clr_next = self._clearance(x_next, barriers) if np.all(np.isfinite(x_next)) else None
-        next_certified = bool(clr_next is not None and np.any(clr_next >= 0.0))
-        clr = self._clearance(x, barriers)
-        certified = bool(np.any(clr >= 0.0))
+        clr_next = None
+        next_certified = False
+        if np.isfinite(x_next).all():
+            clr_next, best_next = self._clearance(x_next, barriers)
+            next_certified = best_next >= 0.0
+        clr, best = self._clearance(x, barriers)
+        certified = best >= 0.0
         if next_certified:
             self._option = None
             return GateResult(u_c, candidate, False, certified, None, True, clr, clr_next)
         keep = self._option
-        option = keep if keep is not None and clr[keep] >= 0.0 else int(np.argmax(clr))
-        u = model.clip_input(
-            finite_array(
-                self._backup.command(x, option, u_hint=u_c),
-                "backup command",
-                shape=(model.input_dim,),
-            )
-        )
+        option = keep if keep is not None and clr[keep] >= 0.0 else int(clr.argmax())
+        command = self._backup.command(x, option, u_hint=u_c)
+        u = model.clip_input(finite_array(command, "backup command", shape=(model.input_dim,)))
         self._option = option
         return GateResult(u, candidate, True, certified, option, False, clr, clr_next)
