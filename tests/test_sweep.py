@@ -1,0 +1,651 @@
+"""Tests of ``agents.sweep`` (grid expansion, run ids, resume, aggregation) and its Ray driver.
+
+Grid expansion is checked against the spec itself: every combination of the grid values
+appears exactly once and each resolved ``TrainConfig`` holds, at the dotted path, the value of
+its point. Aggregates are checked against the standard library's ``statistics`` on hand-made
+runs. The Ray tests (``@pytest.mark.ray``, skipped without Ray) start a 2-CPU local cluster,
+run a tiny sweep with one point that fails inside its task, and check what is on disk after
+each of three invocations; a second pair of sweeps kills the worker process once to check
+Ray's retries.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.config import TrainConfig
+from agents.sweep import (
+    ERROR_FILE,
+    HEADLINE_METRICS,
+    SUMMARY_FILE,
+    EvalSpec,
+    RunRecord,
+    RunTask,
+    SweepSpec,
+    _execute,
+    aggregate,
+    config_hash,
+    expand_grid,
+    load_records,
+    plot_sweep,
+    run_point,
+    run_sweep,
+    write_json_atomic,
+    write_markdown,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._=+-")
+
+
+def dig(data: dict[str, Any], dotted: str) -> Any:
+    node: Any = data
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def small_base(**changes: Any) -> dict[str, Any]:
+    base = {
+        "shield": "fmpc_cbf",
+        "total_timesteps": 256,
+        "n_steps": 128,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "eval_freq": 0,
+        "n_eval_episodes": 1,
+    }
+    base.update(changes)
+    return base
+
+
+# ----------------------------------------------------------------------------------------------
+# Grid expansion and run ids
+# ----------------------------------------------------------------------------------------------
+# Keys with strategies of valid values for each.
+KEY_VALUES = {
+    "seed": st.integers(0, 1000),
+    "n_epochs": st.integers(1, 20),
+    "learning_rate": st.floats(1e-6, 1e-2),
+    "gamma": st.floats(0.5, 1.0),
+    "shield_options.margin": st.floats(0.0, 2.0),
+    "shield_options.filter_options.beta": st.floats(0.1, 10.0),
+    "shield_options.filter_options.horizon": st.integers(5, 80),
+    "env_config.max_steps": st.integers(10, 600),
+    "certify": st.booleans(),
+}
+
+
+@st.composite
+def grids(draw: st.DrawFn) -> dict[str, list[Any]]:
+    keys = draw(st.lists(st.sampled_from(sorted(KEY_VALUES)), min_size=0, max_size=4, unique=True))
+    grid = {}
+    for key in keys:
+        grid[key] = draw(
+            st.lists(KEY_VALUES[key], min_size=1, max_size=3, unique_by=lambda v: float(v))
+        )
+    return grid
+
+
+@settings(max_examples=40, deadline=None)
+@given(grid=grids())
+def test_expand_grid_is_the_cartesian_product(grid: dict[str, list[Any]]) -> None:
+    spec = SweepSpec.from_dict({"base": small_base(), "grid": grid})
+    points = expand_grid(spec)
+    assert len(points) == math.prod(len(v) for v in grid.values())
+    # Every combination exactly once, as a multiset of value tuples.
+    seen = [tuple(float(p.values[k]) for k in grid) for p in points]
+    assert len(set(seen)) == len(seen)
+    for point in points:
+        assert list(point.values) == list(grid)  # grid order
+        data = point.config.to_dict()
+        for key, value in point.values.items():
+            assert value in grid[key]
+            assert dig(data, key) == value
+        # Fields not in the grid keep the base value.
+        assert data["total_timesteps"] == 256
+        assert point.config.out == f"runs/{point.run_id}"
+    ids = [p.run_id for p in points]
+    assert len(set(ids)) == len(ids)
+    assert all(set(i) <= ID_CHARS for i in ids)
+    # Stable: a second expansion gives the same ids.
+    assert [p.run_id for p in expand_grid(spec)] == ids
+
+
+def test_run_id_is_readable_and_hashes_the_whole_config() -> None:
+    grid = {"seed": [0, 1], "shield_options.filter_options.beta": [1.0, 3.0]}
+    points = expand_grid(SweepSpec.from_dict({"base": small_base(), "grid": grid}))
+    by_value = {
+        (p.values["seed"], p.values["shield_options.filter_options.beta"]): p for p in points
+    }
+    run_id = by_value[(1, 3.0)].run_id
+    readable, digest = run_id.rsplit("__", 1)
+    assert readable == "shield=fmpc_cbf__beta=3.0__seed=1"
+    assert len(digest) == 8 and int(digest, 16) >= 0
+    # A change of the base config changes every id; output-only fields do not.
+    changed = expand_grid(
+        SweepSpec.from_dict({"base": small_base(total_timesteps=512), "grid": grid})
+    )
+    assert not {p.run_id for p in changed} & {p.run_id for p in points}
+    cosmetic = expand_grid(
+        SweepSpec.from_dict({"base": small_base(progress_bar=True, verbose=True), "grid": grid})
+    )
+    assert [p.run_id for p in cosmetic] == [p.run_id for p in points]
+    # 3 and 3.0 are the same run.
+    as_int = expand_grid(
+        SweepSpec.from_dict(
+            {"base": small_base(), "grid": {"seed": [1], "shield_options.filter_options.beta": [3]}}
+        )
+    )
+    assert as_int[0].digest == by_value[(1, 3.0)].digest
+    # The evaluation is part of the hash.
+    with_eval = SweepSpec.from_dict({"base": small_base(), "grid": grid, "eval": {"episodes": 3}})
+    assert not {p.digest for p in expand_grid(with_eval)} & {p.digest for p in points}
+    # Keys that share a last component are spelled out in full.
+    both = expand_grid(
+        SweepSpec.from_dict(
+            {
+                "base": small_base(),
+                "grid": {"shield_options.margin": [0.5], "env_config.margin": [1.0]},
+            }
+        )
+    )
+    assert both[0].run_id.startswith(
+        "shield=fmpc_cbf__shield_options.margin=0.5__env_config.margin=1.0__"
+    )
+
+
+def test_run_ids_are_stable_across_processes_and_need_no_ray(tmp_path: Path) -> None:
+    """A fresh interpreter (another hash seed) in which ``import ray`` fails gives the same ids."""
+    spec_path = tmp_path / "spec.yaml"
+    spec_path.write_text(
+        "base: {shield: ecbf, total_timesteps: 300}\n"
+        "grid: {seed: [0, 1], shield_options.filter_options.beta: [1.0, 6.0]}\n"
+    )
+    here = [p.run_id for p in expand_grid(SweepSpec.from_yaml(spec_path))]
+    code = (
+        "import json, sys; sys.modules['ray'] = None; "
+        "from agents.sweep import SweepSpec, expand_grid; "
+        "print(json.dumps([p.run_id for p in expand_grid(SweepSpec.from_yaml(sys.argv[1]))]))"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    there = subprocess.run(
+        [sys.executable, "-c", code, str(spec_path)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert json.loads(there.stdout) == here
+
+
+def test_example_spec_expands() -> None:
+    spec = SweepSpec.from_yaml(ROOT / "configs" / "sweep_example.yaml")
+    points = expand_grid(spec)
+    assert len(points) == 9
+    betas = {p.config.shield_options["filter_options"]["beta"] for p in points}
+    assert betas == {1.0, 3.0, 6.0}
+    assert {p.config.seed for p in points} == {0, 1, 2}
+    assert all(p.config.shield == "fmpc_cbf" and p.config.torch_threads == 1 for p in points)
+
+
+def test_torch_threads_follow_num_cpus() -> None:
+    spec = SweepSpec.from_dict({"base": small_base(), "resources": {"num_cpus": 2.5}})
+    (point,) = expand_grid(spec)
+    assert point.config.torch_threads == 2
+    spec = SweepSpec.from_dict({"base": small_base(torch_threads=3), "resources": {"num_cpus": 1}})
+    assert expand_grid(spec)[0].config.torch_threads == 3
+
+
+# ----------------------------------------------------------------------------------------------
+# Spec validation
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("spec", "error", "match"),
+    [
+        ({"base": {}, "grids": {}}, ValueError, r"unknown keys \['grids'\]"),
+        ({"grid": {"seed": [0]}}, ValueError, r"spec\['base'\] is required"),
+        ({"base": {"n_step": 4}}, ValueError, r"spec\['base'\]\['n_step'\] is not a TrainConfig"),
+        ({"base": {"out": "x"}}, ValueError, r"spec\['base'\]\['out'\]"),
+        ({"base": {}, "grid": {"seed": []}}, ValueError, r"spec\['grid'\]\['seed'\] must be a non"),
+        ({"base": {}, "grid": {"seed": 3}}, TypeError, r"spec\['grid'\]\['seed'\] must be a list"),
+        ({"base": {}, "grid": {"seeds": [1]}}, ValueError, r"'seeds' is not a TrainConfig field"),
+        ({"base": {}, "grid": {"out": ["a"]}}, ValueError, r"sweep sets TrainConfig.out"),
+        ({"base": {}, "grid": {"gamma.x": [1]}}, ValueError, r"only the dict fields"),
+        ({"base": {}, "grid": {"env_config..x": [1]}}, ValueError, r"empty components"),
+        (
+            {"base": {}, "grid": {"shield_options": [{}], "shield_options.margin": [1.0]}},
+            ValueError,
+            r"overlap",
+        ),
+        ({"base": {}, "grid": {"seed": [1, 1]}}, ValueError, r"repeats the value 1"),
+        (
+            {"base": {}, "grid": {"shield_options.filter_options.beta": [3, 3.0]}},
+            ValueError,
+            r"repeats",
+        ),
+        ({"base": {"learning_rate": "3e-4"}}, ValueError, r"signed exponent; write 0.0003"),
+        ({"base": {}, "grid": {"env_config.x": [float("nan")]}}, ValueError, r"JSON values"),
+        ({"base": {}, "resources": {"gpus": 1}}, ValueError, r"resources'\] has unknown keys"),
+        ({"base": {}, "resources": {"num_cpus": 0}}, ValueError, r"num_cpus'\] must be > 0"),
+        ({"base": {}, "retries": -1}, ValueError, r"spec\['retries'\] must be >= 0"),
+        ({"base": {}, "retries": 1.5}, TypeError, r"spec\['retries'\] must be an integer"),
+        ({"base": {}, "eval": {"seed": 3}}, ValueError, r"eval'\]\['episodes'\] is required"),
+        ({"base": {}, "eval": {"episodes": 0}}, ValueError, r"episodes'\] must be >= 1"),
+        ({"base": {}, "eval": {"episodes": 2, "n": 1}}, ValueError, r"eval'\] has unknown keys"),
+        ({"base": {}, "name": ""}, TypeError, r"spec\['name'\]"),
+        ([1, 2], TypeError, r"must be a mapping"),
+    ],
+)
+def test_spec_validation_names_the_key(spec: Any, error: type, match: str) -> None:
+    with pytest.raises(error, match=match):
+        SweepSpec.from_dict(spec)
+
+
+def test_invalid_train_config_at_a_grid_point_names_the_point() -> None:
+    spec = SweepSpec.from_dict({"base": small_base(), "grid": {"gamma": [0.9, 1.5]}})
+    with pytest.raises(ValueError, match=r"grid point gamma=1.5: TrainConfig.gamma must be in"):
+        expand_grid(spec)
+    spec = SweepSpec.from_dict(
+        {"base": small_base(env_config={"n": 1}), "grid": {"env_config.n.x": [1]}}
+    )
+    with pytest.raises(ValueError, match=r"'env_config.n' is 1 in the base config, not a dict"):
+        expand_grid(spec)
+
+
+def test_spec_round_trips_through_to_dict() -> None:
+    data = {
+        "name": "t",
+        "base": small_base(),
+        "grid": {"seed": [0, 1]},
+        "resources": {"num_cpus": 2.0, "memory": 10**9},
+        "retries": 0,
+        "eval": {"episodes": 4, "seed": 7, "deterministic": False},
+    }
+    spec = SweepSpec.from_dict(data)
+    assert SweepSpec.from_dict(spec.to_dict()) == spec
+    assert spec.evaluation == EvalSpec(episodes=4, seed=7, deterministic=False)
+    assert spec.swept_keys == () and spec.size == 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation on hand-made runs
+# ----------------------------------------------------------------------------------------------
+metric_value = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    values=st.lists(
+        st.lists(st.tuples(*(metric_value for _ in HEADLINE_METRICS)), min_size=1, max_size=4),
+        min_size=1,
+        max_size=3,
+    ),
+    failed=st.lists(st.booleans(), min_size=3, max_size=3),
+)
+def test_aggregate_matches_statistics(values: list[list[tuple[float, ...]]], failed: list[bool]):
+    records = []
+    for g, seeds in enumerate(values):
+        for s, row in enumerate(seeds):
+            records.append(
+                RunRecord(
+                    run_id=f"g{g}s{s}",
+                    params={"beta": float(g), "seed": s},
+                    seed=s,
+                    status="finished",
+                    metrics=dict(zip(HEADLINE_METRICS, row, strict=True)),
+                )
+            )
+        if failed[g]:
+            records.append(
+                RunRecord(
+                    run_id=f"g{g}fail",
+                    params={"beta": float(g), "seed": 99},
+                    seed=99,
+                    status="failed",
+                    error={"error_type": "ValueError", "message": "boom"},
+                )
+            )
+    report = aggregate(records)
+    assert report["swept"] == ["beta"]
+    assert [grp["point"] for grp in report["groups"]] == [
+        {"beta": float(g)} for g in range(len(values))
+    ]
+    assert report["counts"]["failed"] == sum(failed[: len(values)])
+    assert report["counts"]["finished"] == sum(len(v) for v in values)
+    for g, group in enumerate(report["groups"]):
+        seeds = values[g]
+        assert group["seeds"] == list(range(len(seeds)))
+        assert group["failed_seeds"] == ([99] if failed[g] else [])
+        for m, name in enumerate(HEADLINE_METRICS):
+            column = [row[m] for row in seeds]
+            stats = group["metrics"][name]
+            assert stats["n"] == len(column)
+            assert stats["mean"] == pytest.approx(statistics.fmean(column), rel=1e-9, abs=1e-9)
+            if len(column) > 1:
+                assert stats["std"] == pytest.approx(statistics.stdev(column), rel=1e-7, abs=1e-7)
+            else:
+                assert stats["std"] is None
+            assert stats["min"] == min(column) and stats["max"] == max(column)
+            assert stats["values"] == column
+    json.dumps(report, allow_nan=False)  # JSON-ready
+
+
+def test_aggregate_skips_missing_metrics_and_groups_without_seed() -> None:
+    records = [
+        RunRecord("a", {"beta": 1.0}, 0, "finished", {"return_mean": 2.0, "wall_s": float("nan")}),
+        RunRecord("b", {"beta": 2.0}, 0, "pending"),
+    ]
+    report = aggregate(records, metrics=("return_mean", "wall_s"))
+    first, second = report["groups"]
+    assert first["metrics"]["return_mean"] == {
+        "n": 1,
+        "mean": 2.0,
+        "std": None,
+        "min": 2.0,
+        "max": 2.0,
+        "values": [2.0],
+    }
+    assert first["metrics"]["wall_s"]["n"] == 0 and first["metrics"]["wall_s"]["mean"] is None
+    assert second["pending_seeds"] == [0] and report["pending"] == ["b"]
+    with pytest.raises(ValueError, match=r"RunRecord\.status"):
+        RunRecord("c", {}, 0, "done")
+
+
+def fake_runner(task: RunTask) -> dict[str, Any]:
+    """A task body that trains nothing: metrics from the config, so the truth is known."""
+    beta = task.config.shield_options.get("filter_options", {}).get("beta", 0.0)
+    metrics = {name: 0.0 for name in HEADLINE_METRICS if name != "wall_s"}
+    metrics["return_mean"] = 10.0 * beta + task.config.seed
+    return {"metrics": metrics, "note": "fake"}
+
+
+def make_tasks(spec: SweepSpec, out: Path) -> list[RunTask]:
+    return [
+        RunTask(p.run_id, p.digest, p.params, p.config.replace(out=str(out / "runs" / p.run_id)))
+        for p in expand_grid(spec)
+    ]
+
+
+def test_resume_reads_disk_and_needs_no_ray(tmp_path: Path) -> None:
+    """With every run on disk, ``run_sweep`` launches nothing (so it never touches Ray) and
+    aggregates what it finds; records follow the files."""
+    spec = SweepSpec.from_dict(
+        {
+            "name": "fake",
+            "base": small_base(),
+            "grid": {"seed": [0, 1, 2], "shield_options.filter_options.beta": [1.0, 3.0]},
+        }
+    )
+    tasks = make_tasks(spec, tmp_path)
+    for task in tasks[:-1]:
+        summary = _execute(fake_runner, task)
+        assert summary["note"] == "fake" and summary["metrics"]["wall_s"] >= 0.0
+    failed = tasks[-1]
+    write_json_atomic(
+        failed.run_dir / ERROR_FILE, {"run_id": failed.run_id, "error_type": "X", "message": "m"}
+    )
+    records = {r.run_id: r for r in load_records(expand_grid(spec), tmp_path)}
+    assert records[failed.run_id].status == "failed"
+    assert all(records[t.run_id].status == "finished" for t in tasks[:-1])
+
+    outcome = run_sweep(spec, tmp_path, rerun_failed=False, progress=False)
+    assert outcome.launched == ()
+    assert set(outcome.skipped) == {t.run_id for t in tasks}
+    assert outcome.failed == (failed.run_id,)
+    report = json.loads((tmp_path / "sweep.json").read_text())
+    groups = {g["point"]["shield_options.filter_options.beta"]: g for g in report["groups"]}
+    assert groups[1.0]["metrics"]["return_mean"]["mean"] == pytest.approx(10.0 + 1.0)
+    assert groups[3.0]["metrics"]["return_mean"]["values"] == [30.0, 31.0]
+    assert groups[3.0]["failed_seeds"] == [2]
+    assert report["failed"][0]["run_id"] == failed.run_id
+    text = (tmp_path / "sweep.md").read_text()
+    assert "## Failed runs" in text and failed.run_id in text
+    assert (tmp_path / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # A summary of another run id (e.g. a stale copy) does not count as finished.
+    stale = tasks[0]
+    data = json.loads((stale.run_dir / SUMMARY_FILE).read_text())
+    write_json_atomic(stale.run_dir / SUMMARY_FILE, {**data, "run_id": "other"})
+    records = {r.run_id: r for r in load_records(expand_grid(spec), tmp_path)}
+    assert records[stale.run_id].status == "pending"
+
+
+def test_run_point_with_a_separate_evaluation(tmp_path: Path) -> None:
+    """``eval`` in the spec evaluates the saved model on its own episodes, after training."""
+    spec = SweepSpec.from_dict(
+        {
+            "base": small_base(shield="off", n_eval_episodes=1),
+            "eval": {"episodes": 2, "seed": 5},
+        }
+    )
+    (point,) = expand_grid(spec)
+    task = RunTask(
+        point.run_id,
+        point.digest,
+        point.params,
+        point.config.replace(out=str(tmp_path / point.run_id)),
+        spec.evaluation,
+    )
+    summary = _execute(run_point, task)
+    assert summary["eval"]["episodes"] == 2 and summary["eval"]["seed"] == 5
+    assert summary["evaluation"] == {"episodes": 2, "seed": 5, "deterministic": True}
+    result = json.loads((tmp_path / point.run_id / "result.json").read_text())
+    assert result["final_eval"]["episodes"] == 1  # train's own evaluation, kept in result.json
+    assert summary["metrics"]["return_mean"] == pytest.approx(summary["eval"]["return_mean"])
+    assert set(summary["metrics"]) == set(HEADLINE_METRICS)
+    assert json.loads((tmp_path / point.run_id / SUMMARY_FILE).read_text()) == summary
+
+
+def test_markdown_and_plot_for_two_swept_keys_and_categories(tmp_path: Path) -> None:
+    records = [
+        RunRecord(
+            f"{v}-{h}-{s}",
+            {"shield": v, "horizon": h, "seed": s},
+            s,
+            "finished",
+            {name: float(h + s) for name in HEADLINE_METRICS},
+        )
+        for v in ("fmpc_cbf", "ecbf")
+        for h in (10, 20)
+        for s in (0, 1)
+    ]
+    report = aggregate(records)
+    text = write_markdown(report, tmp_path / "s.md", title="two")
+    assert text.count("\n| ") == 1 + 4  # header + 4 grid points
+    assert "| fmpc_cbf | 10 | 2/2 |" in text and "10.5 ± 0.7" in text  # mean 10.5, stdev 0.707
+    plot_sweep(report, tmp_path / "s.png", title="two")
+    only_categories = aggregate([r for r in records if r.params["horizon"] == 10])
+    plot_sweep(only_categories, tmp_path / "c.png")
+    single = aggregate(records[:1])
+    plot_sweep(single, tmp_path / "one.png")
+    for name in ("s.png", "c.png", "one.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_write_json_atomic_leaves_no_temporary_file(tmp_path: Path) -> None:
+    path = write_json_atomic(tmp_path / "a" / "x.json", {"v": [1, 2]})
+    assert json.loads(path.read_text()) == {"v": [1, 2]}
+    assert [p.name for p in path.parent.iterdir()] == ["x.json"]
+    with pytest.raises(ValueError):
+        write_json_atomic(tmp_path / "y.json", {"v": float("nan")})
+
+
+def test_run_sweep_rejects_bad_arguments(tmp_path: Path) -> None:
+    spec = SweepSpec.from_dict({"base": small_base()})
+    with pytest.raises(TypeError, match="spec must be a SweepSpec"):
+        run_sweep({"base": {}}, tmp_path)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="num_cpus sizes a local cluster"):
+        run_sweep(spec, tmp_path, address="auto", num_cpus=2)
+    with pytest.raises(TypeError, match="rerun_failed must be a bool"):
+        run_sweep(spec, tmp_path, rerun_failed=1)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="config must be a TrainConfig"):
+        config_hash({"shield": "off"})  # type: ignore[arg-type]
+
+
+def test_yaml_errors_are_value_errors(tmp_path: Path) -> None:
+    path = tmp_path / "broken.yaml"
+    path.write_text("base: {shield: [\n")
+    with pytest.raises(ValueError, match="not valid YAML"):
+        SweepSpec.from_yaml(path)
+    with pytest.raises(FileNotFoundError, match="spec file not found"):
+        SweepSpec.from_yaml(tmp_path / "missing.yaml")
+    path.write_text("base: {shield: 'off', learning_rate: 1e-3}\n")  # PyYAML: '1e-3' is a str
+    with pytest.raises(ValueError, match=r"learning_rate'\] is the string '1e-3'"):
+        SweepSpec.from_yaml(path)
+    path.write_text("base: {shield: off}\n")  # PyYAML: off is False
+    with pytest.raises(ValueError, match=r"spec\['base'\]\['shield'\] is the bool False"):
+        SweepSpec.from_yaml(path)
+    path.write_text("base: {}\ngrid: {shield: [off, fmpc_cbf]}\n")
+    with pytest.raises(ValueError, match=r"spec\['grid'\]\['shield'\]\[0\] is the bool"):
+        SweepSpec.from_yaml(path)
+    path.write_text("base: {}\ngrid: {shield: ['off', ecbf]}\n")
+    assert [p.config.shield for p in expand_grid(SweepSpec.from_yaml(path))] == ["off", "ecbf"]
+
+
+def test_cli_dry_run_and_bad_spec(tmp_path: Path) -> None:
+    script = str(ROOT / "scripts" / "sweep.py")
+    spec = str(ROOT / "configs" / "sweep_example.yaml")
+    run = subprocess.run(
+        [sys.executable, script, "--spec", spec, "--out", str(tmp_path), "--dry-run"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.count("[to run]") == 9
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("base: {shield: fmpc_cbf}\ngrid: {seed: []}\n")
+    run = subprocess.run(
+        [sys.executable, script, "--spec", str(bad), "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert run.returncode == 2
+    assert "spec['grid']['seed'] must be a non-empty list" in run.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# Through Ray
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():  # pragma: no cover - someone else's cluster
+        pytest.skip("ray is already initialised in this process")
+    # address="local": a new instance even if `ray start` runs a cluster on this machine.
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def mtimes(paths: list[Path]) -> list[int]:
+    return [p.stat().st_mtime_ns for p in paths]
+
+
+@pytest.mark.ray
+def test_ray_sweep_end_to_end_resume_and_failure(ray_cluster, tmp_path: Path) -> None:
+    # horizon 0 passes TrainConfig (filter_options is free-form) and raises inside the task,
+    # when the shield builds its filter.
+    spec = SweepSpec.from_dict(
+        {
+            "name": "tiny",
+            "base": small_base(),
+            "grid": {"shield_options.filter_options.horizon": [10, 20, 0]},
+            "resources": {"num_cpus": 1},
+            "retries": 1,
+        }
+    )
+    points = {p.values["shield_options.filter_options.horizon"]: p for p in expand_grid(spec)}
+    good = [points[10], points[20]]
+    bad = points[0]
+
+    first = run_sweep(spec, tmp_path, progress=False)
+    assert set(first.launched) == {p.run_id for p in points.values()}
+    assert set(first.finished) == {p.run_id for p in good}
+    assert first.failed == (bad.run_id,)
+    for point in good:
+        run_dir = tmp_path / "runs" / point.run_id
+        summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+        assert summary["run_id"] == point.run_id and summary["status"] == "finished"
+        assert summary["pid"] != os.getpid()  # ran in a Ray worker
+        assert summary["params"] == point.values
+        assert TrainConfig.from_dict(summary["config"]).out == str(run_dir)
+        assert (
+            summary["config"]["shield_options"]["filter_options"]["horizon"]
+            == point.values["shield_options.filter_options.horizon"]
+        )
+        assert set(summary["metrics"]) == set(HEADLINE_METRICS)
+        assert all(np.isfinite(v) for v in summary["metrics"].values())
+        assert summary["train"]["timesteps"] == 256
+        assert summary["eval"]["episodes"] == 1
+        assert (run_dir / "model.zip").is_file() and not (run_dir / ERROR_FILE).exists()
+    error = json.loads((tmp_path / "runs" / bad.run_id / ERROR_FILE).read_text())
+    assert error["error_type"] == "ValueError" and "horizon" in error["message"]
+    assert 'File "' in error["traceback"] and "positive_int" in error["traceback"]
+    assert "\x1b[" not in error["traceback"]
+    assert not (tmp_path / "runs" / bad.run_id / SUMMARY_FILE).exists()
+    report = json.loads((tmp_path / "sweep.json").read_text())
+    assert report["counts"] == {"runs": 3, "finished": 2, "failed": 1, "pending": 0}
+    assert [f["run_id"] for f in report["failed"]] == [bad.run_id]
+    assert all(g["metrics"]["return_mean"]["n"] == 1 for g in report["groups"][:2])
+    assert (tmp_path / "sweep.md").is_file() and (tmp_path / "sweep.png").is_file()
+
+    kept = [
+        tmp_path / "runs" / p.run_id / name for p in good for name in (SUMMARY_FILE, "model.zip")
+    ]
+    before = mtimes(kept)
+    # Second invocation, failed runs not retried: nothing to do.
+    second = run_sweep(spec, tmp_path, rerun_failed=False, progress=False)
+    assert second.launched == ()
+    assert set(second.skipped) == set(first.launched)
+    assert mtimes(kept) == before
+    # Third, default: only the failed run is submitted again (and fails again).
+    third = run_sweep(spec, tmp_path, progress=False)
+    assert third.launched == (bad.run_id,)
+    assert third.failed == (bad.run_id,) and set(third.finished) == {p.run_id for p in good}
+    assert mtimes(kept) == before
+
+
+@pytest.mark.ray
+def test_ray_retries_a_task_whose_worker_died(ray_cluster, tmp_path: Path) -> None:
+    markers = tmp_path / "markers"
+    markers.mkdir()
+
+    def crash_once(task: RunTask) -> dict[str, Any]:
+        marker = markers / task.run_id
+        if not marker.exists():
+            marker.write_text("crashed")
+            os._exit(1)  # the worker process dies, as if killed
+        return {"metrics": {"return_mean": 1.0}}
+
+    for retries, expect_finished in ((1, True), (0, False)):
+        spec = SweepSpec.from_dict(
+            {"base": {"shield": "off", "seed": retries}, "retries": retries, "name": "crash"}
+        )
+        out = tmp_path / f"retries{retries}"
+        outcome = run_sweep(spec, out, progress=False, runner=crash_once)
+        (run_id,) = outcome.launched
+        assert (markers / run_id).exists()
+        if expect_finished:
+            assert outcome.finished == (run_id,)
+            summary = json.loads((out / "runs" / run_id / SUMMARY_FILE).read_text())
+            assert summary["metrics"]["return_mean"] == 1.0
+        else:
+            assert outcome.failed == (run_id,)
+            error = json.loads((out / "runs" / run_id / ERROR_FILE).read_text())
+            assert error["error_type"] == "WorkerCrashedError"
