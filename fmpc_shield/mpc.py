@@ -3,9 +3,28 @@
 Both solve, each step, a convex sparse QP over the exact discrete flat dynamics (eq. 6) with
 the discrete-time CBF condition on every row of the local safe-set polytope
 (``fmpc_shield.safe_set.approximate_safe_set``, Section III) and the input polytope ``V(z_t)``
-(eq. 16, corrected in math.md section 3) frozen at the current state. The QP is assembled once
-per row count by ``fmpc_shield.qp.SparseMPCQP`` (fixed sparsity pattern) and solved through
-``qpsolvers``.
+(eq. 16, corrected in math.md section 3) frozen at the current state.
+
+Two backends solve it (same QP, same optimum; ``tests/test_fast_path.py`` checks it):
+
+* ``"persistent"`` (the default with PIQP): the QP is written by a fixed-pattern builder of
+  ``fmpc_shield.qp`` and solved by a ``piqp.SparseSolver`` that is set up once per structure
+  and then only ``update()``d (``fmpc_shield.solvers.PersistentPIQP``). When ``V(z_t)`` is a
+  integrator chain the QP is written over the states only (``ReducedMPCQP``: the inputs are
+  eliminated through the dynamics; a parallelepiped input set, such as the Ackermann
+  rectangle, becomes ``m`` two-sided rows per step); otherwise ``SparseMPCQP``. The CBF
+  rows live in a block whose capacity is the row count rounded up to a multiple of
+  ``ROW_BLOCK`` (unused rows padded, inert); each capacity has its own QP and solver, built
+  on first use and kept (at most 64).
+* ``"qpsolvers"``: the reference path. ``SparseMPCQP`` with exactly the rows used, solved
+  through ``qpsolvers.solve_problem`` by any installed solver (a new solver every call).
+
+Constraints that cannot bind are dropped before solving (``prune=True``, the default), in
+proven-safe stages: rows farther than ``prune_distance`` from ``z_t`` (passed to the safe set
+as its ``reach``), then every row that ``RowPruner`` shows is satisfied with ``xi = xi_max``
+by every input sequence the QP allows, and (persistent backend, reduced QP) each remaining
+row's constraints before the first step at which it can bind (``START_LEVELS``). None of this
+changes the QP's feasible set or optimum.
 
 When the QP cannot be solved (infeasible, iteration limit, solver error, a non-finite or
 constraint-violating answer) nothing is raised and the raw nominal is never applied: the
@@ -14,6 +33,10 @@ filter falls back, in order, to the shifted tail of the last feasible plan
 (``FilterStatus.BACKUP_MANEUVER``; for the Ackermann car the backup circles of
 ``fmpc_shield.backup.BackupCircles``). A state that already violates a barrier gets the
 backup maneuver with ``FilterStatus.UNSAFE_STATE``.
+
+Determinism: ``reset()`` drops the persistent solvers and the stored plan, so the same calls
+after a reset give bit-identical results (Gymnasium's checker compares same-seed runs).
+Pickling drops the native solvers too; they are set up again on the next call.
 """
 
 from __future__ import annotations
@@ -22,7 +45,8 @@ import time
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import lru_cache
 from itertools import combinations
 from math import factorial
 from typing import TYPE_CHECKING, Any
@@ -39,17 +63,28 @@ from fmpc_shield._validate import (
     positive_int,
     real_float,
 )
-from fmpc_shield.barriers import Barrier
+from fmpc_shield.barriers import Barrier, QuadraticKeepOut
 from fmpc_shield.flat import Ackermann, FlatSystem
 from fmpc_shield.lqr import dlqr
-from fmpc_shield.qp import MPCPlan, SparseMPCQP
+from fmpc_shield.qp import MPCPlan, Parallelepiped, ReducedMPCQP, SparseMPCQP, reducible
 from fmpc_shield.result import FilterResult, FilterStatus
 from fmpc_shield.safe_set import Polytope, approximate_safe_set
+from fmpc_shield.solvers import PersistentPIQP
 
 if TYPE_CHECKING:
     from fmpc_shield.backup import BackupPolicy
 
-__all__ = ["FMPCCBF", "FMPCCLFCBF", "MPCParams", "prune_distance"]
+__all__ = [
+    "BACKENDS",
+    "FMPCCBF",
+    "FMPCCLFCBF",
+    "ROW_BLOCK",
+    "START_LEVELS",
+    "MPCParams",
+    "RowPruner",
+    "StepTiming",
+    "prune_distance",
+]
 
 Array = NDArray[np.float64]
 
@@ -63,6 +98,22 @@ PD_SOLVERS = frozenset({"ecos"})
 PD_REGULARIZATION = 1e-9
 #: Most QP structures (one per CBF row count) a filter keeps.
 _MAX_CACHED_QPS = 64
+#: QP backends (see the module docstring).
+BACKENDS = ("persistent", "qpsolvers")
+#: The persistent backend's CBF row capacity is the row count rounded up to a multiple of this
+#: (each capacity has its own QP and solver). PIQP's time grows about linearly with the
+#: number of CBF rows, padded ones included (measured at the paper's size: about 0.1 ms per
+#: row of ``N = 50`` constraints), while a new capacity costs one QP build and set-up (about
+#: 0.8 ms) the first time it is met in an episode; in a closed-loop run of the paper's
+#: scenario (15 distinct row counts in 500 steps) exact sizes were fastest.
+ROW_BLOCK = 1
+#: The reduced QP drops each row's CBF constraints before the first step at which they can
+#: bind (``RowPruner.first_binding_step``), rounded down to one of this many levels over the
+#: horizon; each tuple of levels is its own QP structure (set up once, then updated). Measured
+#: on the paper's closed loop (500 steps), mean filter time: 1 level (no dropping) 2.40 ms with
+#: 15 set-ups, 3 levels 2.05-2.10 ms with 72, 5 levels 2.1-2.2 ms with 130, 10 levels 2.2-2.4 ms
+#: with 206.
+START_LEVELS = 3
 
 
 @dataclass(frozen=True)
@@ -100,6 +151,14 @@ class MPCParams:
         object.__setattr__(self, "beta", positive_float(self.beta, "beta"))
 
 
+@lru_cache(maxsize=32)
+def _combos(p: int, m: int) -> NDArray[np.intp]:
+    """Every ``m``-subset of ``p`` rows, ``(C, m)`` (cached: it depends only on the sizes)."""
+    out = np.array(list(combinations(range(p), m)), dtype=np.intp).reshape(-1, m)
+    out.setflags(write=False)
+    return out
+
+
 def _polytope_vertices(H: Array, g: Array, combos: NDArray[np.intp]) -> Array:
     """Vertices of ``{v : H v <= g}``: solutions of every ``m``-row subsystem that are feasible."""
     m = H.shape[1]
@@ -112,6 +171,16 @@ def _polytope_vertices(H: Array, g: Array, combos: NDArray[np.intp]) -> Array:
     pts = np.linalg.solve(Hs[ok], gs[ok][..., None])[..., 0]
     slack = 1e-9 * (1.0 + np.abs(g).max())
     return pts[np.all(pts @ H.T <= g + slack, axis=1)]
+
+
+def _input_vertices(H: Array, g: Array, box: Parallelepiped | None) -> Array:
+    """Vertices of the (bounded) input polytope ``{H v <= g}``; ``(0, m)`` if there are none."""
+    if box is not None:
+        return box.vertices()
+    m = H.shape[1]
+    if H.shape[0] < m:
+        return np.zeros((0, m))
+    return _polytope_vertices(H, g, _combos(H.shape[0], m))
 
 
 def _chain_displacement(norms: Array, v_max: float, tau: float) -> Array:
@@ -128,6 +197,18 @@ def _chain_displacement(norms: Array, v_max: float, tau: float) -> Array:
             for j in range(q)
         ]
     )
+
+
+def _reach(z: Array, vertices: Array, output_dim: int, order: int, params: MPCParams) -> float:
+    """``prune_distance`` from the input polytope's vertices (see there)."""
+    v_max = float(np.sqrt(np.max(np.einsum("ij,ij->i", vertices, vertices))))
+    dt, t_last = params.dt, (params.horizon - 1) * params.dt
+    norms = np.linalg.norm(z.reshape(order, output_dim), axis=1)
+    d_last = _chain_displacement(norms, v_max, t_last)
+    # Block norms at t_last are at most their start values plus the displacement bound.
+    step = _chain_displacement(norms + d_last, v_max, dt)
+    d, delta = float(np.linalg.norm(d_last)), float(np.linalg.norm(step))
+    return d + (delta + params.xi_max) / params.alpha
 
 
 def prune_distance(
@@ -153,26 +234,163 @@ def prune_distance(
 
     which is ``>= xi_max >= xi`` whenever ``D >= d_{N-1} + (delta_{N-1} + xi_max) / alpha``
     (the returned distance): such a row is implied by the other constraints and removing it
-    leaves the QP, and its optimum, unchanged.
+    leaves the QP, and its optimum, unchanged. ``RowPruner`` is the exact (per-row) version.
     """
     z = np.asarray(z, float)
     H = np.asarray(H, float)
     g = np.asarray(g, float)
-    m, q = output_dim, order
-    if H.shape[0] < m:
-        return None
-    combos = np.array(list(combinations(range(H.shape[0]), m)), dtype=np.intp)
-    vertices = _polytope_vertices(H, g, combos)
+    vertices = _input_vertices(H, g, Parallelepiped.from_polytope(H, g))
     if vertices.shape[0] == 0:
         return None
-    v_max = float(np.max(np.linalg.norm(vertices, axis=1)))
-    dt, t_last = params.dt, (params.horizon - 1) * params.dt
-    norms = np.linalg.norm(z.reshape(q, m), axis=1)
-    d_last = _chain_displacement(norms, v_max, t_last)
-    # Block norms at t_last are at most their start values plus the displacement bound.
-    step = _chain_displacement(norms + d_last, v_max, dt)
-    d, delta = float(np.linalg.norm(d_last)), float(np.linalg.norm(step))
-    return d + (delta + params.xi_max) / params.alpha
+    return _reach(z, vertices, output_dim, order, params)
+
+
+@dataclass(frozen=True, eq=False)
+class RowPruner:
+    """Exact test of which CBF rows can bind in eq. 11 / eq. 12 (the rest are implied).
+
+    Over the horizon ``z_k = F_d^k z_t + sum_{j<k} F_d^{k-1-j} G_d v_j``, so the left-hand side
+    of the CBF condition of row ``(a, b)`` (``h(z) = b - a^T z``) at step ``k`` is
+
+        c_k(v) = h(z_{k+1}) - (1 - alpha) h(z_k)
+               = alpha b - a^T E_k z_t - sum_{p=0}^{k} a^T M_p v_{k-p},
+        E_k = F_d^{k+1} - (1 - alpha) F_d^k,   M_0 = G_d,
+        M_p = F_d^p G_d - (1 - alpha) F_d^{p-1} G_d   (p >= 1).
+
+    The QP constrains every ``v_j`` to the same bounded polytope ``V(z_t)`` and nothing else
+    couples them in ``c_k``, so the smallest ``c_k`` over every admissible input sequence is
+    attained term by term at vertices of ``V``:
+
+        min c_k = alpha b - a^T E_k z_t - sum_{p=0}^{k} max_{u in vert V} a^T M_p u.
+
+    If ``min_k min c_k >= xi_max`` the row holds for every plan the other constraints allow
+    (``xi <= xi_max``), so removing it changes neither the feasible set nor the optimum. The
+    test is exact per row and step (the minimum is attained), so it prunes at least as much as
+    ``prune_distance``. A margin of ``1e-9 (1 + |b| + |a^T z_t|)`` keeps rows at the threshold.
+
+    Args:
+        Fd, Gd: the discrete flat dynamics, ``(n, n)`` and ``(n, m)``.
+        alpha: CBF rate, ``0 < alpha <= 1``.
+        horizon: ``N >= 1``.
+        xi_max: slack bound, ``>= 0``.
+
+    Attributes:
+        E: ``(N, n, n)``; M: ``(N, n, m)`` (the matrices above).
+    """
+
+    Fd: Array
+    Gd: Array
+    alpha: float
+    horizon: int
+    xi_max: float
+
+    def __post_init__(self) -> None:
+        Fd = finite_array(self.Fd, "Fd")
+        if Fd.ndim != 2 or Fd.shape[0] != Fd.shape[1]:
+            raise ValueError(f"Fd must be a square matrix, got shape {Fd.shape}")
+        Gd = finite_array(self.Gd, "Gd")
+        if Gd.ndim != 2 or Gd.shape[0] != Fd.shape[0]:
+            raise ValueError(f"Gd must have shape ({Fd.shape[0]}, m), got {Gd.shape}")
+        alpha = real_float(self.alpha, "alpha")
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
+        N = positive_int(self.horizon, "horizon")
+        object.__setattr__(self, "Fd", Fd)
+        object.__setattr__(self, "Gd", Gd)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "horizon", N)
+        object.__setattr__(self, "xi_max", nonnegative_float(self.xi_max, "xi_max"))
+        powers = np.empty((N + 1, *Fd.shape))  # F_d^0 .. F_d^N (N + 1 small products, once)
+        powers[0] = np.eye(Fd.shape[0])
+        for k in range(N):
+            powers[k + 1] = Fd @ powers[k]
+        E = powers[1:] - (1.0 - alpha) * powers[:-1]
+        FG = powers[:-1] @ Gd  # F_d^p G_d, p = 0..N-1
+        M = FG.copy()
+        M[1:] -= (1.0 - alpha) * FG[:-1]
+        n, m = Gd.shape
+        # Stacked for the per-step products: E as (N n, n), M as (n, N m).
+        E_stack = np.ascontiguousarray(E.reshape(N * n, n))
+        M_stack = np.ascontiguousarray(M.transpose(1, 0, 2).reshape(n, N * m))
+        for arr in (E, M, E_stack, M_stack):
+            arr.setflags(write=False)
+        object.__setattr__(self, "E", E)
+        object.__setattr__(self, "M", M)
+        object.__setattr__(self, "_E_stack", E_stack)
+        object.__setattr__(self, "_M_stack", M_stack)
+
+    def worst_case(self, z: ArrayLike, A: ArrayLike, b: ArrayLike, vertices: ArrayLike) -> Array:
+        """``min c_k`` over admissible inputs for every row and step, shape ``(r, N)``."""
+        z = np.asarray(z, float)
+        A = np.asarray(A, float)
+        b = np.asarray(b, float)
+        vertices = np.asarray(vertices, float)
+        N, r = self.horizon, A.shape[0]
+        m = self.Gd.shape[1]
+        AEz = A @ (self._E_stack @ z).reshape(N, -1).T  # a_i^T E_k z_t, (r, N)
+        AM = (A @ self._M_stack).reshape(r * N, m)  # a_i^T M_p, rows (i, p)
+        support = np.max(AM @ vertices.T, axis=1).reshape(r, N)  # max over vertices
+        return self.alpha * b[:, None] - AEz - np.cumsum(support, axis=1)
+
+    def first_binding_step(
+        self, z: ArrayLike, A: ArrayLike, b: ArrayLike, vertices: ArrayLike
+    ) -> NDArray[np.intp]:
+        """For each row, the first step ``k`` whose CBF constraint can bind (``N``: none can).
+
+        Every constraint of the row at an earlier step holds with ``xi = xi_max`` for every
+        admissible input sequence, so it can be dropped (``ReducedMPCQP``'s ``row_starts``).
+        With no vertices (unknown input polytope) every row gets 0.
+        """
+        A = np.asarray(A, float)
+        b = np.asarray(b, float)
+        vertices = np.asarray(vertices, float)
+        if A.shape[0] == 0 or vertices.shape[0] == 0:
+            return np.zeros(A.shape[0], dtype=np.intp)
+        z = np.asarray(z, float)
+        margin = 1e-9 * (1.0 + np.abs(b) + np.abs(A @ z))
+        binds = self.worst_case(z, A, b, vertices) < (self.xi_max + margin)[:, None]
+        return np.where(binds.any(axis=1), np.argmax(binds, axis=1), self.horizon)
+
+    def can_bind(self, z: ArrayLike, A: ArrayLike, b: ArrayLike, vertices: ArrayLike) -> NDArray:
+        """Boolean mask of the rows of ``A z <= b`` that are NOT implied (keep these).
+
+        ``vertices``: the vertices of the bounded input polytope ``V(z_t)`` the QP imposes on
+        every ``v_k``. With no vertices (unknown polytope) every row is kept.
+        """
+        A = np.asarray(A, float)
+        b = np.asarray(b, float)
+        vertices = np.asarray(vertices, float)
+        return self.first_binding_step(z, A, b, vertices) < self.horizon
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """Where one filter call spent its time (ms), and the QP's size.
+
+    Attributes:
+        safe_set_ms: input polytope, pruning distance and ``approximate_safe_set``.
+        prune_ms: the exact row pruning (``RowPruner``).
+        build_ms: writing the QP's numbers (cost, constraints, bounds).
+        solve_ms: the solver call (set-up or update, and solve) and the answer's checks.
+        map_ms: unpacking the plan and mapping ``v_0`` back to ``u`` (``psi^-1``, clip).
+        rows: CBF rows in the QP; rows_safe_set: rows of the safe-set polytope before the
+            exact pruning.
+        iterations: solver iterations (-1 when unknown, e.g. through qpsolvers).
+        setup: True when the persistent solver was set up (not updated) this call.
+        row_starts: the first step at which each CBF row of the QP is imposed (the reduced
+            QP drops the earlier ones, which cannot bind; all 0 otherwise).
+    """
+
+    safe_set_ms: float = 0.0
+    prune_ms: float = 0.0
+    build_ms: float = 0.0
+    solve_ms: float = 0.0
+    map_ms: float = 0.0
+    rows: int = 0
+    rows_safe_set: int = 0
+    iterations: int = -1
+    setup: bool = False
+    row_starts: tuple[int, ...] = ()
 
 
 def _check_barriers(barriers: Sequence[Barrier]) -> tuple[Barrier, ...]:
@@ -182,6 +400,28 @@ def _check_barriers(barriers: Sequence[Barrier]) -> tuple[Barrier, ...]:
         if not isinstance(b, Barrier):
             raise TypeError(f"barriers[{i}] must be a Barrier, got {type(b).__name__}")
     return tuple(barriers)
+
+
+#: ``_violates`` settles a quadratic keep-out with one batched evaluation when
+#: ``(p - c)^T E (p - c) - 1`` exceeds this; closer ones are evaluated by their own ``h``.
+_CLEAR_MARGIN = 1e-9
+
+
+def _violates(z: Array, barriers: tuple[Barrier, ...]) -> bool:
+    """``any(b.h(z) < 0 for b in barriers)``, with the quadratic keep-outs batched.
+
+    A circle or ellipse (``QuadraticKeepOut``: ``h = scale ((p - c)^T E (p - c) - 1)``,
+    ``scale > 0``) whose batched quadratic form is clearly above 1 is safe; the others, and
+    every other barrier, are decided by their own ``h`` (so the answer is ``h``'s, exactly).
+    """
+    quad = [b for b in barriers if isinstance(b, QuadraticKeepOut)]
+    undecided: list[Barrier] = [b for b in barriers if not isinstance(b, QuadraticKeepOut)]
+    if quad:
+        d = z[:2] - np.array([b.center for b in quad])
+        E = np.array([b.E for b in quad])
+        form = np.einsum("ki,kij,kj->k", d, E, d)
+        undecided += [b for b, f in zip(quad, form, strict=True) if not f - 1.0 > _CLEAR_MARGIN]
+    return any(float(b.h(z)) < 0.0 for b in undecided)
 
 
 def _solver_outcome(solution: Any) -> str:
@@ -204,6 +444,17 @@ def _solver_outcome(solution: Any) -> str:
     return f"error: {text}"
 
 
+def _check_answer(qp: SparseMPCQP | ReducedMPCQP, x: Any) -> tuple[Array | None, str]:
+    """Accept a solver's answer only if it is finite, of the right size and feasible."""
+    if x is None or np.shape(x) != (qp.num_variables,) or not np.all(np.isfinite(x)):
+        return None, "error: non-finite solution"
+    x = np.asarray(x, float)
+    violation = qp.max_violation(x)
+    if violation > FEASIBILITY_TOL * qp.scale():
+        return None, f"error: solution violates its constraints by {violation:.3g}"
+    return x, "solved"
+
+
 class _FMPCBase(ABC):
     """Shared machinery of the two filters: parameters, QP cache, solve, plan-tail backup."""
 
@@ -220,6 +471,9 @@ class _FMPCBase(ABC):
         solver: str = "piqp",
         solver_options: dict[str, Any] | None = None,
         backup: BackupPolicy | None = None,
+        *,
+        backend: str | None = None,
+        prune: bool = True,
     ) -> None:
         if not isinstance(model, FlatSystem):
             raise TypeError(f"model must be a FlatSystem, got {type(model).__name__}")
@@ -236,6 +490,24 @@ class _FMPCBase(ABC):
                 f"solver_options must be a dict or None, got {type(solver_options).__name__}"
             )
         self.solver_options: dict[str, Any] = dict(solver_options or {})
+        if backend is None:
+            backend = "persistent" if solver == "piqp" else "qpsolvers"
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
+        if backend == "persistent":
+            if solver != "piqp":
+                raise ValueError(
+                    f"backend 'persistent' runs PIQP: it needs solver='piqp', got {solver!r} "
+                    "(use backend='qpsolvers' for other solvers)"
+                )
+            try:
+                PersistentPIQP(self.solver_options)
+            except (TypeError, ValueError) as exc:
+                raise type(exc)(f"solver_options: {exc}") from None
+        self.backend = backend
+        if not isinstance(prune, bool):
+            raise TypeError(f"prune must be a bool, got {prune!r}")
+        self.prune = prune
         if backup is None:
             if not isinstance(model, Ackermann):
                 raise ValueError(
@@ -250,9 +522,19 @@ class _FMPCBase(ABC):
                 raise TypeError(f"backup must have a callable {method}(), got {backup!r}")
         self.backup = backup
         self.Fd, self.Gd = model.discretization(self.params.dt)
+        self._reducible = reducible(self.Gd)
+        self.pruner = RowPruner(
+            self.Fd, self.Gd, self.params.alpha, self.params.horizon, self.params.xi_max
+        )
         self._qps: dict[tuple[int, int], SparseMPCQP] = {}
+        self._persistent: dict[
+            tuple[Any, ...], tuple[SparseMPCQP | ReducedMPCQP, PersistentPIQP]
+        ] = {}
+        self._reduced_bases: dict[tuple[Any, ...], ReducedMPCQP] = {}
         self._plan: Array | None = None
         self._since_plan = 0
+        #: Where the last call spent its time (see ``StepTiming``).
+        self.last_timing = StepTiming()
 
     # ---------------------------------------------------------------- to specialise
     @abstractmethod
@@ -265,12 +547,31 @@ class _FMPCBase(ABC):
 
     # ---------------------------------------------------------------- public
     def reset(self) -> None:
-        """Forget the stored plan (call at the start of an episode)."""
+        """Forget the stored plan and drop the persistent solvers (start of an episode).
+
+        Afterwards the same sequence of calls gives bit-identical results: every solver is set
+        up again from the same data (the QP structures are kept; all their numbers are
+        rewritten each call).
+        """
         self._plan = None
         self._since_plan = 0
+        for _, solver in self._persistent.values():
+            solver.reset()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the QP caches (native solvers cannot be pickled; rebuilt lazily)."""
+        state = self.__dict__.copy()
+        state["_qps"] = {}
+        state["_persistent"] = {}
+        state["_reduced_bases"] = {}
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
 
     # ---------------------------------------------------------------- internals
     def _qp(self, n_rows: int, n_input_rows: int) -> SparseMPCQP:
+        """The reference path's QP with exactly ``n_rows`` CBF rows (cached per size)."""
         key = (n_rows, n_input_rows)
         qp = self._qps.get(key)
         if qp is None:
@@ -291,7 +592,44 @@ class _FMPCBase(ABC):
             self._qps[key] = qp
         return qp
 
+    def _persistent_qp(
+        self, starts: tuple[int, ...], box: Parallelepiped | None, n_input_rows: int
+    ) -> tuple[SparseMPCQP | ReducedMPCQP, PersistentPIQP]:
+        """The persistent path's QP and solver for CBF rows with the given first steps.
+
+        ``ReducedMPCQP`` (integrator chains): one structure per tuple of row starts. Otherwise
+        ``SparseMPCQP`` with the row count rounded up to ``ROW_BLOCK`` (every step kept).
+        Structures are kept, least recently used dropped first, at most ``_MAX_CACHED_QPS``.
+        """
+        r = len(starts)
+        if not self._reducible:
+            capacity = ROW_BLOCK * max(1, -(-r // ROW_BLOCK))
+            key: tuple[Any, ...] = ("rows", capacity, n_input_rows)
+        elif box is not None:
+            key = ("reduced-box", starts, box.lo.size)
+        else:
+            key = ("reduced-rows", starts, n_input_rows)
+        entry = self._persistent.pop(key, None)
+        if entry is None:
+            if len(self._persistent) >= _MAX_CACHED_QPS:
+                self._persistent.pop(next(iter(self._persistent)))
+            Vh, Zh = self._hessians()
+            N, alpha = self.params.horizon, self.params.alpha
+            qp: SparseMPCQP | ReducedMPCQP
+            if key[0] == "rows":
+                qp = SparseMPCQP(self.Fd, self.Gd, N, key[1], n_input_rows, alpha, Vh, Zh)
+            else:  # the constant parts (P, A) are built once per input-row kind and shared
+                base = self._reduced_bases.get(key[:1] + key[2:])
+                if base is None:
+                    base = ReducedMPCQP(self.Fd, self.Gd, N, 0, key[2], alpha, Vh, Zh)
+                    self._reduced_bases[key[:1] + key[2:]] = base
+                qp = base.with_rows(r, starts)
+            entry = (qp, PersistentPIQP(self.solver_options))
+        self._persistent[key] = entry  # (re)inserted last: the most recently used
+        return entry
+
     def _solve(self, qp: SparseMPCQP) -> tuple[Array | None, str]:
+        """The reference path: ``qpsolvers.solve_problem`` (a new solver every call)."""
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -300,13 +638,19 @@ class _FMPCBase(ABC):
             return None, f"error: {type(exc).__name__}: {exc}"
         if not solution.found:
             return None, _solver_outcome(solution)
-        x = solution.x
-        if x is None or np.shape(x) != (qp.num_variables,) or not np.all(np.isfinite(x)):
-            return None, "error: non-finite solution"
-        violation = qp.max_violation(x)
-        if violation > FEASIBILITY_TOL * qp.scale():
-            return None, f"error: solution violates its constraints by {violation:.3g}"
-        return np.asarray(x, float), "solved"
+        return _check_answer(qp, solution.x)
+
+    def _solve_persistent(
+        self, qp: SparseMPCQP | ReducedMPCQP, solver: PersistentPIQP
+    ) -> tuple[Array | None, str, int, bool]:
+        try:
+            solution = solver.solve(qp)
+        except Exception as exc:  # any solver failure is a failed QP, never a crash
+            return None, f"error: {type(exc).__name__}: {exc}", -1, True
+        if solution.x is None:
+            return None, solution.status, solution.iterations, solution.setup
+        x, status = _check_answer(qp, solution.x)
+        return x, status, solution.iterations, solution.setup
 
     def _backup_input(self, x: Array, barriers: tuple[Barrier, ...], u_hint: Array | None) -> Array:
         option = self.backup.best_option(x, barriers)
@@ -322,7 +666,7 @@ class _FMPCBase(ABC):
         barriers: Sequence[Barrier],
         start: float,
     ) -> FilterResult:
-        model, N = self.model, self.params.horizon
+        model, params = self.model, self.params
         barriers = _check_barriers(barriers)
         u_hint = model.clip_input(u_nominal) if np.all(np.isfinite(u_nominal)) else None
         if self._plan is not None:
@@ -342,21 +686,23 @@ class _FMPCBase(ABC):
                 **extra,
             )
 
-        values = np.array([float(b.h(z)) for b in barriers])
-        if np.any(values < 0.0):
+        if _violates(z, barriers):
+            self.last_timing = StepTiming()
             return result(
                 self._backup_input(x, barriers, u_hint), FilterStatus.UNSAFE_STATE, "skipped"
             )
 
         t0 = time.perf_counter()
+        box = Parallelepiped.from_polytope(H, g)
+        vertices = _input_vertices(H, g, box) if self.prune else np.zeros((0, H.shape[1]))
         polytope: Polytope | None = None
         try:
             if barriers:
-                reach = prune_distance(
-                    z, H, g, output_dim=model.output_dim, order=model.order, params=self.params
-                )
+                reach = None
+                if vertices.shape[0]:
+                    reach = _reach(z, vertices, model.output_dim, model.order, params)
                 polytope = approximate_safe_set(
-                    z, barriers, self.params.beta, reach=reach, output_dim=model.output_dim
+                    z, barriers, params.beta, reach=reach, output_dim=model.output_dim
                 )
             else:  # nothing to avoid: no CBF rows
                 n = model.flat_dim
@@ -364,32 +710,83 @@ class _FMPCBase(ABC):
         except ValueError as exc:
             safe_set_ms = 1e3 * (time.perf_counter() - t0)
             x_opt, solver_status, qp_ms = None, f"error: safe set: {exc}", 0.0
+            self.last_timing = StepTiming(safe_set_ms=safe_set_ms)
         else:
-            safe_set_ms = 1e3 * (time.perf_counter() - t0)
             t1 = time.perf_counter()
-            qp = self._qp(polytope.num_rows, H.shape[0])
+            safe_set_ms = 1e3 * (t1 - t0)
+            A, b = polytope.A, polytope.b
+            starts: tuple[int, ...] = (0,) * A.shape[0]
+            if vertices.shape[0] and A.shape[0]:
+                first = self.pruner.first_binding_step(z, A, b, vertices)
+                keep = np.flatnonzero(first < params.horizon)
+                # Rows by first step that can bind, quantised down to START_LEVELS levels.
+                level = -(-params.horizon // START_LEVELS)
+                row_start = (first[keep] // level) * level
+                order = np.argsort(row_start, kind="stable")
+                keep, row_start = keep[order], row_start[order]
+                A, b = A[keep], b[keep]
+                starts = tuple(int(k) for k in row_start)
+            t2 = time.perf_counter()
             v_lin, z_lin, constant = self._linear_cost(z, vbar)
-            qp.set_linear_cost(v_lin, z_lin, -self.params.eps, constant)
-            qp.update(z, polytope.A, polytope.b, H, g, self.params.xi_max)
-            x_opt, solver_status = self._solve(qp)
-            qp_ms = 1e3 * (time.perf_counter() - t1)
+            qp: SparseMPCQP | ReducedMPCQP
+            if self.backend == "persistent":
+                qp, solver = self._persistent_qp(starts, box, H.shape[0])
+                qp.set_linear_cost(v_lin, z_lin, -params.eps, constant)
+                if isinstance(qp, SparseMPCQP):
+                    qp.update(z, A, b, H, g, params.xi_max)
+                else:  # validated already (z, Polytope, input polytope): the unchecked write
+                    if box is not None:  # lo <= M v <= hi: m two-sided rows
+                        L, lo, hi = box.M, box.lo, box.hi
+                    else:  # H v <= g: one-sided rows
+                        L, lo, hi = H, np.full(g.size, -np.inf), g
+                    norm = np.sqrt(np.einsum("ij,ij->i", L, L))
+                    if not np.all(norm > 0.0):
+                        raise ValueError("input polytope: a row of H is zero")
+                    qp._write(z, A, b, L, norm, lo, hi, params.xi_max)
+                t3 = time.perf_counter()
+                x_opt, solver_status, iterations, setup = self._solve_persistent(qp, solver)
+            else:
+                qp = self._qp(A.shape[0], H.shape[0])
+                qp.set_linear_cost(v_lin, z_lin, -params.eps, constant)
+                qp.update(z, A, b, H, g, params.xi_max)
+                t3 = time.perf_counter()
+                x_opt, solver_status = self._solve(qp)
+                iterations, setup = -1, False
+            t4 = time.perf_counter()
+            qp_ms = 1e3 * (t4 - t2)
+            self.last_timing = StepTiming(
+                safe_set_ms=safe_set_ms,
+                prune_ms=1e3 * (t2 - t1),
+                build_ms=1e3 * (t3 - t2),
+                solve_ms=1e3 * (t4 - t3),
+                rows=int(A.shape[0]),
+                rows_safe_set=polytope.num_rows,
+                iterations=iterations,
+                setup=setup,
+                row_starts=starts
+                if self.backend == "persistent" and self._reducible
+                else (0,) * len(starts),
+            )
         timing = {"safe_set_ms": safe_set_ms, "qp_ms": qp_ms, "polytope": polytope}
 
         if x_opt is not None:
+            t5 = time.perf_counter()
             plan: MPCPlan = qp.unpack(x_opt)
             self._plan, self._since_plan = plan.v.copy(), 0
             u = model.clip_input(model.physical_input(z, plan.v[0]))
+            objective = qp.objective(x_opt)
+            self.last_timing = replace(self.last_timing, map_ms=1e3 * (time.perf_counter() - t5))
             return result(
                 u,
                 FilterStatus.OPTIMAL,
                 solver_status,
                 xi=plan.xi,
-                objective=qp.objective(x_opt),
+                objective=objective,
                 z_plan=plan.z,
                 v_plan=plan.v,
                 **timing,
             )
-        if self._plan is not None and self._since_plan < N:
+        if self._plan is not None and self._since_plan < params.horizon:
             u = model.clip_input(model.physical_input(z, self._plan[self._since_plan]))
             return result(u, FilterStatus.BACKUP_PLAN_TAIL, solver_status, **timing)
         return result(
@@ -418,8 +815,10 @@ class FMPCCBF(_FMPCBase):
     (the CBF row is ``Delta h_i >= -alpha h_i + xi`` rearranged; the input polytope is built at
     ``z_t`` by ``model.input_polytope`` and frozen over the horizon, exact at ``k = 0``). The
     applied input is ``u = psi^-1(z_t, v_0*)``, clipped into the box only by the solver's
-    tolerance. Rows farther than ``prune_distance`` from ``z_t`` are dropped before solving
-    (they cannot bind, so the optimum is unchanged).
+    tolerance. With ``prune=True`` rows that cannot bind (farther than ``prune_distance`` from
+    ``z_t``, or implied for every admissible input sequence by ``RowPruner``) are dropped
+    before solving: the optimum is unchanged. The persistent backend solves the same QP with
+    the inputs eliminated through the dynamics (``fmpc_shield.qp.ReducedMPCQP``).
 
     If the QP is not solved (see the module docstring) the ``j``-th call since the last solved
     QP applies that plan's ``v_j`` mapped at the current state and clipped
@@ -437,9 +836,19 @@ class FMPCCBF(_FMPCBase):
             returns answers that can fail the feasibility check (``FEASIBILITY_TOL``) and then
             count as failed QPs: tighten its ``eps_abs`` / ``eps_rel`` through
             ``solver_options``.
-        solver_options: keyword settings passed to that solver.
+        solver_options: keyword settings passed to that solver (for the persistent backend:
+            PIQP settings, over ``fmpc_shield.solvers.DEFAULT_PIQP_SETTINGS``).
         backup: the backup policy (``BackupPolicy``); default ``BackupCircles(model)`` for an
             ``Ackermann`` model, required for any other model.
+        backend: ``"persistent"`` (PIQP set up once per QP structure and updated in place; the
+            default for ``solver="piqp"``) or ``"qpsolvers"`` (the reference: the QP solved
+            through ``qpsolvers.solve_problem``; the default for every other solver).
+        prune: drop the rows that cannot bind before solving (default True; False solves with
+            every row of the safe-set polytope, as the paper does).
+
+    Attributes:
+        last_timing: a ``StepTiming`` of the last call (safe set, pruning, QP build, solve,
+            mapping back).
     """
 
     def _hessians(self) -> tuple[Array, Array]:
@@ -505,8 +914,8 @@ class FMPCCLFCBF(_FMPCBase):
     ``FilterResult.u_nominal`` is NaN and the backup maneuver gets no ``u_hint``.
 
     Args:
-        model, dt, horizon, alpha, eps, eta, xi_max, beta, solver, solver_options, backup:
-            as for ``FMPCCBF``.
+        model, dt, horizon, alpha, eps, eta, xi_max, beta, solver, solver_options, backup,
+        backend, prune: as for ``FMPCCBF``.
         goal: flat goal state ``zbar``, shape ``(n,)`` (paper ``[80, 0, 0, 0]``).
         Q_c: stage state weight, symmetric PSD ``(n, n)``; default the paper's
             ``1e-5 diag(2, 2, 1, 1)`` (``2`` on the outputs, ``1`` on their derivatives).
@@ -529,9 +938,24 @@ class FMPCCLFCBF(_FMPCBase):
         backup: BackupPolicy | None = None,
         Q_c: ArrayLike | None = None,
         R_c: ArrayLike | None = None,
+        *,
+        backend: str | None = None,
+        prune: bool = True,
     ) -> None:
         super().__init__(
-            model, dt, horizon, alpha, eps, eta, xi_max, beta, solver, solver_options, backup
+            model,
+            dt,
+            horizon,
+            alpha,
+            eps,
+            eta,
+            xi_max,
+            beta,
+            solver,
+            solver_options,
+            backup,
+            backend=backend,
+            prune=prune,
         )
         n, m = model.flat_dim, model.output_dim
         self.goal = finite_array(goal, "goal", shape=(n,))

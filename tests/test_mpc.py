@@ -27,6 +27,7 @@ from fmpc_shield.mpc import FMPCCBF, FMPCCLFCBF, MPCParams, prune_distance
 from fmpc_shield.qp import INACTIVE_BOUND, SparseMPCQP
 from fmpc_shield.result import FilterStatus
 from fmpc_shield.safe_set import Polytope
+from fmpc_shield.solvers import PersistentPIQP, QPSolution
 
 MODEL = Ackermann()
 DT = 0.05
@@ -585,7 +586,16 @@ def _patch_solver(monkeypatch, mode: str):
             sol.x = np.full(problem.q.shape, np.nan)
         return sol
 
+    def fake_persistent(self, qp):
+        if mode == "raise":
+            raise RuntimeError("solver crashed")
+        if mode == "nan":
+            return QPSolution(np.full(qp.num_variables, np.nan), "solved", 1, False)
+        return QPSolution(None, "infeasible", 1, False)
+
+    # Both backends: the qpsolvers reference path and the persistent PIQP path (the default).
     monkeypatch.setattr(mpc, "solve_problem", fake)
+    monkeypatch.setattr(PersistentPIQP, "solve", fake_persistent)
 
 
 def _arena_rows(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
