@@ -21,6 +21,7 @@ Episode ``i`` uses seed ``S + i``, scene type ``SCENE_TYPES[i % 5]`` and policy
 | `violation_episodes`         | `[{seed, scene, policy, steps, certified}]` for each one     |
 | `by_scene`, `by_policy`      | the same counters broken down                                |
 | `step_ms`                    | `{median, p95}` of one shielded env step                     |
+| `complete`                   | false while running: the summary is rewritten every 20 episodes |
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import sys
 import traceback
 from collections.abc import Iterator
@@ -50,6 +52,9 @@ SCENE_TYPES: dict[str, dict] = {
 }
 #: Hostile policies: uniform random, saturated bang-bang, aimed at the nearest barrier.
 STRESS_POLICIES = ("random", "bang_bang", "adversarial")
+
+#: Episodes between checkpoints of the summary.
+CHECKPOINT_EVERY = 20
 
 COUNTERS = (
     "steps",
@@ -174,6 +179,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def write_summary(records: list[dict], args: argparse.Namespace, complete: bool) -> dict:
+    """Write ``DIR/summary.json`` atomically (a stopped run keeps what it finished)."""
+    summary = summarise(sorted(records, key=lambda r: r["seed"]), args)
+    summary["complete"] = complete
+    args.out.mkdir(parents=True, exist_ok=True)
+    tmp = args.out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, args.out / "summary.json")
+    return summary
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     records: list[dict] = []
@@ -188,6 +204,8 @@ def main(argv: list[str] | None = None) -> dict:
         bar.update(min(steps, max(args.steps - bar.n, 0)))
         bad = sum("exception" in r or r["stats"].violated for r in records)
         bar.set_postfix(episodes=len(records), bad=bad)
+        if len(records) % CHECKPOINT_EVERY == 0:
+            write_summary(records, args, complete=False)
 
     jobs = _jobs(args.seed)
     if args.jobs == 1:
@@ -202,10 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
                 if done < args.steps:
                     pending.append(pool.apply_async(run_one, (next(jobs),)))
     bar.close()
-    records.sort(key=lambda r: r["seed"])
-    summary = summarise(records, args)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    summary = write_summary(records, args, complete=True)
     shown = {k: summary[k] for k in summary if k not in ("by_scene", "by_policy")}
     print(json.dumps(shown, indent=2))
     return summary
