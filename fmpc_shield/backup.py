@@ -53,6 +53,18 @@ barrier knowledge; static barriers or their envelopes) every applied input lands
 certified state or keeps the car on a certified ring, so no barrier is ever entered. The
 margin covers the chord between samples and the integrator's drift off a ring (about 2e-7 m
 per lap with RK4 at ``dt = 0.05``).
+
+**Memos (exact).** The clearance is a pure function of the state's bytes and the barriers'
+contents, so two memos reuse earlier work without changing a bit of any result. Both are keyed
+on a *fingerprint* of the barriers (``_scene_key``): per barrier its exact type and the bytes
+(with dtype and shape) of every attribute, so an array mutated in place, or a new barrier
+object with other contents, changes the key (no ``id()`` is used: an id can be reused by a new
+object). Only the shipped barrier types are fingerprinted (exact type, not subclasses); with
+any other barrier, or a barrier list that is not a ``tuple`` or ``list``, nothing is memoised.
+``BackupCircles`` keeps the last few compiled scenes (``_compile``); ``Gatekeeper`` keeps the
+clearance it computed at the candidate's next state and reuses it on the next step when that
+step's state has exactly the same bytes (the plant integrated the applied candidate with the
+same ``model.step``) and the barriers the same fingerprint. Neither memo is pickled.
 """
 
 from __future__ import annotations
@@ -70,6 +82,7 @@ from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
+    Ellipse,
     KeepInEllipse,
     KeepInEllipsoid,
     MovingBarrier,
@@ -94,6 +107,83 @@ _NUDGE = 4e-16
 #: ``sigma`` of the two ellipse problems (distance to the boundary, farthest point); read-only.
 _SIGMA = np.array([1.0, -1.0])
 _SIGMA.flags.writeable = False
+#: Barrier types that ``_barrier_key`` fingerprints: everything the certificate and the safe set
+#: read from them is an attribute value. Exact types only (a subclass may read other state).
+_FINGERPRINTED = frozenset({Circle, Ellipse, Capsule, KeepInEllipse, KeepInEllipsoid})
+#: Compiled scenes a ``BackupCircles`` keeps (the filter's and the certificate's barrier lists,
+#: with room to spare).
+_SCENE_MEMO_SIZE = 4
+
+#: A barrier's fingerprint (``_barrier_key``) and a barrier list's (``_scene_key``).
+BarrierKey = tuple[object, ...]
+SceneKey = tuple[BarrierKey, ...]
+
+
+def _barrier_key(barrier: object) -> BarrierKey | None:
+    """Fingerprint of one barrier's contents, or None when it cannot be fingerprinted safely.
+
+    The exact type, then per attribute (``vars``, in order) its name and value: arrays as
+    ``(dtype, shape, bytes)`` (so an in-place mutation changes the key), floats by
+    ``float.hex`` (which tells ``-0.0`` from ``0.0``), ints and bools as themselves. None for a
+    type outside ``_FINGERPRINTED``, or an attribute of any other kind (e.g. an object array).
+    Equal keys mean equal contents bit for bit; no object identity is involved.
+    """
+    cls = type(barrier)
+    if cls not in _FINGERPRINTED:
+        return None
+    key: list[object] = [cls]
+    for name, value in vars(barrier).items():
+        kind = type(value)
+        if kind is np.ndarray:
+            if value.dtype.kind not in "fiub":
+                return None
+            key.append((name, value.dtype.str, value.shape, value.tobytes()))
+        elif kind is float:
+            key.append((name, value.hex()))
+        elif kind is int or kind is bool:
+            key.append((name, kind, value))
+        else:
+            return None
+    return tuple(key)
+
+
+def _scene_key(barriers: object) -> SceneKey | None:
+    """Fingerprint of a barrier list (``_barrier_key`` of each, in order), or None when any
+    barrier cannot be fingerprinted or ``barriers`` is not a ``tuple`` or ``list``."""
+    if type(barriers) is not tuple and type(barriers) is not list:
+        return None
+    keys = []
+    for barrier in barriers:
+        key = _barrier_key(barrier)
+        if key is None:
+            return None
+        keys.append(key)
+    return tuple(keys)
+
+
+class _SceneMemo:
+    """The last few compiled scenes of a ``BackupCircles``, by ``(flat_dim, _scene_key)``.
+
+    A memo of the pure function ``_compile``; its arrays are read-only. Pickling and copying
+    give an empty memo.
+    """
+
+    __slots__ = ("_entries",)
+
+    def __init__(self) -> None:
+        self._entries: dict[tuple[int, SceneKey], _Scene] = {}
+
+    def __reduce__(self) -> tuple[type[_SceneMemo], tuple[()]]:
+        return (_SceneMemo, ())
+
+    def get(self, key: tuple[int, SceneKey]) -> _Scene | None:
+        return self._entries.get(key)
+
+    def put(self, key: tuple[int, SceneKey], scene: _Scene) -> None:
+        entries = self._entries
+        if len(entries) >= _SCENE_MEMO_SIZE:
+            del entries[next(iter(entries))]  # the oldest
+        entries[key] = scene
 
 
 @runtime_checkable
@@ -293,6 +383,15 @@ def _compile(barriers: Sequence[Barrier], flat_dim: int) -> _Scene:
     )
 
 
+def _freeze(value: object) -> None:
+    """Make every array in a (nested) tuple read-only."""
+    if isinstance(value, np.ndarray):
+        value.flags.writeable = False
+    elif isinstance(value, tuple):
+        for item in value:
+            _freeze(item)
+
+
 def _ellipse_distance_bounds(g: _Ellipses, q0: Array, q1: Array) -> Array:
     """Dual bounds of the module docstring for points ``(q0, q1)`` in the ellipses' frames.
 
@@ -369,6 +468,7 @@ class BackupCircles:
     _inv_curvature: Array = field(init=False, repr=False, compare=False)
     _radius: Array = field(init=False, repr=False, compare=False)
     _radius_col: Array = field(init=False, repr=False, compare=False)
+    _scenes: _SceneMemo = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, Ackermann):
@@ -387,6 +487,7 @@ class BackupCircles:
         object.__setattr__(self, "_inv_curvature", 1.0 / curvature)
         object.__setattr__(self, "_radius", 1.0 / np.abs(curvature))
         object.__setattr__(self, "_radius_col", self._radius[:, None])
+        object.__setattr__(self, "_scenes", _SceneMemo())
 
     @property
     def curvatures(self) -> Array:
@@ -418,7 +519,27 @@ class BackupCircles:
         the Newton solve has converged (measured: within 1e-11 m of the converged value), so a
         nonnegative clearance is never above the true one. ``+inf`` without barriers.
         """
-        scene = _compile(barriers, self.model.flat_dim)
+        return self._keyed_clearance(x, barriers, _scene_key(barriers))
+
+    def _scene(self, barriers: Sequence[Barrier], key: SceneKey | None) -> _Scene:
+        """``_compile(barriers, flat_dim)``, memoised when ``key`` (``_scene_key(barriers)``)
+        is not None."""
+        flat_dim = self.model.flat_dim
+        if key is None:
+            return _compile(barriers, flat_dim)
+        memo_key = (flat_dim, key)
+        scene = self._scenes.get(memo_key)
+        if scene is None:
+            scene = _compile(barriers, flat_dim)
+            _freeze(scene)
+            self._scenes.put(memo_key, scene)
+        return scene
+
+    def _keyed_clearance(
+        self, x: ArrayLike, barriers: Sequence[Barrier], key: SceneKey | None
+    ) -> Array:
+        """``clearance(x, barriers)`` given ``key = _scene_key(barriers)``."""
+        scene = self._scene(barriers, key)
         O = self._centres(x)[..., None]  # (..., 2, 1): option, barrier
         R = self._radius_col
         R_out = R + self.margin  # the ring plus the margin passes outside a keep-out set ...
@@ -545,6 +666,11 @@ class Gatekeeper:
     ``BackupPolicy`` members are used (best option = argmax of ``clearance``, certified =
     ``clearance >= 0``, as the protocol defines them), so any model's backup works.
 
+    With a ``BackupCircles`` backup (exact type) the clearance at ``x+`` is memoised, keyed on
+    the bytes of ``x+`` and the barriers' fingerprint (module docstring), and reused as the
+    clearance at ``x`` of the next step when both match exactly; the results are bit-identical
+    to computing it again. ``reset`` clears the memo; it is not pickled.
+
     Args:
         model: the plant.
         backup: its backup policy.
@@ -567,6 +693,16 @@ class Gatekeeper:
         self._num_options = int(n)
         self._dt = positive_float(dt, "dt")
         self._option: int | None = None
+        # Memoise only a backup whose clearance is known to be a pure function of the state's
+        # bytes and the barriers' contents.
+        self._memoise = type(backup) is BackupCircles
+        # (bytes of x+, _scene_key of the barriers, clearance at x+): see the class doc.
+        self._next_memo: tuple[bytes, SceneKey, Array] | None = None
+
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        state["_next_memo"] = None
+        return state
 
     @property
     def model(self) -> FlatSystem:
@@ -586,12 +722,20 @@ class Gatekeeper:
         return self._option
 
     def reset(self) -> None:
-        """Forget the option being flown (start of an episode)."""
+        """Forget the option being flown (start of an episode) and the memoised clearance."""
         self._option = None
+        self._next_memo = None
 
-    def _clearance(self, x: Array, barriers: Sequence[Barrier]) -> tuple[Array, float]:
-        """The backup's clearance at ``x`` and its largest entry, checked."""
-        clr = np.asarray(self._backup.clearance(x, barriers), dtype=float)
+    def _clearance(
+        self, x: Array, barriers: Sequence[Barrier], key: SceneKey | None
+    ) -> tuple[Array, float]:
+        """The backup's clearance at ``x`` and its largest entry, checked (``key``: the
+        barriers' ``_scene_key`` when memoising, else None)."""
+        if key is not None:
+            backup: BackupCircles = self._backup  # type: ignore[assignment]
+            clr = np.asarray(backup._keyed_clearance(x, barriers, key), dtype=float)
+        else:
+            clr = np.asarray(self._backup.clearance(x, barriers), dtype=float)
         best = float(clr.max()) if clr.shape == (self._num_options,) else math.nan
         if math.isnan(best):
             raise ValueError(
@@ -606,14 +750,23 @@ class Gatekeeper:
         candidate = finite_array(u_candidate, "u_candidate", shape=(model.input_dim,))
         if not isinstance(barriers, Sequence):
             barriers = tuple(barriers)
+        key = _scene_key(barriers) if self._memoise else None
         u_c = model.clip_input(candidate)
         x_next = model.step(x, u_c, self._dt)
         clr_next = None
         next_certified = False
         if np.isfinite(x_next).all():
-            clr_next, best_next = self._clearance(x_next, barriers)
+            clr_next, best_next = self._clearance(x_next, barriers, key)
             next_certified = best_next >= 0.0
-        clr, best = self._clearance(x, barriers)
+        memo = self._next_memo
+        if key is not None and memo is not None and memo[1] == key and memo[0] == x.tobytes():
+            clr = memo[2].copy()  # the clearance at exactly this state and these barriers
+            best = float(clr.max())
+        else:
+            clr, best = self._clearance(x, barriers, key)
+        if key is not None and clr_next is not None:
+            state = np.asarray(x_next, dtype=float).tobytes()
+            self._next_memo = (state, key, clr_next.copy())
         certified = best >= 0.0
         if next_certified:
             self._option = None

@@ -15,6 +15,12 @@ barrier ``h_i(z) = b_i - a_i^T z`` (Section III-C) for the MPC of eq. 11.
 
 Every row is scaled to a unit normal, so that ``h_i(z)`` is a signed distance in metres for
 every barrier (math.md section 5: "the decision that matters most").
+
+The facets of a keep-in ellipsoid depend only on the barrier, the flat dimension and the hull
+size, so they are memoised (exactly: keyed on the bytes of the barrier's contents, see
+``fmpc_shield.backup._barrier_key``, for the shipped ``KeepInEllipse`` and ``KeepInEllipsoid``
+only); the ``Polytope`` that ``approximate_safe_set`` returns skips the re-validation of rows
+it built itself when a cheap check shows that validation would pass.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import ConvexHull
 
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float, positive_int
+from fmpc_shield.backup import _barrier_key
 from fmpc_shield.barriers import (
     Barrier,
     Capsule,
@@ -74,6 +81,8 @@ _ON_BOUNDARY = 1e-10
 _RANK_TOL = 1e-10
 #: Tolerance on ``| ||a_i|| - 1 |`` accepted by ``Polytope``.
 _UNIT_TOL = 1e-9
+#: Keep-in facet sets memoised (``_keep_in_rows``).
+_KEEP_IN_MEMO_SIZE = 64
 
 
 def _frozen(arr: NDArray) -> NDArray:
@@ -152,6 +161,36 @@ class Polytope:
         object.__setattr__(self, "b", _frozen(b))
         object.__setattr__(self, "source", _frozen(source))
         object.__setattr__(self, "fallback", _frozen(fallback))
+
+    @classmethod
+    def _from_rows(
+        cls, A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_]
+    ) -> Polytope:
+        """The ``Polytope`` of rows built by this module, without re-validating them.
+
+        The arrays must be fresh (owned by no one else), of shapes ``(r, n)``, ``(r,)``,
+        ``(r,)``, ``(r,)`` and dtypes float64, float64, int64 (``>= 0``) and bool: then the only
+        checks of ``__post_init__`` that can fail are finiteness and unit norms, and they are
+        made here, cheaply (the norm test is the same computation, and it also fails on a
+        non-finite row of ``A``). If either fails, the full constructor runs and raises the same
+        error as before (or accepts). The result equals ``Polytope(A, b, source, fallback)`` bit
+        for bit.
+        """
+        if A.shape[0]:
+            # A NaN or inf in A makes its row's deviation NaN or inf, failing the norm test; a
+            # finite b @ b means a finite b (an overflow only sends it to the full check).
+            dev = float(np.abs(np.einsum("ij,ij->i", A, A) - 1.0).max())
+            if not (dev <= 2.0 * _UNIT_TOL and math.isfinite(float(b @ b))):
+                return cls(A, b, source, fallback)
+        out = object.__new__(cls)
+        # As __post_init__, whose np.array copies keep the memory layout ("K"): a fresh, owned,
+        # writeable C-ordered array needs no copy; a read-only one (memoised rows) is copied.
+        for name, arr in (("A", A), ("b", b), ("source", source), ("fallback", fallback)):
+            flags = arr.flags
+            if not (flags.c_contiguous and flags.owndata and flags.writeable):
+                arr = np.array(arr)
+            object.__setattr__(out, name, _frozen(arr))
+        return out
 
     @property
     def num_rows(self) -> int:
@@ -650,25 +689,86 @@ def _keep_in_rows(barrier: KeepInEllipsoid, n: int, hull_points: int) -> tuple[A
     (``||B^{-1} (z - p)||^2 = (z - p)^T W (z - p)``), so ``At B^{-1} (z - p) <= bt`` is inside
     it: ``A_e = At B^{-1}``, ``b_e = bt + At B^{-1} p``. For a planar ``KeepInEllipse`` the
     decomposition is known in closed form (``V = R(angle)``, ``S = diag(1/a^2, 1/b^2)``).
+
+    Memoised for the shipped types by the barrier's fingerprint (its contents' bytes, so an
+    array mutated in place is a new key): the rows are computed from the values in the key,
+    by the same arithmetic, and returned read-only.
     """
+    if isinstance(barrier, KeepInEllipse) and n < 2:
+        raise ValueError(f"KeepInEllipse needs a flat state of dimension >= 2, got {n}")
+    key = _barrier_key(barrier)
+    if key is None:
+        return _keep_in_rows_of(barrier, n, hull_points)
+    return _keep_in_rows_memo(key, n, hull_points)
+
+
+def _keep_in_rows_of(barrier: KeepInEllipsoid, n: int, hull_points: int) -> tuple[Array, Array]:
+    """``_keep_in_rows`` computed from the barrier, no memo."""
     if isinstance(barrier, KeepInEllipse):
-        if n < 2:
-            raise ValueError(f"KeepInEllipse needs a flat state of dimension >= 2, got {n}")
-        At, bt = _unit_sphere_hull_cached(2, hull_points)
-        B_inv = np.zeros((2, n))
-        B_inv[:, :2] = (rotation(barrier.angle) / barrier.semi_axes).T
-        p = np.zeros(n)
-        p[:2] = barrier.center
-    else:
-        W, p = barrier.ellipsoid(n)
-        eig, V = np.linalg.eigh(W)
-        keep = eig > _RANK_TOL * eig[-1]
-        At, bt = _unit_sphere_hull_cached(int(keep.sum()), hull_points)
-        B_inv = np.sqrt(eig[keep])[:, None] * V[:, keep].T
+        return _ellipse_rows(barrier.center, barrier.semi_axes, barrier.angle, n, hull_points)
+    W, p = barrier.ellipsoid(n)
+    return _ellipsoid_rows(W, p, hull_points)
+
+
+def _ellipse_rows(
+    center: Array, semi_axes: Array, angle: float, n: int, hull_points: int
+) -> tuple[Array, Array]:
+    At, bt = _unit_sphere_hull_cached(2, hull_points)
+    B_inv = np.zeros((2, n))
+    B_inv[:, :2] = (rotation(angle) / semi_axes).T
+    p = np.zeros(n)
+    p[:2] = center
+    return _mapped_rows(At, bt, B_inv, p)
+
+
+def _ellipsoid_rows(W: Array, p: Array, hull_points: int) -> tuple[Array, Array]:
+    eig, V = np.linalg.eigh(W)
+    keep = eig > _RANK_TOL * eig[-1]
+    At, bt = _unit_sphere_hull_cached(int(keep.sum()), hull_points)
+    B_inv = np.sqrt(eig[keep])[:, None] * V[:, keep].T
+    return _mapped_rows(At, bt, B_inv, p)
+
+
+def _mapped_rows(At: Array, bt: Array, B_inv: Array, p: Array) -> tuple[Array, Array]:
     Ae = At @ B_inv
     be = bt + Ae @ p
     norm = np.sqrt(np.einsum("ij,ij->i", Ae, Ae))
     return Ae / norm[:, None], be / norm
+
+
+def _key_array(entry: object) -> Array:
+    """The array stored in a ``_barrier_key`` entry ``(name, dtype, shape, bytes)``, as a fresh
+    aligned array (the same values bit for bit)."""
+    _, dtype, shape, data = entry  # type: ignore[misc]
+    return np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
+
+
+def _key_scalar(entry: object) -> float | int:
+    """The scalar stored in a ``_barrier_key`` entry: ``(name, float.hex)`` or
+    ``(name, type, value)``."""
+    if len(entry) == 2:  # type: ignore[arg-type]
+        return float.fromhex(entry[1])  # type: ignore[index]
+    return entry[2]  # type: ignore[index]
+
+
+@lru_cache(maxsize=_KEEP_IN_MEMO_SIZE)
+def _keep_in_rows_memo(key: tuple[object, ...], n: int, hull_points: int) -> tuple[Array, Array]:
+    """``_keep_in_rows`` of the barrier whose ``_barrier_key`` is ``key``, from the key alone."""
+    cls, fields = key[0], {entry[0]: entry for entry in key[1:]}  # type: ignore[index]
+    if cls is KeepInEllipse:
+        angle = _key_scalar(fields["angle"])
+        Ae, be = _ellipse_rows(
+            _key_array(fields["center"]), _key_array(fields["semi_axes"]), angle, n, hull_points
+        )
+    else:  # KeepInEllipsoid: ellipsoid(n) is (W, p), after its dimension check
+        W, p = _key_array(fields["W"]), _key_array(fields["p"])
+        if n != W.shape[0]:
+            raise ValueError(
+                f"KeepInEllipsoid: W is {W.shape[0]}x{W.shape[0]} but the flat state "
+                f"has dimension {n}"
+            )
+        Ae, be = _ellipsoid_rows(W, p, hull_points)
+    return _frozen(Ae), _frozen(be)
 
 
 # --------------------------------------------------------------------------------------------
@@ -848,7 +948,7 @@ def approximate_safe_set(
         src_blocks.append(np.full(be.size, i, dtype=np.int64))
         fb_blocks.append(np.zeros(be.size, dtype=bool))
 
-    if len(A_blocks) == 1:
+    if len(A_blocks) == 1:  # (memoised keep-in rows are read-only: _from_rows copies them)
         A, b, source, fallback = A_blocks[0], b_blocks[0], src_blocks[0], fb_blocks[0]
     else:
         A = np.concatenate(A_blocks)
@@ -858,4 +958,4 @@ def approximate_safe_set(
     if reach is not None:
         keep = (b - A @ z) <= reach
         A, b, source, fallback = A[keep], b[keep], source[keep], fallback[keep]
-    return Polytope(A, b, source, fallback)
+    return Polytope._from_rows(A, b, source, fallback)

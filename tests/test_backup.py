@@ -688,3 +688,183 @@ def test_gatekeeper_validation():
     policy.here = np.array([np.nan, 1.0])
     with pytest.raises(ValueError, match="clearance"):
         Gatekeeper(MODEL, policy, DT).step(np.zeros(4), np.array([5.0, 0.0]), [])
+
+
+# ----------------------------------------------------------------------------- exact memos
+
+
+class FreshBackup:
+    """``BackupCircles`` with no memo at all: a new instance (empty scene memo) for every call,
+    and not of the exact type ``Gatekeeper`` memoises."""
+
+    num_options = 2
+
+    def clearance(self, x, barriers):
+        return BackupCircles(MODEL).clearance(x, barriers)
+
+    def certify(self, x, barriers):
+        return self.clearance(x, barriers) >= 0.0
+
+    def best_option(self, x, barriers):
+        return int(np.argmax(self.clearance(x, barriers)))
+
+    def command(self, x, option, u_hint=None):
+        return BackupCircles(MODEL).command(x, option, u_hint=u_hint)
+
+
+def copied(scene: list[Barrier]) -> list[Barrier]:
+    """New barrier objects (new arrays) with the same contents, as an env builds each step."""
+    out: list[Barrier] = []
+    for b in scene:
+        if isinstance(b, Circle):
+            out.append(Circle(b.center.copy(), b.radius))
+        elif isinstance(b, Ellipse):
+            out.append(Ellipse(b.center.copy(), b.semi_axes.copy(), b.angle))
+        elif isinstance(b, Capsule):
+            out.append(Capsule(b.start.copy(), b.end.copy(), b.radius))
+        else:
+            out.append(KeepInEllipse(b.center.copy(), b.semi_axes.copy(), b.angle))
+    return out
+
+
+def same_gate_result(a: GateResult, b: GateResult) -> bool:
+    for name in ("u", "candidate_u", "clearance", "next_clearance"):
+        va, vb = getattr(a, name), getattr(b, name)
+        if (va is None) != (vb is None):
+            return False
+        if va is not None and (va.dtype != vb.dtype or va.tobytes() != vb.tobytes()):
+            return False
+    return (a.backup_used, a.certified, a.option, a.next_certified) == (
+        b.backup_used,
+        b.certified,
+        b.option,
+        b.next_certified,
+    )
+
+
+def test_barrier_fingerprints():
+    """Equal contents give equal keys whatever the objects; any change of contents, in place
+    included, gives another key; unsupported types (also subclasses) give None."""
+    from fmpc_shield.backup import _barrier_key, _scene_key
+
+    class MyCircle(Circle):
+        pass
+
+    c = Circle((1.0, 2.0), 3.0)
+    assert _barrier_key(c) == _barrier_key(Circle(np.array([1.0, 2.0]), 3.0))
+    assert _barrier_key(c) != _barrier_key(Circle((1.0, 2.0), 3.0 + 1e-15))
+    assert _barrier_key(Ellipse((0.0, 0.0), (2.0, 1.0), 0.0)) != _barrier_key(
+        Ellipse((0.0, 0.0), (2.0, 1.0), -0.0)
+    )
+    before = _barrier_key(c)
+    c.center[0] = 1.5
+    assert _barrier_key(c) != before
+    assert _barrier_key(MyCircle((1.0, 2.0), 3.0)) is None
+    assert _barrier_key(KeepOut(lambda z: 1.0, lambda z: z, lambda z: z)) is None
+    assert _scene_key([c, ARENA]) == _scene_key((c, ARENA))
+    assert _scene_key([c, ARENA]) != _scene_key([ARENA, c])
+    assert _scene_key([c, MyCircle((1.0, 2.0), 3.0)]) is None
+    assert _scene_key(iter([c])) is None
+    assert _scene_key([]) == ()
+
+
+@pytest.mark.parametrize("seed", [3, 11, 2024])
+def test_memoised_gatekeeper_equals_unmemoised_over_a_closed_loop(seed, monkeypatch):
+    """Over 250 closed-loop steps (random, also out-of-box candidates, so the backup is flown
+    too; the barrier list rebuilt from new objects every other step) the memoised gatekeeper
+    gives exactly the GateResults of one that recomputes everything, and it skips exactly one
+    clearance per step that follows an applied candidate."""
+    rng = np.random.default_rng(seed)
+    scene = random_scene(rng)
+    backup = BackupCircles(MODEL)
+    for _ in range(500):
+        x0 = random_states(rng, scene, 1)[0]
+        if backup.certify(x0, scene).any():
+            break
+    lo, hi = MODEL.input_lower, MODEL.input_upper
+    candidates = rng.uniform(lo - [2.0, 0.05], hi + [2.0, 0.05], (250, 2))
+    scenes = [copied(scene) if k % 2 else scene for k in range(250)]
+
+    fresh = Gatekeeper(MODEL, FreshBackup(), DT)
+    x, expected = x0.copy(), []
+    for u, sc in zip(candidates, scenes):
+        expected.append(fresh.step(x, u, sc))
+        x = MODEL.step(x, expected[-1].u, DT)
+
+    computed = [0]
+    keyed = BackupCircles._keyed_clearance
+
+    def counting(self, *args):
+        computed[0] += 1
+        return keyed(self, *args)
+
+    monkeypatch.setattr(BackupCircles, "_keyed_clearance", counting)
+    gate = Gatekeeper(MODEL, backup, DT)
+    x = x0.copy()
+    for k, (u, sc) in enumerate(zip(candidates, scenes)):
+        res = gate.step(x, u, sc)
+        assert same_gate_result(res, expected[k]), k
+        x = MODEL.step(x, res.u, DT)
+    hits = sum(not r.backup_used for r in expected[:-1])
+    assert 0 < hits < len(expected) - 1  # both paths were exercised
+    assert computed[0] == 2 * len(expected) - hits
+
+
+@pytest.mark.parametrize(
+    "barrier, mutate",
+    [
+        (Circle((20.0, 11.0), 2.0), lambda b: b.center.__setitem__(1, 9.0)),
+        (Ellipse((20.0, 11.0), (3.0, 1.0), 0.3), lambda b: b.E.__imul__(0.5)),
+        (Capsule((15.0, 11.0), (25.0, 11.0), 1.0), lambda b: b.start.__setitem__(0, 12.0)),
+        (KeepInEllipse((10.0, 0.0), (30.0, 25.0)), lambda b: b.center.__setitem__(1, 2.0)),
+    ],
+)
+def test_in_place_mutation_invalidates_the_memos(barrier, mutate):
+    """An array of a barrier mutated in place between two steps: the next step's clearance is
+    the fresh one (not the memoised clearance of the old barrier), and so is
+    ``BackupCircles.clearance`` (the scene memo)."""
+    scene = [KeepInEllipse((40.0, 0.0), (60.0, 45.0)), barrier]
+    backup = BackupCircles(MODEL)
+    gate = Gatekeeper(MODEL, backup, DT)
+    x = np.array([10.0, 0.0, 0.0, 8.0])
+    cand = np.array([8.0, 0.0])
+    first = gate.step(x, cand, scene)
+    assert not first.backup_used  # the candidate was applied: x1 is the memoised state
+    x1 = MODEL.step(x, first.u, DT)
+    assert x1.tobytes() == MODEL.step(x, cand, DT).tobytes()
+    mutate(barrier)
+    truth = FreshBackup().clearance(x1, scene)
+    assert truth.tobytes() != first.next_clearance.tobytes()  # the mutation matters
+    res = gate.step(x1, cand, scene)
+    assert res.clearance.tobytes() == truth.tobytes()
+    assert backup.clearance(x1, scene).tobytes() == truth.tobytes()
+
+
+def test_memo_is_private_reset_and_not_pickled():
+    """Results handed out do not alias the memo; ``reset`` and pickling drop it; a pickled
+    gatekeeper and backup go on giving the same results."""
+    import copy
+    import pickle
+
+    scene = [ARENA, Circle((40.0, 5.0), 3.0)]
+    backup = BackupCircles(MODEL)
+    gate = Gatekeeper(MODEL, backup, DT)
+    x = np.array([0.0, 0.0, 0.0, 8.0])
+    cand = np.array([8.0, 0.0])
+    res = gate.step(x, cand, scene)
+    res.next_clearance[:] = -123.0  # a caller scribbling on its result
+    x1 = MODEL.step(x, res.u, DT)
+    again = gate.step(x1, cand, scene)
+    truth = FreshBackup().clearance(x1, scene)
+    assert again.clearance.tobytes() == truth.tobytes()
+    again.clearance[:] = -7.0
+    assert gate._next_memo is not None
+    clone = pickle.loads(pickle.dumps(gate))
+    assert clone._next_memo is None and gate._next_memo is not None
+    assert len(pickle.loads(pickle.dumps(backup))._scenes._entries) == 0
+    assert len(copy.deepcopy(backup)._scenes._entries) == 0
+    assert pickle.loads(pickle.dumps(backup)) == backup
+    x2 = MODEL.step(x1, again.u, DT)
+    assert same_gate_result(clone.step(x2, cand, scene), gate.step(x2, cand, scene))
+    gate.reset()
+    assert gate._next_memo is None and gate.option is None

@@ -738,3 +738,88 @@ def test_position_only_state_and_no_motion():
     p_near = c - 2.0 * c / np.linalg.norm(c)
     np.testing.assert_allclose(a.A[0, :2], c / np.linalg.norm(c), atol=1e-12)
     np.testing.assert_allclose(a.b[0], a.A[0, :2] @ p_near, atol=1e-10)
+
+
+# --------------------------------------------------------------------------------------------
+# exact memos: keep-in facets, and the Polytope built without re-validation
+# --------------------------------------------------------------------------------------------
+
+
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_keep_in_rows_memo_is_exact_and_sees_in_place_mutation():
+    """The memoised facets equal the unmemoised computation bit for bit, for new objects with
+    the same contents too; mutating the barrier's arrays in place gives the new barrier's
+    facets, never the memoised old ones."""
+    rng = np.random.default_rng(5)
+    ellipse = KeepInEllipse((40.0, 1.0), (60.0, 45.0), 0.3)
+    W = _random_spd(rng, 4)
+    ellipsoid = KeepInEllipsoid(W, rng.normal(size=4))
+    for bar in (ellipse, ellipsoid):
+        for _ in range(2):  # the second call is served by the memo
+            Ae, be = ss._keep_in_rows(bar, 4, 5)
+            A0, b0 = ss._keep_in_rows_of(bar, 4, 5)
+            assert _same_array(Ae, A0) and _same_array(be, b0)
+            assert not Ae.flags.writeable and not be.flags.writeable
+    copy = KeepInEllipse(ellipse.center.copy(), ellipse.semi_axes.copy(), ellipse.angle)
+    assert ss._keep_in_rows(copy, 4, 5)[0] is ss._keep_in_rows(ellipse, 4, 5)[0]
+    old = ss._keep_in_rows(ellipse, 4, 5)
+    ellipse.center[1] = 3.0
+    new = ss._keep_in_rows(ellipse, 4, 5)
+    rebuilt = ss._keep_in_rows_of(KeepInEllipse((40.0, 3.0), (60.0, 45.0), 0.3), 4, 5)
+    assert _same_array(new[1], rebuilt[1]) and not _same_array(new[1], old[1])
+    ellipsoid.W[:] = 2.0 * ellipsoid.W
+    new = ss._keep_in_rows(ellipsoid, 4, 5)
+    rebuilt = ss._keep_in_rows_of(KeepInEllipsoid(2.0 * W, ellipsoid.p.copy()), 4, 5)
+    assert _same_array(new[0], rebuilt[0]) and _same_array(new[1], rebuilt[1])
+
+    class MyEllipse(KeepInEllipse):
+        pass
+
+    mine = MyEllipse((40.0, 1.0), (60.0, 45.0), 0.3)  # a subclass: not memoised
+    assert ss._keep_in_rows(mine, 4, 5)[0].flags.writeable
+    with pytest.raises(ValueError, match="dimension"):
+        ss._keep_in_rows(ellipsoid, 3, 5)
+
+
+def test_safe_set_polytope_equals_the_validated_one_and_owns_its_arrays():
+    """The polytope ``approximate_safe_set`` builds without re-validation equals the one the
+    validating constructor builds from the same rows (values, dtypes, strides), read-only;
+    with only a keep-in barrier it does not share the memoised facets."""
+    rng = np.random.default_rng(8)
+    scene = [ARENA, Circle((30.0, 5.0), 4.0), Ellipse((55.0, -8.0), (5.0, 2.0), 0.4)]
+    for k in range(20):
+        z = np.array([rng.uniform(0, 20), rng.uniform(-20, 20), *rng.normal(0, 5, 2)])
+        for bars, reach in ((scene, None), (scene, 15.0), ([ARENA], None)):
+            poly = approximate_safe_set(z, bars, 3.0, reach=reach)
+            ref = Polytope(poly.A, poly.b, poly.source, poly.fallback)
+            for name in ("A", "b", "source", "fallback"):
+                got, want = getattr(poly, name), getattr(ref, name)
+                assert _same_array(got, want) and got.strides == want.strides
+                assert not got.flags.writeable
+    poly = approximate_safe_set(np.array([40.0, 0.0, 1.0, 0.0]), [ARENA], 3.0)
+    assert not np.shares_memory(poly.A, ss._keep_in_rows(ARENA, 4, DEFAULT_HULL_POINTS)[0])
+
+
+def test_unvalidated_polytope_path_still_rejects_bad_rows():
+    """``Polytope._from_rows`` falls back to the validating constructor, with its errors,
+    whenever a row is not finite or not unit."""
+    A = np.array([[1.0, 0.0], [0.0, 1.0]])
+
+    def rows(A, b):
+        return np.array(A), np.array(b), np.zeros(len(b), np.int64), np.zeros(len(b), bool)
+
+    with pytest.raises(ValueError, match="unit norm"):
+        Polytope._from_rows(*rows(2.0 * A, [1.0, 1.0]))
+    with pytest.raises(ValueError, match="finite"):
+        Polytope._from_rows(*rows(A, [1.0, np.nan]))
+    with pytest.raises(ValueError, match="finite"):
+        Polytope._from_rows(*rows([[1.0, 0.0], [np.inf, 0.0]], [1.0, 1.0]))
+    with pytest.raises(ValueError, match="finite"):
+        Polytope._from_rows(*rows(A, [1.0, -np.inf]))
+    empty = Polytope._from_rows(
+        np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool)
+    )
+    assert empty.num_rows == 0 and empty.dim == 3
