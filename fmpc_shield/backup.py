@@ -1,4 +1,4 @@
-"""Backup-circle certificate and gatekeeper (``shared/design/safety.md``).
+"""Backup-circle certificate and gatekeeper (``docs/design/safety.md``).
 
 **Backup circles.** In the Ackermann model (paper eq. 13) the heading obeys
 ``theta' = s kappa_c``, so the path curvature ``d theta / d(arc length)`` equals the commanded

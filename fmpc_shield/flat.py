@@ -6,7 +6,7 @@ coordinates the dynamics are the chain of integrators ``z' = F z + G v`` (paper 
 zero-order-hold discretisation ``z+ = F_d z + G_d v`` (eq. 6) is exact.
 
 The Ackermann vehicle (eq. 13) is flat with ``y = [px, py]``, ``q = 2`` (eq. 14, 15, corrected
-in ``shared/design/math.md`` section 2); its input box becomes, at the current flat state,
+in ``docs/design/math.md`` section 2); its input box becomes, at the current flat state,
 an exact polytope in ``v`` (eq. 16, corrected in math.md section 3).
 """
 

@@ -6,7 +6,7 @@ imports no gymnasium, so it can run inside any control loop::
     u_nominal --psi--> v_nominal --filter QP--> v* --psi^-1--> u --clip--> gatekeeper --> u_safe
 
 The filter decides *how* to stay safe (the paper's method); the gatekeeper
-(``shared/design/safety.md``) guarantees it: it applies the filter's input only when the next
+(``docs/design/safety.md``) guarantees it: it applies the filter's input only when the next
 state still has a certified backup circle, and otherwise flies the backup circle certified at
 the current state. ``certify=False`` runs the filter bare (the paper's setting, an ablation).
 """

@@ -4,7 +4,7 @@ The filters' QPs (``fmpc_shield.qp``) keep a fixed sparsity pattern and change o
 numbers from step to step. ``PersistentPIQP`` sets a ``piqp.SparseSolver`` up on the first
 solve of a QP object and afterwards passes the new numbers with ``update()``, which skips the
 symbolic analysis (ordering, elimination tree) and, with ``preconditioner_reuse_on_update``,
-the Ruiz equilibration. Traps it guards against (``shared/design/stack-notes.md``):
+the Ruiz equilibration. Traps it guards against (``docs/design/stack-notes.md``):
 
 * ``update()`` needs the same dimensions and nonzero counts as the set-up; a mismatch only
   prints "nonzeros missmatch" and then gives a wrong answer. The QP builders never change
