@@ -38,8 +38,11 @@ Array = NDArray[np.float64]
 #: about 10% faster than the default ``sparse_ldlt``; ``eps_abs = 1e-6`` (PIQP's default is
 #: 1e-8) and a duality-gap tolerance of 1e-7 absolute / 1e-8 relative (the default is 1e-8 /
 #: 1e-9; the objective is of order ``eps xi_max = 1e4``) save about one of 11-12 iterations and
-#: keep the optimum within about 1e-9 relative and ``xi`` within about 1e-6 of a tight solve
-#: (a gap tolerance of 1e-7 relative saved one more iteration but moved ``xi`` by 1e-5). The
+#: typically keep the optimum within 1e-9 relative and ``xi`` within 1e-6 of a tight solve; on
+#: rare states with bounds active the iterate stops just inside them, up to about 5e-8 of the
+#: objective's term scale and 1e-5 in ``xi`` away (seen in random scenes; ``tests/test_fast_path``
+#: bounds it at 1e-7 and 1e-4). A gap tolerance of 1e-7 relative saved one more iteration but
+#: moved ``xi`` by 1e-5 typically. The
 #: preconditioner of the set-up is reused on every update; ``max_iter = 50`` caps the worst
 #: case.
 DEFAULT_PIQP_SETTINGS: Mapping[str, Any] = {

@@ -93,11 +93,39 @@ def scenes(draw):
     return x, barriers, u_nom
 
 
-def assert_same_optimum(fast, plain) -> None:
+#: Tight PIQP settings for both paths when the claim is "the same optimum": the structure
+#: (pruning, input elimination, in-place updates) must not move it, whatever the tolerance.
+TIGHT = {
+    "eps_abs": 1e-10,
+    "eps_rel": 1e-11,
+    "eps_duality_gap_abs": 1e-10,
+    "eps_duality_gap_rel": 1e-12,
+    "max_iter": 200,
+}
+
+
+#: Accuracy of the default persistent settings (``eps_abs = 1e-6``,
+#: ``solvers.DEFAULT_PIQP_SETTINGS``) against a tight solve: the interior-point iterate stops
+#: just inside active bounds (an input of 3.00000004 where the tight solve sits exactly on 3),
+#: which leaves the objective up to about 1e-7 of the term scale above the optimum.
+DEFAULT_REL = 2e-7
+#: The same optimum when both paths solve tightly.
+TIGHT_REL = 1e-9
+
+
+def assert_same_optimum(fast, plain, eps: float = 2000.0, rel: float = DEFAULT_REL) -> None:
+    """Same optimum, to ``rel`` of the objective's term scale.
+
+    The objective is the small difference of terms of order ``eps xi`` and the input effort
+    (together ``objective + 2 eps xi``, hundreds to thousands): solver tolerances act on that
+    scale, however small the net objective. ``xi`` lies on a nearly flat trade against input
+    effort, so it is compared to an absolute bound that grows with ``rel``.
+    """
     assert fast.feasible == plain.feasible, (fast.solver_status, plain.solver_status)
     if plain.feasible:
-        assert fast.objective == pytest.approx(plain.objective, rel=1e-6, abs=1e-6)
-        assert fast.xi == pytest.approx(plain.xi, abs=1e-5)
+        scale = abs(plain.objective + 2.0 * eps * plain.xi)  # effort + eps xi, both >= 0
+        assert abs(fast.objective - plain.objective) <= 1e-9 + rel * scale
+        assert fast.xi == pytest.approx(plain.xi, abs=max(1e-6, 1e3 * rel))
         assert np.all(fast.u >= MODEL.input_lower) and np.all(fast.u <= MODEL.input_upper)
 
 
@@ -106,8 +134,9 @@ def assert_same_optimum(fast, plain) -> None:
 @given(scene=scenes(), horizon=st.sampled_from([10, 30, 50, 50]))
 def test_fast_path_matches_plain_path_on_random_scenes(scene, horizon):
     x, barriers, u_nom = scene
-    fast = FMPCCBF(MODEL, horizon=horizon)
-    plain = FMPCCBF(MODEL, horizon=horizon, backend="qpsolvers", prune=False)
+    fast = FMPCCBF(MODEL, horizon=horizon, solver_options=TIGHT)
+    default = FMPCCBF(MODEL, horizon=horizon)
+    plain = FMPCCBF(MODEL, horizon=horizon, backend="qpsolvers", prune=False, solver_options=TIGHT)
     assert fast.backend == "persistent" and plain.backend == "qpsolvers"
     rf = fast.filter(x, u_nom, barriers)
     rp = plain.filter(x, u_nom, barriers)
@@ -115,11 +144,14 @@ def test_fast_path_matches_plain_path_on_random_scenes(scene, horizon):
     event("feasible" if rp.feasible else "infeasible")
     assert plain.last_timing.rows == rp.polytope.num_rows  # nothing pruned on the plain path
     assert fast.last_timing.rows <= plain.last_timing.rows
-    assert_same_optimum(rf, rp)
+    assert_same_optimum(rf, rp, rel=TIGHT_REL)
+    assert_same_optimum(default.filter(x, u_nom, barriers), rp, rel=DEFAULT_REL)
     # The same again through update() (the solver set up above is reused).
     x2 = MODEL.step(x, rf.u, DT)
     if all(float(b.h(MODEL.to_flat(x2))) > 0.0 for b in barriers):
-        assert_same_optimum(fast.filter(x2, u_nom, barriers), plain.filter(x2, u_nom, barriers))
+        assert_same_optimum(
+            fast.filter(x2, u_nom, barriers), plain.filter(x2, u_nom, barriers), rel=TIGHT_REL
+        )
 
 
 def test_fast_path_matches_plain_path_along_a_closed_loop_run():
