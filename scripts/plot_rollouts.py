@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> Path:
     args = p.parse_args(argv)
     runs = [json.loads(path.read_text()) for path in args.summaries]
     x = np.arange(len(runs))
-    fig, ax = plt.subplots(figsize=(7.5, 3.6), dpi=100)
+    fig, ax = plt.subplots(figsize=(9.0, 3.6), dpi=100)
     viol = [100 * r["violation_rate"] for r in runs]
     backup = [100 * r["backup_step_fraction"] for r in runs]
     b1 = ax.bar(x - 0.2, viol, 0.4, label="episodes with a violation (%)", color="tab:red")
