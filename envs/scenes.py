@@ -12,7 +12,7 @@ and guarantees:
   barriers included) and lies inside the arena;
 * the start lies outside every barrier and is *certified*: at least one of the car's two
   backup circles clears every certification barrier at ``t = 0`` by ``margin``
-  (``fmpc_shield.backup.BackupCircles``; see ``shared/design/safety.md``). Starts, then whole
+  (``fmpc_shield.backup.BackupCircles``; see ``docs/design/safety.md``). Starts, then whole
   scenes, are redrawn until this holds, a bounded number of times.
 
 Whether an appearing barrier may actually appear is decided by the environment at the event
