@@ -111,7 +111,9 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         result = self.shield.step(
             plant.state, u_nominal, plant.barriers, plant.certification_barriers
         )
-        safe_action = np.asarray(plant.input_to_action(result.u), dtype=np.float32)
+        # Full precision on purpose: a float32 action would make the env apply an input up to
+        # ~1e-6 away from the one the gatekeeper certified.
+        safe_action = np.asarray(plant.input_to_action(result.u), dtype=float)
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
 
         correction = float(np.linalg.norm(safe_action - agent_action))
