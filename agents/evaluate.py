@@ -27,6 +27,7 @@ from gymnasium import spaces
 from gymnasium.utils import RecordConstructorArgs
 from numpy.typing import NDArray
 
+from agents.rollouts import EpisodeStats
 from fmpc_shield._validate import positive_int
 from fmpc_shield.registration import register_envs
 
@@ -298,52 +299,30 @@ def evaluate(
     if not hasattr(model, "predict"):
         raise TypeError(f"model must have a predict(obs, deterministic=...) method, got {model!r}")
     env = make_env(env_id, env_kwargs, observe_correction)
-    returns: list[float] = []
-    lengths: list[int] = []
-    successes: list[bool] = []
-    violations: list[int] = []
-    interventions: list[int] = []
-    backups: list[int] = []
-    infeasible: list[int] = []
-    min_barrier: list[float] = []
+    episodes_stats: list[EpisodeStats] = []
     try:
         for k in range(episodes):
-            obs, info = env.reset(seed=int(seed) + k)
-            total, steps, n_viol, n_int, n_back, n_inf = 0.0, 0, 0, 0, 0, 0
-            lowest = np.inf
+            stats = EpisodeStats(seed=int(seed) + k)
+            obs, info = env.reset(seed=stats.seed)
             done = False
             while not done:
                 action, _ = model.predict(obs, deterministic=deterministic)
                 obs, reward, terminated, truncated, info = env.step(action)
+                stats.record(reward, info)
                 done = bool(terminated or truncated)
-                total += float(reward)
-                steps += 1
-                n_viol += int(float(info.get("cost", 0.0)) > 0.0)
-                if "min_barrier" in info:
-                    lowest = min(lowest, float(info["min_barrier"]))
-                shield = info.get("shield")
-                if shield is not None:
-                    n_int += int(bool(shield["intervened"]))
-                    n_back += int(bool(shield["backup_used"]))
-                    n_inf += int(bool(shield["infeasible"]))
-            returns.append(total)
-            lengths.append(steps)
-            successes.append(bool(info.get("is_success", False)))
-            violations.append(n_viol)
-            interventions.append(n_int)
-            backups.append(n_back)
-            infeasible.append(n_inf)
-            min_barrier.append(float(lowest) if np.isfinite(lowest) else float("nan"))
+            episodes_stats.append(stats)
     finally:
         env.close()
     return EvalResult(
         seed=int(seed),
-        returns=tuple(returns),
-        lengths=tuple(lengths),
-        successes=tuple(successes),
-        violation_steps=tuple(violations),
-        interventions=tuple(interventions),
-        backups=tuple(backups),
-        infeasible=tuple(infeasible),
-        min_barrier=tuple(min_barrier),
+        returns=tuple(e.ret for e in episodes_stats),
+        lengths=tuple(e.steps for e in episodes_stats),
+        successes=tuple(e.success for e in episodes_stats),
+        violation_steps=tuple(e.violation_steps for e in episodes_stats),
+        interventions=tuple(e.interventions for e in episodes_stats),
+        backups=tuple(e.backup for e in episodes_stats),
+        infeasible=tuple(e.infeasible for e in episodes_stats),
+        min_barrier=tuple(
+            e.min_barrier if np.isfinite(e.min_barrier) else float("nan") for e in episodes_stats
+        ),
     )

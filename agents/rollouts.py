@@ -1,6 +1,6 @@
 """Run episodes of a (possibly shielded) environment and count what safety cares about.
 
-Used by ``scripts/shield_rollouts.py`` and ``scripts/stress.py``.
+Used by ``scripts/shield_rollouts.py``, ``scripts/stress.py`` and ``agents.evaluate``.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ class EpisodeStats:
         ret: undiscounted return.
         interventions, infeasible, backup, uncertified: shield counters (steps).
         not_viable: scene changes that left no certified backup circle (env counter).
+        min_barrier: the smallest ``info["min_barrier"]`` seen (inf if the env reports none).
         step_ms: wall time of each env step (ms).
     """
 
@@ -44,11 +45,31 @@ class EpisodeStats:
     backup: int = 0
     uncertified: int = 0
     not_viable: int = 0
+    min_barrier: float = float("inf")
     step_ms: list[float] = field(default_factory=list)
 
     @property
     def violated(self) -> bool:
         return self.violation_steps > 0
+
+    def record(self, reward: float, info: dict) -> None:
+        """Count one env step from its reward and ``info`` (the env's keys, and the
+        shield's ``info["shield"]`` when ``FMPCShield`` wrote one)."""
+        self.steps += 1
+        self.ret += float(reward)
+        self.success |= bool(info.get("is_success", False))
+        violated = float(info.get("cost", 0.0)) > 0.0
+        self.violation_steps += int(violated)
+        if "min_barrier" in info:
+            self.min_barrier = min(self.min_barrier, float(info["min_barrier"]))
+        shield = info.get("shield")
+        if shield is not None:
+            self.interventions += int(bool(shield["intervened"]))
+            self.infeasible += int(bool(shield["infeasible"]))
+            self.backup += int(bool(shield["backup_used"]))
+            self.uncertified += int(not shield["certified"])
+            self.certified_violation_steps += int(violated and bool(shield["certified"]))
+            self.backup_violation_steps += int(violated and bool(shield["backup_used"]))
 
 
 def run_episode(env, policy: Policy, seed: int) -> EpisodeStats:
@@ -64,19 +85,7 @@ def run_episode(env, policy: Policy, seed: int) -> EpisodeStats:
         start = time.perf_counter()
         _, reward, terminated, truncated, info = env.step(action)
         stats.step_ms.append(1e3 * (time.perf_counter() - start))
-        stats.steps += 1
-        stats.ret += float(reward)
-        stats.success |= bool(info["is_success"])
-        violated = info["cost"] > 0.0
-        shield = info.get("shield")
-        if shield is not None:
-            stats.interventions += int(shield["intervened"])
-            stats.infeasible += int(shield["infeasible"])
-            stats.backup += int(shield["backup_used"])
-            stats.uncertified += int(not shield["certified"])
-            stats.certified_violation_steps += int(violated and shield["certified"])
-            stats.backup_violation_steps += int(violated and shield["backup_used"])
-        stats.violation_steps += int(violated)
+        stats.record(reward, info)
         done = terminated or truncated
     stats.not_viable = int(getattr(plant, "not_viable_events", 0))
     return stats

@@ -48,7 +48,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
-from agents.config import SHIELDS, TrainConfig
+from agents.config import FILTER_WEIGHTS, SHIELDS, TrainConfig
 from agents.evaluate import EvalResult, RandomPolicy, evaluate, make_env
 from agents.train import TrainResult, env_spec, train
 
@@ -91,6 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-certify", action="store_true", help="shields without the gatekeeper")
     p.add_argument("--correction-penalty", type=float, default=d.correction_penalty)
+    p.add_argument(
+        "--filter-weights",
+        choices=tuple(FILTER_WEIGHTS),
+        default=d.filter_weights,
+        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS): minimal intervention "
+        "or the paper's eta and eps",
+    )
     p.add_argument("--observe-correction", action="store_true")
     p.add_argument("--n-steps", type=int, default=d.n_steps, help="PPO rollout length")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="PPO minibatch")
@@ -141,6 +148,7 @@ def make_configs(args: argparse.Namespace) -> list[TrainConfig]:
                     certify=not args.no_certify,
                     correction_penalty=args.correction_penalty if shielded else 0.0,
                     observe_correction=args.observe_correction and shielded,
+                    filter_weights=args.filter_weights,
                     env_config=env_config,
                     total_timesteps=args.timesteps,
                     seed=seed,
@@ -221,6 +229,7 @@ def summarise(results: Sequence[TrainResult], random_eval: EvalResult, random_wa
             "certify": cfg.certify if cfg.shielded else None,
             "correction_penalty": cfg.correction_penalty,
             "observe_correction": cfg.observe_correction,
+            "filter_weights": cfg.filter_weights if cfg.shield == "fmpc_cbf" else None,
             "seeds": [r.config.seed for r in runs],
             "timesteps": runs[0].timesteps,
             "train_violation_steps": {"total": int(sum(viol)), "per_seed": viol},
@@ -245,6 +254,7 @@ def summarise(results: Sequence[TrainResult], random_eval: EvalResult, random_wa
         "certify": None,
         "correction_penalty": 0.0,
         "observe_correction": False,
+        "filter_weights": None,
         "seeds": [],
         "policy_seed": random_eval.seed,
         "timesteps": 0,
@@ -308,7 +318,10 @@ def write_table(variants: dict[str, dict[str, Any]], settings: dict[str, Any], p
         f"PPO, {settings['timesteps']} env steps per run, seeds {settings['seeds']}; final "
         f"evaluation: {settings['eval_episodes']} episodes per run on seeds "
         f"{settings['eval_seed']}..{settings['eval_seed'] + settings['eval_episodes'] - 1} "
-        "(deterministic policy, pooled over seeds).",
+        "(deterministic policy, pooled over seeds). Shield settings: certificate "
+        f"{'on' if settings['certify'] else 'off'}, FMPC-CBF weights "
+        f"`{settings['filter_weights']}`, correction penalty {settings['correction_penalty']}, "
+        f"correction observed: {'yes' if settings['observe_correction'] else 'no'}.",
         "",
         "| variant | success rate | violation rate | return (mean ± std) | interventions / ep "
         "| steps / ep | train violation steps | env steps/s | wall (s) |",
@@ -362,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         "certify": not args.no_certify,
         "correction_penalty": args.correction_penalty,
         "observe_correction": args.observe_correction,
+        "filter_weights": args.filter_weights,
         "eval_episodes": args.eval_episodes,
         "eval_seed": args.eval_seed,
         "eval_freq": args.eval_freq,

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.config import SHIELDS, VEC_ENVS, TrainConfig
+from agents.config import FILTER_WEIGHTS, SHIELDS, VEC_ENVS, TrainConfig
 from agents.train import train
 
 
@@ -44,6 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=defaults.correction_penalty,
         help="training reward penalty per unit of shield correction",
+    )
+    p.add_argument(
+        "--filter-weights",
+        choices=tuple(FILTER_WEIGHTS),
+        default=defaults.filter_weights,
+        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS): minimal intervention "
+        "or the paper's eta and eps",
     )
     p.add_argument(
         "--observe-correction",
@@ -88,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         certify=not args.no_certify,
         correction_penalty=args.correction_penalty,
         observe_correction=args.observe_correction,
+        filter_weights=args.filter_weights,
         env_config=parse_env_config(args.env_config),
         total_timesteps=args.timesteps,
         seed=args.seed,

@@ -269,6 +269,8 @@ def test_safety_callback_totals_match_schedule() -> None:
         ({"shield": "off", "correction_penalty": 1.0}, ValueError, "correction_penalty"),
         ({"shield": "off", "observe_correction": True}, ValueError, "observe_correction"),
         ({"shield_options": {"horizon": 3}}, ValueError, r"TrainConfig\.shield_options"),
+        ({"filter_weights": "tiny"}, ValueError, r"TrainConfig\.filter_weights"),
+        ({"filter_weights": None}, ValueError, r"TrainConfig\.filter_weights"),
         ({"shield_options": {"margin": -1.0}}, ValueError, "margin"),
         ({"env_config": [("a", 1)]}, TypeError, r"TrainConfig\.env_config"),
         ({"env_config": {"a": object()}}, ValueError, r"TrainConfig\.env_config"),
@@ -350,6 +352,26 @@ def test_env_spec_per_variant() -> None:
         "correction_penalty": 2.0,
     }
     assert env_spec(cfg, evaluation=True)[1]["correction_penalty"] == 0.0
+
+
+def test_env_spec_gives_the_fmpc_filter_its_objective_weights() -> None:
+    # The weights written out: the paper's (Section V) and the minimal-intervention ones.
+    paper = env_spec(TrainConfig(filter_weights="paper"))[1]["filter_options"]
+    assert paper == {"eta": 1e-4, "eps": 2000.0}
+    assert env_spec(TrainConfig())[1]["filter_options"] == {"eta": 1e4, "eps": 10.0}
+    # Explicit filter options win over the named weights and keep their other keys.
+    cfg = TrainConfig(shield_options={"filter_options": {"eta": 5.0, "horizon": 20}})
+    assert env_spec(cfg)[1]["filter_options"] == {"eta": 5.0, "eps": 10.0, "horizon": 20}
+    # ECBF has its own objective: the weights do not reach it.
+    assert "filter_options" not in env_spec(TrainConfig(shield="ecbf"))[1]
+    # And the env a config names really runs its filter with them.
+    env_id, kwargs = env_spec(TrainConfig())
+    env = gym.make(env_id, **kwargs)
+    try:
+        params = env.get_wrapper_attr("shield").filter.params
+        assert (params.eta, params.eps) == (1e4, 10.0)
+    finally:
+        env.close()
 
 
 # ----------------------------------------------------------------------------------------------

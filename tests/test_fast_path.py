@@ -119,13 +119,16 @@ def assert_same_optimum(fast, plain, eps: float = 2000.0, rel: float = DEFAULT_R
     The objective is the small difference of terms of order ``eps xi`` and the input effort
     (together ``objective + 2 eps xi``, hundreds to thousands): solver tolerances act on that
     scale, however small the net objective. ``xi`` lies on a nearly flat trade against input
-    effort, so it is compared to an absolute bound that grows with ``rel``.
+    effort, so it is compared to an absolute bound that grows with ``rel``, and with the
+    objective slack ``rel * scale`` priced at ``eps`` per unit of ``xi`` (with a small ``eps``
+    an objective as accurate as the solver gets still leaves ``xi`` loose).
     """
     assert fast.feasible == plain.feasible, (fast.solver_status, plain.solver_status)
     if plain.feasible:
         scale = abs(plain.objective + 2.0 * eps * plain.xi)  # effort + eps xi, both >= 0
         assert abs(fast.objective - plain.objective) <= 1e-9 + rel * scale
-        assert fast.xi == pytest.approx(plain.xi, abs=max(1e-6, 1e3 * rel))
+        xi_tol = max(1e-6, 1e3 * rel, rel * scale / max(eps, 1e-12))
+        assert fast.xi == pytest.approx(plain.xi, abs=xi_tol)
         assert np.all(fast.u >= MODEL.input_lower) and np.all(fast.u <= MODEL.input_upper)
 
 
@@ -152,6 +155,45 @@ def test_fast_path_matches_plain_path_on_random_scenes(scene, horizon):
         assert_same_optimum(
             fast.filter(x2, u_nom, barriers), plain.filter(x2, u_nom, barriers), rel=TIGHT_REL
         )
+
+
+#: The objective weights agents train with (``agents.config.FILTER_WEIGHTS["minimal"]``),
+#: written out: a heavy nominal term makes a differently conditioned QP.
+MINIMAL = {"eta": 1e4, "eps": 10.0}
+
+
+@HYP
+@given(scene=scenes(), horizon=st.sampled_from([10, 50]))
+def test_fast_path_matches_plain_path_with_minimal_intervention_weights(scene, horizon):
+    """With these weights the cost is strongly convex in the applied input (``eta = 1e4``) and
+    nearly flat in the slack (worth ``eps = 10`` per unit). Tight and default solves of the fast
+    path must apply the plain path's input and never go below its objective by more than the
+    solver's accuracy (that would take a violated constraint). A tight solve also reaches the
+    objective (1e-6 of the term scale, plus a slack loose by up to 1e-2). The default stop is
+    not held to the objective: its relative duality gap acts on the whole objective, which an
+    unreachable nominal (a speed below ``s_min``) fills with a constant ``eta/2 |v_0 - vbar|^2``
+    of order 1e4 to 1e5, and the slack is left up to about 5e-2 loose (measured) while the
+    input agrees to 1e-7."""
+    x, barriers, u_nom = scene
+    plain = FMPCCBF(
+        MODEL, horizon=horizon, backend="qpsolvers", prune=False, solver_options=TIGHT, **MINIMAL
+    )
+    rp = plain.filter(x, u_nom, barriers)
+    event("feasible" if rp.feasible else "infeasible")
+    span = MODEL.input_upper - MODEL.input_lower
+    for options in (TIGHT, None):
+        rf = FMPCCBF(MODEL, horizon=horizon, solver_options=options, **MINIMAL).filter(
+            x, u_nom, barriers
+        )
+        assert rf.feasible == rp.feasible, (rf.solver_status, rp.solver_status)
+        assert np.all(rf.u >= MODEL.input_lower) and np.all(rf.u <= MODEL.input_upper)
+        if not rp.feasible:
+            continue
+        assert np.all(np.abs(rf.u - rp.u) <= 1e-5 * span)
+        accuracy = 1e-6 * abs(rp.objective + 2.0 * MINIMAL["eps"] * rp.xi)
+        assert rp.objective - accuracy <= rf.objective
+        if options is TIGHT:
+            assert rf.objective <= rp.objective + accuracy + MINIMAL["eps"] * 1e-2
 
 
 def test_fast_path_matches_plain_path_along_a_closed_loop_run():

@@ -417,6 +417,23 @@ def test_physical_nominal_maps_through_psi(data, u_nom):
         assert res.objective == pytest.approx(ref["objective"], rel=1e-6, abs=1e-6)
 
 
+def test_minimal_intervention_weights_keep_a_nominal_nothing_threatens():
+    """Driving straight along y = 0 at 6 m/s past a circle of radius 2 at (10, 7) keeps 5 m of
+    clearance (so a filter has nothing to avoid), in an arena whose wall is 60 m away. A filter
+    whose nominal term dominates (eta = 1e4, eps = 10) must pass the nominal input through;
+    the paper's weights (eta = 1e-4, eps = 2000) trade it for slack (math.md 6): they brake to
+    the slowest speed and turn away as hard as allowed."""
+    x = np.array([0.0, 0.0, 0.0, 6.0])
+    scene = [KeepInEllipse([0.0, 0.0], (60.0, 60.0)), Circle([10.0, 7.0], 2.0)]
+    u_nom = np.array([6.0, 0.0])
+    minimal = FMPCCBF(MODEL, eta=1e4, eps=10.0).filter(x, u_nom, scene)
+    paper = FMPCCBF(MODEL).filter(x, u_nom, scene)
+    assert minimal.status is FilterStatus.OPTIMAL and paper.status is FilterStatus.OPTIMAL
+    span = MODEL.input_upper - MODEL.input_lower
+    assert np.all(np.abs(minimal.u - u_nom) <= 1e-3 * span)
+    np.testing.assert_allclose(paper.u, [MODEL.input_lower[0], MODEL.input_lower[1]], atol=1e-3)
+
+
 def test_paper_size_qp_matches_second_solver_and_other_solvers(monkeypatch):
     """N = 50 with a keep-in-like ring of rows plus obstacle rows; piqp, clarabel, ecos agree."""
     x = np.array([5.0, -3.0, 0.3, 7.0])
