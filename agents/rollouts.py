@@ -28,6 +28,8 @@ class EpisodeStats:
         success: the goal was reached.
         ret: undiscounted return.
         interventions, infeasible, backup, uncertified: shield counters (steps).
+        correction: the shield's action corrections ``|a_applied - a_agent|``, summed
+            (action units).
         not_viable: scene changes that left no certified backup circle (env counter).
         min_barrier: the smallest ``info["min_barrier"]`` seen (inf if the env reports none).
         step_ms: wall time of each env step (ms).
@@ -44,6 +46,7 @@ class EpisodeStats:
     infeasible: int = 0
     backup: int = 0
     uncertified: int = 0
+    correction: float = 0.0
     not_viable: int = 0
     min_barrier: float = float("inf")
     step_ms: list[float] = field(default_factory=list)
@@ -68,6 +71,7 @@ class EpisodeStats:
             self.infeasible += int(bool(shield["infeasible"]))
             self.backup += int(bool(shield["backup_used"]))
             self.uncertified += int(not shield["certified"])
+            self.correction += float(shield["correction"])
             self.certified_violation_steps += int(violated and bool(shield["certified"]))
             self.backup_violation_steps += int(violated and bool(shield["backup_used"]))
 

@@ -3,7 +3,9 @@
     python scripts/shield_rollouts.py --episodes 1000 --policy random --shield on --seed 0 --out DIR
 
 Episodes use seeds ``S .. S+N-1`` (the scene and the policy's randomness both come from the
-seed). Writes ``DIR/summary.json``:
+seed). ``--filter-weights`` picks the FMPC-CBF objective weights (the paper's by default, or
+the minimal-intervention ones agents train with; ``agents.config.FILTER_WEIGHTS``).
+Writes ``DIR/summary.json``:
 
 | key                        | meaning                                                     |
 |----------------------------|-------------------------------------------------------------|
@@ -14,6 +16,8 @@ seed). Writes ``DIR/summary.json``:
 | `success_rate`             | fraction of episodes that reached the goal                  |
 | `mean_return`              | mean undiscounted return                                    |
 | `interventions_per_episode`| mean count of steps whose action the shield changed         |
+| `intervention_step_fraction`| those steps over all steps                                 |
+| `correction_per_step`      | mean `|a_applied - a_agent|` (action units)                 |
 | `infeasible_steps`         | steps whose filter QP was not solved (a filter backup used) |
 | `backup_steps`             | steps on which the gatekeeper flew a backup circle          |
 | `backup_step_fraction`     | `backup_steps / steps`                                      |
@@ -32,6 +36,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from agents.config import FILTER_WEIGHTS
 from agents.heuristics import POLICIES, make_policy
 from agents.rollouts import EpisodeStats, run_episode, timing_summary
 from envs.ackermann_env import AckermannBarrierEnv
@@ -45,8 +50,10 @@ def make_env(args: argparse.Namespace):
     env = AckermannBarrierEnv(config={"moving": args.moving, "appear": args.appear})
     if args.shield == "off":
         return env
-    name = "fmpc_cbf" if args.shield == "on" else "ecbf"
-    return FMPCShield(env, filter=name, certify=not args.no_certify)
+    if args.shield == "ecbf":
+        return FMPCShield(env, filter="ecbf", certify=not args.no_certify)
+    weights = FILTER_WEIGHTS[args.filter_weights]
+    return FMPCShield(env, filter="fmpc_cbf", certify=not args.no_certify, filter_options=weights)
 
 
 def _episode(job: tuple[int, argparse.Namespace]) -> EpisodeStats:
@@ -66,6 +73,7 @@ def summarise(episodes: list[EpisodeStats], args: argparse.Namespace) -> dict:
         "policy": args.policy,
         "shield": args.shield,
         "certify": not args.no_certify,
+        "filter_weights": args.filter_weights if args.shield == "on" else None,
         "moving": args.moving,
         "appear": args.appear,
         "seed": args.seed,
@@ -77,6 +85,8 @@ def summarise(episodes: list[EpisodeStats], args: argparse.Namespace) -> dict:
         "success_rate": sum(e.success for e in episodes) / n,
         "mean_return": sum(e.ret for e in episodes) / n,
         "interventions_per_episode": sum(e.interventions for e in episodes) / n,
+        "intervention_step_fraction": sum(e.interventions for e in episodes) / max(steps, 1),
+        "correction_per_step": sum(e.correction for e in episodes) / max(steps, 1),
         "infeasible_steps": sum(e.infeasible for e in episodes),
         "backup_steps": sum(e.backup for e in episodes),
         "backup_step_fraction": sum(e.backup for e in episodes) / max(steps, 1),
@@ -96,6 +106,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--moving", action="store_true", help="barriers move along segments")
     p.add_argument("--appear", action="store_true", help="barriers appear during episodes")
     p.add_argument("--no-certify", action="store_true", help="filter alone, no gatekeeper")
+    p.add_argument(
+        "--filter-weights",
+        choices=tuple(FILTER_WEIGHTS),
+        default="paper",
+        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS)",
+    )
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     args = p.parse_args(argv)
     if args.episodes < 1:
