@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int, real_float
-from fmpc_shield.mpc import MPCParams
+from fmpc_shield.mpc import FILTER_WEIGHTS
 
-__all__ = ["FILTER_WEIGHTS", "SHIELDS", "SHIELD_OPTION_KEYS", "VEC_ENVS", "TrainConfig"]
+__all__ = ["SHIELDS", "SHIELD_OPTION_KEYS", "VEC_ENVS", "TrainConfig"]
 
 #: Shield variants: no shield, the paper's FMPC-CBF filter, the ECBF baseline filter.
 SHIELDS = ("off", "fmpc_cbf", "ecbf")
@@ -29,18 +29,6 @@ SHIELDS = ("off", "fmpc_cbf", "ecbf")
 VEC_ENVS = ("dummy", "subproc")
 #: Keys ``TrainConfig.shield_options`` may hold (passed on to ``FMPCShield``).
 SHIELD_OPTION_KEYS = ("margin", "filter_options")
-#: Objective weights of the FMPC-CBF filter (eq. 11) when it shields a learning agent.
-#: ``paper``: ``eta = 1e-4``, ``eps = 2000`` (Section V, ``MPCParams``' defaults): the slack
-#: reward ``-eps xi`` outweighs the nominal term, so the filter replaces almost every action
-#: with its own clearance-maximising one (a goal-seeking policy is changed on 87% of its steps).
-#: ``minimal``: ``eta = 1e4``, ``eps = 10``: the nominal term dominates, the filter keeps the
-#: agent's input unless a constraint binds (12% of the same policy's steps, most of them the
-#: gatekeeper's backup circles). Safety does not depend on the weights: the constraints and
-#: the certificate are the same.
-FILTER_WEIGHTS: dict[str, dict[str, float]] = {
-    "paper": {"eta": MPCParams.eta, "eps": MPCParams.eps},
-    "minimal": {"eta": 1e4, "eps": 10.0},
-}
 
 
 def _field_name(name: str) -> str:
@@ -101,9 +89,12 @@ class TrainConfig:
         observe_correction: append the shield's last action correction
             ``a_applied - a_agent`` to the observation (``agents.evaluate.CorrectionObservation``;
             needs a shield).
-        filter_weights: the FMPC-CBF objective weights, a key of ``FILTER_WEIGHTS``
-            (``"minimal"``, the default, or ``"paper"``); used only when ``shield`` is
-            ``"fmpc_cbf"``. Keys in ``shield_options["filter_options"]`` override them.
+        filter_weights: the FMPC-CBF objective weights, a key of
+            ``fmpc_shield.mpc.FILTER_WEIGHTS``: ``"minimal"`` (default: the paper's weights
+            make the filter replace most of the agent's actions, and PPO behind it learns
+            little; README, PPO section) or ``"paper"``. Used only when ``shield`` is
+            ``"fmpc_cbf"``; ``eta``/``eps`` in ``shield_options["filter_options"]`` override
+            them.
         shield_options: extra ``FMPCShield`` arguments; keys among ``SHIELD_OPTION_KEYS``
             (``margin``, ``filter_options``).
         env_config: the ``config`` mapping of ``AckermannBarrierEnv`` (empty: its defaults).

@@ -43,7 +43,7 @@ from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from agents.callbacks import EvaluationCallback, RolloutSafety, SafetyCallback, TqdmCallback
-from agents.config import FILTER_WEIGHTS, TrainConfig
+from agents.config import TrainConfig
 from agents.evaluate import EvalResult, make_env
 from fmpc_shield.registration import ENV_ID, SHIELDED_ENV_ID
 
@@ -68,8 +68,7 @@ def env_spec(config: TrainConfig, *, evaluation: bool = False) -> tuple[str, dic
     }
     kwargs.update(config.shield_options)
     if config.shield == "fmpc_cbf":
-        weights = FILTER_WEIGHTS[config.filter_weights]
-        kwargs["filter_options"] = {**weights, **config.shield_options.get("filter_options", {})}
+        kwargs["weights"] = config.filter_weights
     return SHIELDED_ENV_ID, kwargs
 
 

@@ -7,7 +7,8 @@ Public surface:
   ``KeepInEllipsoid``, ``MovingBarrier``;
 * the safe-set approximation: ``approximate_safe_set`` -> ``Polytope``;
 * filters: ``FMPCCBF`` (eq. 11), ``FMPCCLFCBF`` (eq. 12), ``ECBF`` (the baseline), all
-  returning ``FilterResult``; the nominal ``LQRController``;
+  returning ``FilterResult``; their parameters ``MPCParams`` and the named objective weights
+  ``FILTER_WEIGHTS`` (the paper's, or minimal intervention); the nominal ``LQRController``;
 * the backup certificate: ``BackupCircles``, ``Gatekeeper``;
 * the shield: ``Shield`` (no gymnasium) and its wrapper ``FMPCShield``;
 * simulation: ``simulate``, ``paper_scenario``.
@@ -31,7 +32,7 @@ from fmpc_shield.ecbf import ECBF
 from fmpc_shield.flat import Ackermann, FlatSystem, discretize_chain
 from fmpc_shield.interface import ShieldableEnv
 from fmpc_shield.lqr import LQRController, dlqr
-from fmpc_shield.mpc import FMPCCBF, FMPCCLFCBF
+from fmpc_shield.mpc import FILTER_WEIGHTS, FMPCCBF, FMPCCLFCBF, MPCParams
 from fmpc_shield.registration import ENV_ID, SHIELDED_ENV_ID, register_envs
 from fmpc_shield.result import FilterResult, FilterStatus
 from fmpc_shield.safe_set import Polytope, approximate_safe_set
@@ -45,6 +46,7 @@ register_envs()
 __all__ = [
     "ECBF",
     "ENV_ID",
+    "FILTER_WEIGHTS",
     "FMPCCBF",
     "FMPCCLFCBF",
     "SHIELDED_ENV_ID",
@@ -65,6 +67,7 @@ __all__ = [
     "KeepInEllipsoid",
     "KeepOut",
     "LQRController",
+    "MPCParams",
     "MovingBarrier",
     "Polytope",
     "Rollout",

@@ -76,6 +76,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "BACKENDS",
+    "FILTER_WEIGHTS",
     "FMPCCBF",
     "FMPCCLFCBF",
     "ROW_BLOCK",
@@ -149,6 +150,23 @@ class MPCParams:
         object.__setattr__(self, "eta", positive_float(self.eta, "eta"))
         object.__setattr__(self, "xi_max", nonnegative_float(self.xi_max, "xi_max"))
         object.__setattr__(self, "beta", positive_float(self.beta, "beta"))
+
+
+#: Named objective weights of eq. 11 (``eta``, ``eps``), for ``FMPCCBF(**FILTER_WEIGHTS[name])``.
+#:
+#: ``paper``: ``eta = 1e-4``, ``eps = 2000`` (Section V; ``MPCParams``' defaults). The slack
+#: reward ``-eps xi`` outweighs the nominal term, so whenever a row is within a few metres
+#: the filter trades the nominal input for clearance: driving at 6 m/s 5 m past a circle it
+#: brakes to ``s_min`` and turns away as hard as allowed; a goal-seeking policy is changed
+#: on most of its steps.
+#: ``minimal``: ``eta = 1e4``, ``eps = 10``. The nominal term dominates the plan's effort and
+#: the slack, so the filter keeps the nominal input unless a constraint binds (a minimal-
+#: intervention safety filter, what a shield for a learning agent should be). The constraints,
+#: and so the safety argument, are the same for both.
+FILTER_WEIGHTS: dict[str, dict[str, float]] = {
+    "paper": {"eta": MPCParams.eta, "eps": MPCParams.eps},
+    "minimal": {"eta": 1e4, "eps": 10.0},
+}
 
 
 @lru_cache(maxsize=32)

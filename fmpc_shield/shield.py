@@ -26,7 +26,7 @@ from fmpc_shield.backup import BackupCircles, Gatekeeper, GateResult
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.ecbf import ECBF
 from fmpc_shield.flat import Ackermann
-from fmpc_shield.mpc import FMPCCBF
+from fmpc_shield.mpc import FILTER_WEIGHTS, FMPCCBF
 from fmpc_shield.result import FilterResult, FilterStatus
 
 __all__ = ["FILTERS", "Shield", "ShieldResult"]
@@ -79,6 +79,10 @@ class Shield:
         filter: ``"fmpc_cbf"`` (the paper's FMPC-CBF, eq. 11) or ``"ecbf"`` (the baseline).
         certify: run the backup-circle gatekeeper after the filter.
         margin: clearance (m) the backup circles keep from every barrier, ``>= 0``.
+        weights: objective weights of the FMPC-CBF filter, a key of
+            ``fmpc_shield.mpc.FILTER_WEIGHTS``: ``"paper"`` (default) or ``"minimal"``
+            (minimal intervention). ``eta``/``eps`` in ``filter_options`` override them. ECBF
+            has its own objective and takes only ``"paper"``.
         filter_options: keyword arguments for the filter (e.g. ``horizon``, ``beta``, ``solver``).
     """
 
@@ -89,10 +93,18 @@ class Shield:
         filter: str = "fmpc_cbf",
         certify: bool = True,
         margin: float = 0.2,
+        weights: str = "paper",
         filter_options: Mapping[str, Any] | None = None,
     ) -> None:
         if filter not in FILTERS:
             raise ValueError(f"filter must be one of {FILTERS}, got {filter!r}")
+        if not isinstance(weights, str) or weights not in FILTER_WEIGHTS:
+            raise ValueError(f"weights must be one of {tuple(FILTER_WEIGHTS)}, got {weights!r}")
+        if filter == "ecbf" and weights != "paper":
+            raise ValueError(
+                f"weights={weights!r} names FMPC-CBF objective weights; the ecbf filter has "
+                "its own objective and takes only weights='paper'"
+            )
         if not isinstance(certify, bool):
             raise TypeError(f"certify must be a bool, got {certify!r}")
         self.model = model
@@ -100,9 +112,11 @@ class Shield:
         self.filter_name = filter
         self.certify = certify
         self.margin = nonnegative_float(margin, "margin")
+        self.weights = weights
         options = dict(filter_options or {})
         self.backup = BackupCircles(model, margin=self.margin)
         if filter == "fmpc_cbf":
+            options = {**FILTER_WEIGHTS[weights], **options}
             self.filter = FMPCCBF(model, dt=self.dt, backup=self.backup, **options)
         else:
             self.filter = ECBF(model, **options)

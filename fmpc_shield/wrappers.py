@@ -52,6 +52,9 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         certify: run the backup-circle gatekeeper (default). ``False`` runs the filter bare.
         correction_penalty: reward penalty per unit of ``correction`` (default 0), ``>= 0``.
         margin: clearance (m) of the backup circles, ``>= 0``.
+        weights: FMPC-CBF objective weights, ``"paper"`` (default) or ``"minimal"``
+            (minimal intervention, what ``agents`` trains with); see
+            ``fmpc_shield.mpc.FILTER_WEIGHTS``.
         filter_options: keyword arguments for the filter (``horizon``, ``beta``, ``solver``, ...).
     """
 
@@ -62,6 +65,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         certify: bool = True,
         correction_penalty: float = 0.0,
         margin: float = 0.2,
+        weights: str = "paper",
         filter_options: Mapping[str, Any] | None = None,
     ) -> None:
         RecordConstructorArgs.__init__(
@@ -70,6 +74,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             certify=certify,
             correction_penalty=correction_penalty,
             margin=margin,
+            weights=weights,
             filter_options=filter_options,
         )
         gym.Wrapper.__init__(self, env)
@@ -86,6 +91,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             filter=filter,
             certify=certify,
             margin=margin,
+            weights=weights,
             filter_options=filter_options,
         )
         self.last_result: ShieldResult | None = None
@@ -153,6 +159,7 @@ def make_shielded_env(
     certify: bool = True,
     correction_penalty: float = 0.0,
     margin: float = 0.2,
+    weights: str = "paper",
     filter_options: Mapping[str, Any] | None = None,
 ) -> FMPCShield:
     """Entry point of ``fmpc_shield/AckermannBarriersShielded-v0``: the env inside the shield."""
@@ -165,5 +172,6 @@ def make_shielded_env(
         certify=certify,
         correction_penalty=correction_penalty,
         margin=margin,
+        weights=weights,
         filter_options=filter_options,
     )

@@ -48,9 +48,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
-from agents.config import FILTER_WEIGHTS, SHIELDS, TrainConfig
+from agents.config import SHIELDS, TrainConfig
 from agents.evaluate import EvalResult, RandomPolicy, evaluate, make_env
 from agents.train import TrainResult, env_spec, train
+from fmpc_shield.mpc import FILTER_WEIGHTS
 
 RANDOM = "random"
 _EVAL_KEYS = (
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--filter-weights",
         choices=tuple(FILTER_WEIGHTS),
         default=d.filter_weights,
-        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS): minimal intervention "
+        help="FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS): minimal intervention "
         "or the paper's eta and eps",
     )
     p.add_argument("--observe-correction", action="store_true")

@@ -4,7 +4,7 @@
 
 Episodes use seeds ``S .. S+N-1`` (the scene and the policy's randomness both come from the
 seed). ``--filter-weights`` picks the FMPC-CBF objective weights (the paper's by default, or
-the minimal-intervention ones agents train with; ``agents.config.FILTER_WEIGHTS``).
+the minimal-intervention ones agents train with; ``fmpc_shield.mpc.FILTER_WEIGHTS``).
 Writes ``DIR/summary.json``:
 
 | key                        | meaning                                                     |
@@ -36,10 +36,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from agents.config import FILTER_WEIGHTS
 from agents.heuristics import POLICIES, make_policy
 from agents.rollouts import EpisodeStats, run_episode, timing_summary
 from envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.mpc import FILTER_WEIGHTS
 from fmpc_shield.wrappers import FMPCShield
 
 SHIELDS = ("on", "off", "ecbf")
@@ -52,8 +52,7 @@ def make_env(args: argparse.Namespace):
         return env
     if args.shield == "ecbf":
         return FMPCShield(env, filter="ecbf", certify=not args.no_certify)
-    weights = FILTER_WEIGHTS[args.filter_weights]
-    return FMPCShield(env, filter="fmpc_cbf", certify=not args.no_certify, filter_options=weights)
+    return FMPCShield(env, certify=not args.no_certify, weights=args.filter_weights)
 
 
 def _episode(job: tuple[int, argparse.Namespace]) -> EpisodeStats:
@@ -110,7 +109,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--filter-weights",
         choices=tuple(FILTER_WEIGHTS),
         default="paper",
-        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS)",
+        help="FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS)",
     )
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     args = p.parse_args(argv)

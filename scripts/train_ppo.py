@@ -18,8 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.config import FILTER_WEIGHTS, SHIELDS, VEC_ENVS, TrainConfig
+from agents.config import SHIELDS, VEC_ENVS, TrainConfig
 from agents.train import train
+from fmpc_shield.mpc import FILTER_WEIGHTS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--filter-weights",
         choices=tuple(FILTER_WEIGHTS),
         default=defaults.filter_weights,
-        help="FMPC-CBF objective weights (agents.config.FILTER_WEIGHTS): minimal intervention "
+        help="FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS): minimal intervention "
         "or the paper's eta and eps",
     )
     p.add_argument(

@@ -355,23 +355,27 @@ def test_env_spec_per_variant() -> None:
 
 
 def test_env_spec_gives_the_fmpc_filter_its_objective_weights() -> None:
-    # The weights written out: the paper's (Section V) and the minimal-intervention ones.
-    paper = env_spec(TrainConfig(filter_weights="paper"))[1]["filter_options"]
-    assert paper == {"eta": 1e-4, "eps": 2000.0}
-    assert env_spec(TrainConfig())[1]["filter_options"] == {"eta": 1e4, "eps": 10.0}
-    # Explicit filter options win over the named weights and keep their other keys.
-    cfg = TrainConfig(shield_options={"filter_options": {"eta": 5.0, "horizon": 20}})
-    assert env_spec(cfg)[1]["filter_options"] == {"eta": 5.0, "eps": 10.0, "horizon": 20}
+    assert env_spec(TrainConfig())[1]["weights"] == "minimal"
+    assert env_spec(TrainConfig(filter_weights="paper"))[1]["weights"] == "paper"
     # ECBF has its own objective: the weights do not reach it.
-    assert "filter_options" not in env_spec(TrainConfig(shield="ecbf"))[1]
-    # And the env a config names really runs its filter with them.
-    env_id, kwargs = env_spec(TrainConfig())
-    env = gym.make(env_id, **kwargs)
-    try:
-        params = env.get_wrapper_attr("shield").filter.params
-        assert (params.eta, params.eps) == (1e4, 10.0)
-    finally:
-        env.close()
+    assert "weights" not in env_spec(TrainConfig(shield="ecbf"))[1]
+
+    def filter_params(cfg: TrainConfig):
+        env_id, kwargs = env_spec(cfg)
+        env = gym.make(env_id, **kwargs)
+        try:
+            return env.get_wrapper_attr("shield").filter.params
+        finally:
+            env.close()
+
+    # The weights written out: the minimal-intervention ones and the paper's (Section V).
+    assert (filter_params(TrainConfig()).eta, filter_params(TrainConfig()).eps) == (1e4, 10.0)
+    paper = filter_params(TrainConfig(filter_weights="paper"))
+    assert (paper.eta, paper.eps) == (1e-4, 2000.0)
+    # Explicit filter options win over the named weights.
+    cfg = TrainConfig(shield_options={"filter_options": {"eta": 5.0, "horizon": 20}})
+    params = filter_params(cfg)
+    assert (params.eta, params.eps, params.horizon) == (5.0, 10.0, 20)
 
 
 # ----------------------------------------------------------------------------------------------

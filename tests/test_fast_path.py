@@ -157,7 +157,7 @@ def test_fast_path_matches_plain_path_on_random_scenes(scene, horizon):
         )
 
 
-#: The objective weights agents train with (``agents.config.FILTER_WEIGHTS["minimal"]``),
+#: The objective weights agents train with (``fmpc_shield.mpc.FILTER_WEIGHTS["minimal"]``),
 #: written out: a heavy nominal term makes a differently conditioned QP.
 MINIMAL = {"eta": 1e4, "eps": 10.0}
 

@@ -210,3 +210,20 @@ def test_bad_input_is_rejected():
         FMPCShield(AckermannBarrierEnv(), margin=-0.1)
     with pytest.raises(TypeError, match="ShieldableEnv"):
         FMPCShield(gym.make("Pendulum-v1"))
+    with pytest.raises(ValueError, match="weights must be one of"):
+        FMPCShield(AckermannBarrierEnv(), weights="gentle")
+    with pytest.raises(ValueError, match="ecbf filter has its own objective"):
+        FMPCShield(AckermannBarrierEnv(), filter="ecbf", weights="minimal")
+
+
+def test_named_weights_reach_the_filter_and_options_override_them():
+    def params(**kwargs):
+        return FMPCShield(AckermannBarrierEnv(), **kwargs).shield.filter.params
+
+    assert (params().eta, params().eps) == (1e-4, 2000.0)  # the paper's, Section V
+    assert (params(weights="minimal").eta, params(weights="minimal").eps) == (1e4, 10.0)
+    both = params(weights="minimal", filter_options={"eps": 3.0})
+    assert (both.eta, both.eps) == (1e4, 3.0)
+    env = gym.make(SHIELDED_ENV_ID, weights="minimal")
+    assert env.get_wrapper_attr("shield").filter.params.eta == 1e4
+    env.close()
