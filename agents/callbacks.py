@@ -4,7 +4,7 @@
   barrier (``info["cost"] > 0``), the episodes that did, the shield's interventions,
   backup-circle steps, unsolved filter QPs and uncertified states (``info["shield"]``), and
   the episodes that ended and succeeded; it records them under ``safety/`` in SB3's logger
-  (CSV, and TensorBoard when it is installed) and keeps the history for learning curves.
+  (CSV and TensorBoard) and keeps the history for learning curves.
 * ``EvaluationCallback`` evaluates the current policy with ``agents.evaluate.evaluate`` every
   ``eval_freq`` environment steps, on the same episode seeds each time, and records
   ``eval/`` statistics; ``evaluate_now`` runs one more (after training).

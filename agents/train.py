@@ -21,13 +21,11 @@ Output directory ``config.out``:
 | `result.json` | ``TrainResult.to_dict()``: timings, safety totals, curves, eval  |
 | `progress.csv`| SB3's logger: ``rollout/``, ``train/``, ``safety/``, ``eval/``   |
 | `monitor/`    | SB3 ``Monitor`` episode logs, one file per training environment   |
-
-TensorBoard event files are written too when ``tensorboard`` is installed.
+| `events.out.tfevents.*` | the same scalars for TensorBoard (``tensorboard --logdir``) |
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,12 +170,7 @@ class TrainResult:
 
 
 def _logger_formats(verbose: bool) -> list[str]:
-    formats = ["csv"]
-    if importlib.util.find_spec("tensorboard") is not None:
-        formats.append("tensorboard")
-    if verbose:
-        formats.append("stdout")
-    return formats
+    return ["csv", "tensorboard", "stdout"] if verbose else ["csv", "tensorboard"]
 
 
 def train(config: TrainConfig) -> TrainResult:

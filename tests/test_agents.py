@@ -23,6 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from agents import (
     CorrectionObservation,
@@ -432,6 +433,13 @@ def test_train_reproducible_schedule_and_load(tmp_path: Path) -> None:
     assert {"safety/cumulative_violation_steps", "eval/return_mean", "eval/success_rate"} <= set(
         header
     )
+    # TensorBoard gets the same safety and evaluation scalars as the CSV.
+    events = EventAccumulator(str(a.config.out))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {"safety/cumulative_violation_steps", "eval/success_rate"} <= scalars
+    logged = [e.value for e in events.Scalars("safety/cumulative_violation_steps")]
+    assert logged[-1] == a.train_violation_steps
     with pytest.raises(FileNotFoundError, match="path"):
         load(tmp_path / "missing")
     with pytest.raises(TypeError, match="TrainConfig"):
