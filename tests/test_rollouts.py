@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _script(name: str):
     spec = importlib.util.spec_from_file_location(f"_rollouts_test_{name}", ROOT / "scripts" / name)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -76,3 +78,37 @@ def test_stress_script_small_run(tmp_path: Path) -> None:
     assert sum(b["steps"] for b in summary["by_scene"].values()) == summary["steps"]
     assert sum(b["steps"] for b in summary["by_policy"].values()) == summary["steps"]
     assert json.loads((tmp_path / "summary.json").read_text())["steps"] == summary["steps"]
+
+
+def _summary(variant: str, success: list[float], **extra) -> dict:
+    ev = {
+        "success_rate": sum(success) / len(success),
+        "success_rate_per_seed": success,
+        "violation_rate": 0.0,
+        "return_mean": 1.0,
+        "return_std": 0.5,
+        "interventions_per_episode": 12.0,
+    }
+    data = {"shield": variant, "certify": True, "seeds": list(range(len(success)))}
+    data |= {"timesteps": 2048, "train_violation_steps": {"total": 0}, "eval": ev} | extra
+    return {"settings": {}, "variants": {variant: data}}
+
+
+def test_collect_comparisons_tables_and_plots_named_variants(tmp_path: Path) -> None:
+    script = _script("collect_comparisons.py")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    minimal = _summary("fmpc_cbf", [0.8, 0.6], filter_weights="minimal", correction_penalty=0.1)
+    (tmp_path / "a" / "summary.json").write_text(json.dumps(minimal))
+    (tmp_path / "b" / "summary.json").write_text(json.dumps(_summary("off", [0.5])))
+    out = tmp_path / "out"
+    argv = ["--out", str(out), "--entry", "ours", str(tmp_path / "a"), "fmpc_cbf"]
+    assert script.main([*argv, "--entry", "bare", str(tmp_path / "b"), "off"]) == 0
+    rows = (out / "table.md").read_text().splitlines()
+    assert rows[2].startswith("| ours | fmpc_cbf, certificate, weights minimal, penalty 0.1 | 2 ")
+    assert "| 0.70 | 0.8, 0.6 |" in rows[2]
+    assert rows[3].startswith("| bare | - | 1 ")
+    assert (out / "summary.png").stat().st_size > 0
+    # A variant the summary does not hold, or a directory without one, is named in the error.
+    assert script.main([*argv[:2], "--entry", "x", str(tmp_path / "a"), "ecbf"]) == 2
+    assert script.main([*argv[:2], "--entry", "y", str(tmp_path / "nothing"), "off"]) == 2
