@@ -1,15 +1,15 @@
 """PPO agents with and without the FMPC-CBF shield (stable-baselines3).
 
 ``TrainConfig`` describes a run, ``train`` runs it (``TrainResult``), ``load`` reads the saved
-model back, and ``evaluate`` scores any policy on fixed episode seeds (``EvalResult``);
-``RandomPolicy`` is the uniform reference. See ``scripts/train_ppo.py`` and
-``scripts/compare_shield.py`` for the command lines.
+model back and ``load_result`` its ``TrainResult``, and ``evaluate`` scores any policy on
+fixed episode seeds (``EvalResult``); ``RandomPolicy`` is the uniform reference. See
+``scripts/train_ppo.py`` and ``scripts/compare_shield.py`` for the command lines.
 """
 
 from agents.callbacks import EvaluationCallback, RolloutSafety, SafetyCallback, TqdmCallback
 from agents.config import SHIELDS, VEC_ENVS, TrainConfig
 from agents.evaluate import CorrectionObservation, EvalResult, RandomPolicy, evaluate, make_env
-from agents.train import LearningCurves, TrainResult, env_spec, load, train
+from agents.train import LearningCurves, TrainResult, env_spec, load, load_result, train
 
 __all__ = [
     "SHIELDS",
@@ -27,6 +27,7 @@ __all__ = [
     "env_spec",
     "evaluate",
     "load",
+    "load_result",
     "make_env",
     "train",
 ]

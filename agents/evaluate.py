@@ -268,6 +268,16 @@ class EvalResult:
         data["min_barrier"] = [None if np.isnan(v) else v for v in self.min_barrier]
         return {**self.summary(), "per_episode": data}
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> EvalResult:
+        """Inverse of ``to_dict`` (reads its ``per_episode`` part)."""
+        per = dict(data["per_episode"])
+        per["min_barrier"] = [float("nan") if v is None else v for v in per["min_barrier"]]
+        return cls(
+            seed=int(per.pop("seed")),
+            **{name: tuple(per[name]) for name in cls.__dataclass_fields__ if name != "seed"},
+        )
+
 
 def evaluate(
     model: Policy,

@@ -27,6 +27,7 @@ Output directory ``config.out``:
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from time import perf_counter
@@ -45,7 +46,7 @@ from agents.config import TrainConfig
 from agents.evaluate import EvalResult, make_env
 from fmpc_shield.registration import ENV_ID, SHIELDED_ENV_ID
 
-__all__ = ["LearningCurves", "TrainResult", "env_spec", "load", "train"]
+__all__ = ["LearningCurves", "TrainResult", "env_spec", "load", "load_result", "train"]
 
 
 def env_spec(config: TrainConfig, *, evaluation: bool = False) -> tuple[str, dict[str, Any]]:
@@ -117,6 +118,11 @@ class LearningCurves:
     def to_dict(self) -> dict[str, list[float] | list[int]]:
         return {name: list(getattr(self, name)) for name in self.__dataclass_fields__}
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> LearningCurves:
+        """Inverse of ``to_dict``."""
+        return cls(**{name: tuple(data[name]) for name in cls.__dataclass_fields__})
+
 
 @dataclass(frozen=True)
 class TrainResult:
@@ -167,6 +173,17 @@ class TrainResult:
         data["final_eval"] = self.final_eval.to_dict()
         data["curves"] = self.curves.to_dict()
         return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainResult:
+        """Inverse of ``to_dict``."""
+        nested = ("config", "final_eval", "curves")
+        return cls(
+            config=TrainConfig.from_dict(data["config"]),
+            final_eval=EvalResult.from_dict(data["final_eval"]),
+            curves=LearningCurves.from_dict(data["curves"]),
+            **{name: data[name] for name in cls.__dataclass_fields__ if name not in nested},
+        )
 
 
 def _logger_formats(verbose: bool) -> list[str]:
@@ -274,6 +291,17 @@ def train(config: TrainConfig) -> TrainResult:
     )
     result_path.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
     return result
+
+
+def load_result(path: str | Path) -> TrainResult:
+    """The ``TrainResult`` a finished run saved: ``path`` is its output directory or
+    ``result.json``."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "result.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"path must be a training output directory or result.json: {path}")
+    return TrainResult.from_dict(json.loads(path.read_text()))
 
 
 def load(path: str | Path) -> PPO:

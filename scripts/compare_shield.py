@@ -25,6 +25,11 @@ Writes in ``--out``:
   violations against environment steps; line = mean over seeds, band = min..max.
 * ``table.md``: the summary as a Markdown table.
 * ``<variant>/seed_<s>/``: each run's output (``agents.train``).
+
+``--resume`` reads back the runs under ``--out`` that finished with the same config (their
+``result.json``) and trains only the others, so an interrupted comparison, or one given more
+seeds, loses nothing; ``settings.resumed_runs`` counts them and ``settings.total_wall_s`` is
+this invocation's time (each variant's ``wall_s`` still sums its runs' own).
 """
 
 from __future__ import annotations
@@ -50,7 +55,7 @@ from tqdm.auto import tqdm
 
 from agents.config import SHIELDS, TrainConfig
 from agents.evaluate import EvalResult, RandomPolicy, evaluate, make_env
-from agents.train import TrainResult, env_spec, train
+from agents.train import TrainResult, env_spec, load_result, train
 from fmpc_shield.mpc import FILTER_WEIGHTS
 
 RANDOM = "random"
@@ -108,6 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-seed", type=int, default=d.eval_seed)
     p.add_argument("--env-config", type=str, default=None, help="JSON object or JSON file")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse runs under --out that finished with the same config (train the rest)",
+    )
     return p
 
 
@@ -167,16 +177,50 @@ def make_configs(args: argparse.Namespace) -> list[TrainConfig]:
     return configs
 
 
-def run_all(configs: Sequence[TrainConfig], jobs: int, progress: bool) -> list[TrainResult]:
-    """Train every config; ``jobs > 1`` uses that many forkserver worker processes."""
-    if jobs == 1:
-        return [train(c) for c in configs]
-    context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        iterator = pool.map(train, configs)
-        if progress:
-            iterator = tqdm(iterator, total=len(configs), desc="runs", unit="run")
-        return list(iterator)
+def _same_run(a: TrainConfig, b: TrainConfig) -> bool:
+    """Configs that train the same model (display-only fields aside)."""
+    display = {"progress_bar": False, "verbose": False}
+    return a.replace(**display) == b.replace(**display)
+
+
+def finished_run(config: TrainConfig) -> TrainResult | None:
+    """The saved result of ``config``'s run if it finished before, else None.
+
+    Raises ValueError when ``config.out`` holds a finished run of a different config (resuming
+    into it would mix two experiments).
+    """
+    path = Path(config.out) / "result.json"
+    if not path.is_file():
+        return None
+    result = load_result(path)
+    if not _same_run(result.config, config):
+        raise ValueError(
+            f"--resume: {path} is a finished run of a different config; use another --out "
+            "or remove it"
+        )
+    return result
+
+
+def run_all(
+    configs: Sequence[TrainConfig], jobs: int, progress: bool, resume: bool = False
+) -> list[TrainResult]:
+    """Train every config (``resume``: only those without a finished run of the same config);
+    ``jobs > 1`` uses that many forkserver worker processes. Results in ``configs`` order."""
+    done = {i: r for i, c in enumerate(configs) if resume and (r := finished_run(c)) is not None}
+    todo = [c for i, c in enumerate(configs) if i not in done]
+    if done:
+        print(f"resuming: {len(done)} of {len(configs)} runs finished before", file=sys.stderr)
+    if jobs == 1 or len(todo) <= 1:
+        fresh = [train(c) for c in todo]
+    else:
+        context = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+            iterator = pool.map(train, todo)
+            if progress:
+                iterator = tqdm(iterator, total=len(todo), desc="runs", unit="run")
+            fresh = list(iterator)
+    trained = iter(fresh)
+    return [done[i] if i in done else next(trained) for i in range(len(configs))]
 
 
 def _spread(series: list[Sequence[float]], x_list: list[Sequence[float]]) -> tuple[np.ndarray, ...]:
@@ -348,8 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     configs = make_configs(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    resumed = sum(finished_run(c) is not None for c in configs) if args.resume else 0
     start = perf_counter()
-    results = run_all(configs, args.jobs, progress=not args.no_progress)
+    results = run_all(configs, args.jobs, progress=not args.no_progress, resume=args.resume)
 
     reference = configs[0].replace(shield="off", correction_penalty=0.0, observe_correction=False)
     random_id, random_kwargs = env_spec(reference, evaluation=True)
@@ -377,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         "correction_penalty": args.correction_penalty,
         "observe_correction": args.observe_correction,
         "filter_weights": args.filter_weights,
+        "resumed_runs": resumed,
         "eval_episodes": args.eval_episodes,
         "eval_seed": args.eval_seed,
         "eval_freq": args.eval_freq,

@@ -33,6 +33,7 @@ from agents import (
     env_spec,
     evaluate,
     load,
+    load_result,
     make_env,
     train,
 )
@@ -601,3 +602,41 @@ def test_compare_shield_parallel_jobs(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="--variants"):
         script.main(["--out", str(tmp_path), "--variants", "off,sac"])
+
+
+def test_train_result_round_trips_through_result_json(tmp_path: Path) -> None:
+    result = train(_small(tmp_path, total_timesteps=128, n_steps=128, eval_freq=0))
+    again = load_result(tmp_path)
+    assert again.to_dict() == result.to_dict()
+    assert again.final_eval.returns == result.final_eval.returns
+    with pytest.raises(FileNotFoundError, match=r"result\.json"):
+        load_result(tmp_path / "missing")
+
+
+def test_compare_shield_resume_reuses_finished_runs_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    script = _script("compare_shield.py")
+    argv = ["--timesteps", "128", "--out", str(tmp_path), "--variants", "off"]
+    argv += ["--n-steps", "128", "--n-epochs", "1", "--eval-freq", "0", "--eval-episodes", "1"]
+    argv += ["--no-progress"]
+    assert script.main([*argv, "--seeds", "1"]) == 0
+    first = json.loads((tmp_path / "summary.json").read_text())["variants"]["off"]
+    trained: list[int] = []
+    real_train = script.train
+
+    def counting_train(config: TrainConfig):
+        trained.append(config.seed)
+        return real_train(config)
+
+    monkeypatch.setattr(script, "train", counting_train)
+    # Two seeds with --resume: seed 0 is read back, only seed 1 trains.
+    assert script.main([*argv, "--seeds", "2", "--resume"]) == 0
+    assert trained == [1]
+    both = json.loads((tmp_path / "summary.json").read_text())["variants"]["off"]
+    assert both["eval"]["return_mean_per_seed"][0] == first["eval"]["return_mean_per_seed"][0]
+    assert json.loads((tmp_path / "summary.json").read_text())["settings"]["resumed_runs"] == 1
+    # A finished run of another config under the same --out is an error, not a silent reuse.
+    other = [a if a != "128" else "256" for a in argv]
+    with pytest.raises(ValueError, match="different config"):
+        script.main([*other, "--seeds", "1", "--resume"])
