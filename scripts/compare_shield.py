@@ -53,10 +53,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
+from agents.cli import (
+    add_env_config_argument,
+    add_eval_arguments,
+    add_ppo_arguments,
+    add_shield_arguments,
+    config_fields,
+)
 from agents.config import SHIELDS, TrainConfig
 from agents.evaluate import EvalResult, RandomPolicy, evaluate, make_env
 from agents.train import TrainResult, env_spec, load_result, train
-from fmpc_shield.mpc import FILTER_WEIGHTS
 
 RANDOM = "random"
 _EVAL_KEYS = (
@@ -95,29 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="runs in parallel processes (the machine has 2 cores: use at most 2 with n-envs 1)",
     )
-    p.add_argument("--no-certify", action="store_true", help="shields without the gatekeeper")
-    p.add_argument("--correction-penalty", type=float, default=d.correction_penalty)
-    p.add_argument(
-        "--filter-weights",
-        choices=tuple(FILTER_WEIGHTS),
-        default=d.filter_weights,
-        help="FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS): minimal intervention "
-        "or the paper's eta and eps",
-    )
-    p.add_argument("--observe-correction", action="store_true")
-    p.add_argument("--n-steps", type=int, default=d.n_steps, help="PPO rollout length")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="PPO minibatch")
-    p.add_argument("--n-epochs", type=int, default=d.n_epochs, help="PPO epochs")
-    p.add_argument("--eval-freq", type=int, default=d.eval_freq, help="0: only at the end")
-    p.add_argument("--eval-episodes", type=int, default=d.n_eval_episodes)
-    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
-    p.add_argument("--env-config", type=str, default=None, help="JSON object or JSON file")
+    add_env_config_argument(p)
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
         "--resume",
         action="store_true",
         help="reuse runs under --out that finished with the same config (train the rest)",
     )
+    add_shield_arguments(p)
+    add_ppo_arguments(p)
+    add_eval_arguments(p)
     return p
 
 
@@ -131,16 +124,6 @@ def parse_variants(text: str) -> list[str]:
     return variants
 
 
-def parse_env_config(text: str | None) -> dict[str, Any]:
-    if text is None:
-        return {}
-    path = Path(text)
-    data = json.loads(path.read_text()) if path.is_file() else json.loads(text)
-    if not isinstance(data, dict):
-        raise ValueError(f"--env-config must be a JSON object, got {type(data).__name__}")
-    return data
-
-
 def make_configs(args: argparse.Namespace) -> list[TrainConfig]:
     """One ``TrainConfig`` per (variant, seed), all on the same budget and eval episodes."""
     if args.seeds < 1:
@@ -148,30 +131,24 @@ def make_configs(args: argparse.Namespace) -> list[TrainConfig]:
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out)
-    env_config = parse_env_config(args.env_config)
+    shared = config_fields(args)
     configs = []
     for variant in parse_variants(args.variants):
         shielded = variant != "off"
         for seed in range(args.first_seed, args.first_seed + args.seeds):
+            fields = shared | {
+                "correction_penalty": shared["correction_penalty"] if shielded else 0.0,
+                "observe_correction": shared["observe_correction"] and shielded,
+            }
             configs.append(
                 TrainConfig(
                     shield=variant,
-                    certify=not args.no_certify,
-                    correction_penalty=args.correction_penalty if shielded else 0.0,
-                    observe_correction=args.observe_correction and shielded,
-                    filter_weights=args.filter_weights,
-                    env_config=env_config,
                     total_timesteps=args.timesteps,
                     seed=seed,
                     n_envs=args.n_envs,
-                    n_steps=args.n_steps,
-                    batch_size=args.batch_size,
-                    n_epochs=args.n_epochs,
-                    eval_freq=args.eval_freq,
-                    n_eval_episodes=args.eval_episodes,
-                    eval_seed=args.eval_seed,
                     out=str(out / variant / f"seed_{seed}"),
                     progress_bar=args.jobs == 1 and not args.no_progress,
+                    **fields,
                 )
             )
     return configs
@@ -433,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             "n_epochs": configs[0].n_epochs,
             "learning_rate": configs[0].learning_rate,
             "gamma": configs[0].gamma,
+            "ent_coef": configs[0].ent_coef,
             "net_arch": list(configs[0].net_arch),
         },
     }

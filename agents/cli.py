@@ -1,0 +1,117 @@
+"""Command-line options shared by ``scripts/train_ppo.py`` and ``scripts/compare_shield.py``.
+
+Each ``add_*`` function adds one group of options whose defaults are ``TrainConfig``'s;
+``config_fields(args)`` maps them back to ``TrainConfig`` field names, so both scripts build
+their configs from the same parsing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from agents.config import TrainConfig
+from fmpc_shield.mpc import FILTER_WEIGHTS
+
+__all__ = [
+    "add_env_config_argument",
+    "add_eval_arguments",
+    "add_ppo_arguments",
+    "add_shield_arguments",
+    "config_fields",
+    "parse_env_config",
+]
+
+_DEFAULTS = TrainConfig()
+
+
+def add_shield_arguments(p: argparse.ArgumentParser) -> None:
+    """Certificate, FMPC-CBF weights, correction penalty and correction observation."""
+    g = p.add_argument_group("shield")
+    g.add_argument(
+        "--no-certify",
+        action="store_true",
+        help="run the filter without the backup-circle gatekeeper",
+    )
+    g.add_argument(
+        "--filter-weights",
+        choices=tuple(FILTER_WEIGHTS),
+        default=_DEFAULTS.filter_weights,
+        help="FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS): minimal intervention "
+        "or the paper's eta and eps",
+    )
+    g.add_argument(
+        "--correction-penalty",
+        type=float,
+        default=_DEFAULTS.correction_penalty,
+        help="training reward penalty per unit of shield correction",
+    )
+    g.add_argument(
+        "--observe-correction",
+        action="store_true",
+        help="append the shield's last action correction to the observation",
+    )
+
+
+def add_ppo_arguments(p: argparse.ArgumentParser) -> None:
+    """PPO's rollout length, minibatch, epochs, learning rate, discount and entropy bonus."""
+    g = p.add_argument_group("PPO")
+    g.add_argument("--n-steps", type=int, default=_DEFAULTS.n_steps, help="PPO rollout length")
+    g.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size, help="PPO minibatch")
+    g.add_argument("--n-epochs", type=int, default=_DEFAULTS.n_epochs, help="PPO epochs")
+    g.add_argument("--learning-rate", type=float, default=_DEFAULTS.learning_rate)
+    g.add_argument("--gamma", type=float, default=_DEFAULTS.gamma)
+    g.add_argument("--ent-coef", type=float, default=_DEFAULTS.ent_coef)
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    """How often and on which episodes the policy is evaluated."""
+    g = p.add_argument_group("evaluation")
+    g.add_argument(
+        "--eval-freq", type=int, default=_DEFAULTS.eval_freq, help="env steps; 0: only at the end"
+    )
+    g.add_argument("--eval-episodes", type=int, default=_DEFAULTS.n_eval_episodes)
+    g.add_argument("--eval-seed", type=int, default=_DEFAULTS.eval_seed)
+
+
+def add_env_config_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--env-config",
+        type=str,
+        default=None,
+        help="JSON object (or path to a JSON file) for the environment's config",
+    )
+
+
+def parse_env_config(text: str | None) -> dict[str, Any]:
+    """``--env-config``: inline JSON or a path to a JSON file holding an object."""
+    if text is None:
+        return {}
+    path = Path(text)
+    data = json.loads(path.read_text()) if path.is_file() else json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"--env-config must be a JSON object, got {type(data).__name__}")
+    return data
+
+
+def config_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``TrainConfig`` fields the shared options set (shield options as given: a caller
+    training an unshielded variant resets ``correction_penalty`` and ``observe_correction``)."""
+    return {
+        "certify": not args.no_certify,
+        "filter_weights": args.filter_weights,
+        "correction_penalty": args.correction_penalty,
+        "observe_correction": args.observe_correction,
+        "n_steps": args.n_steps,
+        "batch_size": args.batch_size,
+        "n_epochs": args.n_epochs,
+        "learning_rate": args.learning_rate,
+        "gamma": args.gamma,
+        "ent_coef": args.ent_coef,
+        "eval_freq": args.eval_freq,
+        "n_eval_episodes": args.eval_episodes,
+        "eval_seed": args.eval_seed,
+        "env_config": parse_env_config(args.env_config),
+    }
