@@ -8,10 +8,10 @@ reference row ``random``. Example::
     .venv/bin/python scripts/compare_shield.py --timesteps 100000 --seeds 2 --jobs 2 \\
         --out runs/compare
 
-Budget: training throughput measured in 1-2k-step smoke runs on this 2-core machine (shared,
-PPO with ``n_steps`` 256-512) was about 60-80 env steps/s with ``fmpc_cbf`` (the shield step
-is about 13 ms), 200-260 with ``ecbf`` and 400-700 unshielded; each evaluation adds
-``eval_episodes`` episodes of up to 500 steps at the same per-step cost.
+Budget (measured here, 2-core machine, two runs at a time, PPO defaults): about 770 env
+steps/s unshielded, 120-170 with either shield (a shielded step is 3-7 ms of filter, QP and
+certificate); each evaluation adds ``eval_episodes`` episodes of up to 500 steps at the same
+per-step cost. 120k steps x 3 seeds x 3 variants take about 50 minutes with ``--jobs 2``.
 
 Writes in ``--out``:
 
