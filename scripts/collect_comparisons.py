@@ -59,6 +59,7 @@ def _describe(entry: Entry) -> str:
         return "-"
     parts = [d["shield"], "certificate" if d.get("certify") else "no certificate"]
     if d["shield"] == "fmpc_cbf":
+        # Summaries written before the weights were an option ran the paper's.
         parts.append(f"weights {d.get('filter_weights') or 'paper'}")
     if d.get("correction_penalty"):
         parts.append(f"penalty {d['correction_penalty']:g}")
