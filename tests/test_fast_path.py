@@ -172,8 +172,11 @@ def test_fast_path_matches_plain_path_with_minimal_intervention_weights(scene, h
     objective (1e-6 of the term scale, plus a slack loose by up to 1e-2). The default stop is
     not held to the objective: its relative duality gap acts on the whole objective, which an
     unreachable nominal (a speed below ``s_min``) fills with a constant ``eta/2 |v_0 - vbar|^2``
-    of order 1e4 to 1e5, and the slack is left up to about 5e-2 loose (measured) while the
-    input agrees to 1e-7."""
+    of order 1e4 to 1e5, and the slack is left up to about 5e-2 loose (measured). The input
+    agrees to 1e-5 of its range for tight solves and 1e-3 at the default stop: a nominal exactly
+    on an input bound makes that bound weakly active (zero multiplier), which an interior-point
+    method approaches only as the square root of its tolerance (measured: 1.9e-4 of the range
+    at eps_abs = 1e-6)."""
     x, barriers, u_nom = scene
     plain = FMPCCBF(
         MODEL, horizon=horizon, backend="qpsolvers", prune=False, solver_options=TIGHT, **MINIMAL
@@ -181,7 +184,7 @@ def test_fast_path_matches_plain_path_with_minimal_intervention_weights(scene, h
     rp = plain.filter(x, u_nom, barriers)
     event("feasible" if rp.feasible else "infeasible")
     span = MODEL.input_upper - MODEL.input_lower
-    for options in (TIGHT, None):
+    for options, u_tol in ((TIGHT, 1e-5), (None, 1e-3)):
         rf = FMPCCBF(MODEL, horizon=horizon, solver_options=options, **MINIMAL).filter(
             x, u_nom, barriers
         )
@@ -189,7 +192,7 @@ def test_fast_path_matches_plain_path_with_minimal_intervention_weights(scene, h
         assert np.all(rf.u >= MODEL.input_lower) and np.all(rf.u <= MODEL.input_upper)
         if not rp.feasible:
             continue
-        assert np.all(np.abs(rf.u - rp.u) <= 1e-5 * span)
+        assert np.all(np.abs(rf.u - rp.u) <= u_tol * span)
         accuracy = 1e-6 * abs(rp.objective + 2.0 * MINIMAL["eps"] * rp.xi)
         assert rp.objective - accuracy <= rf.objective
         if options is TIGHT:
