@@ -38,7 +38,7 @@ import argparse
 import json
 import multiprocessing
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from time import perf_counter
@@ -178,12 +178,20 @@ def finished_run(config: TrainConfig) -> TrainResult | None:
     return result
 
 
+def finished_runs(configs: Sequence[TrainConfig]) -> dict[int, TrainResult]:
+    """``{index: saved result}`` of the configs whose runs finished before (``finished_run``)."""
+    return {i: r for i, c in enumerate(configs) if (r := finished_run(c)) is not None}
+
+
 def run_all(
-    configs: Sequence[TrainConfig], jobs: int, progress: bool, resume: bool = False
+    configs: Sequence[TrainConfig],
+    jobs: int,
+    progress: bool,
+    done: Mapping[int, TrainResult] | None = None,
 ) -> list[TrainResult]:
-    """Train every config (``resume``: only those without a finished run of the same config);
+    """Train every config except those ``done`` holds (index -> result read back);
     ``jobs > 1`` uses that many forkserver worker processes. Results in ``configs`` order."""
-    done = {i: r for i, c in enumerate(configs) if resume and (r := finished_run(c)) is not None}
+    done = dict(done or {})
     todo = [c for i, c in enumerate(configs) if i not in done]
     if done:
         print(f"resuming: {len(done)} of {len(configs)} runs finished before", file=sys.stderr)
@@ -369,9 +377,9 @@ def main(argv: list[str] | None = None) -> int:
     configs = make_configs(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    resumed = sum(finished_run(c) is not None for c in configs) if args.resume else 0
+    done = finished_runs(configs) if args.resume else {}
     start = perf_counter()
-    results = run_all(configs, args.jobs, progress=not args.no_progress, resume=args.resume)
+    results = run_all(configs, args.jobs, progress=not args.no_progress, done=done)
 
     reference = configs[0].replace(shield="off", correction_penalty=0.0, observe_correction=False)
     random_id, random_kwargs = env_spec(reference, evaluation=True)
@@ -399,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         "correction_penalty": args.correction_penalty,
         "observe_correction": args.observe_correction,
         "filter_weights": args.filter_weights,
-        "resumed_runs": resumed,
+        "resumed_runs": len(done),
         "eval_episodes": args.eval_episodes,
         "eval_seed": args.eval_seed,
         "eval_freq": args.eval_freq,
