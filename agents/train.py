@@ -293,22 +293,23 @@ def train(config: TrainConfig) -> TrainResult:
     return result
 
 
+def _run_file(path: str | Path, name: str, what: str) -> Path:
+    """``path`` itself, or ``path / name`` when ``path`` is a training output directory."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / name
+    if not path.is_file():
+        raise FileNotFoundError(f"path must be a training output directory or {what}: {path}")
+    return path
+
+
 def load_result(path: str | Path) -> TrainResult:
     """The ``TrainResult`` a finished run saved: ``path`` is its output directory or
     ``result.json``."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "result.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"path must be a training output directory or result.json: {path}")
+    path = _run_file(path, "result.json", "result.json")
     return TrainResult.from_dict(json.loads(path.read_text()))
 
 
 def load(path: str | Path) -> PPO:
     """Load a model saved by ``train``: ``path`` is its output directory or ``model.zip``."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "model.zip"
-    if not path.is_file():
-        raise FileNotFoundError(f"path must be a training output directory or a model .zip: {path}")
-    return PPO.load(path, device="cpu")
+    return PPO.load(_run_file(path, "model.zip", "a model .zip"), device="cpu")
