@@ -122,6 +122,18 @@ def random_states(rng: np.random.Generator, scene: list[Barrier], n: int) -> np.
     return np.column_stack([p, rng.uniform(-np.pi, np.pi, n), rng.uniform(3.0, 12.0, n)])
 
 
+def certified_start(
+    rng: np.random.Generator, scene: list[Barrier], backup: BackupCircles, tries: int
+) -> np.ndarray | None:
+    """The first of up to ``tries`` random states (``random_states``, one at a time) that has a
+    certified backup circle in ``scene``; None if none has."""
+    for _ in range(tries):
+        x = random_states(rng, scene, 1)[0]
+        if backup.certify(x, scene).any():
+            return x
+    return None
+
+
 def fly(backup: BackupCircles, x0: np.ndarray, options: np.ndarray, speeds: np.ndarray):
     """Fly each state's option with ``command`` for a full lap and a bit (RK4, ``dt = 0.05``);
     returns positions ``(steps + 1, n, 2)``."""
@@ -575,11 +587,8 @@ def test_gatekeeper_random_candidates_never_violate(seed):
     rng = np.random.default_rng(seed)
     scene = random_scene(rng)
     backup = BackupCircles(MODEL)
-    for _ in range(200):
-        x = random_states(rng, scene, 1)[0]
-        if backup.certify(x, scene).any():
-            break
-    else:
+    x = certified_start(rng, scene, backup, 200)
+    if x is None:
         pytest.skip("no certified start found")
     gate = Gatekeeper(MODEL, backup, DT)
     lo, hi = MODEL.input_lower, MODEL.input_upper
@@ -777,10 +786,8 @@ def test_memoised_gatekeeper_equals_unmemoised_over_a_closed_loop(seed, monkeypa
     rng = np.random.default_rng(seed)
     scene = random_scene(rng)
     backup = BackupCircles(MODEL)
-    for _ in range(500):
-        x0 = random_states(rng, scene, 1)[0]
-        if backup.certify(x0, scene).any():
-            break
+    x0 = certified_start(rng, scene, backup, 500)
+    assert x0 is not None, "no certified start found"
     lo, hi = MODEL.input_lower, MODEL.input_upper
     candidates = rng.uniform(lo - [2.0, 0.05], hi + [2.0, 0.05], (250, 2))
     scenes = [copied(scene) if k % 2 else scene for k in range(250)]
