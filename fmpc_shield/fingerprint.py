@@ -24,16 +24,15 @@ import numpy as np
 from fmpc_shield.barriers import Capsule, Circle, Ellipse, KeepInEllipse, KeepInEllipsoid
 from fmpc_shield.barriers3d import Ellipsoid, KeepInBox, Sphere
 
-__all__ = ["BarrierKey", "SceneKey", "barrier_key", "scene_key"]
+__all__ = ["BarrierKey", "barrier_key"]
 
 #: Barrier types that ``barrier_key`` fingerprints (exact types, not subclasses).
 _FINGERPRINTED = frozenset(
     {Circle, Ellipse, Capsule, KeepInEllipse, KeepInEllipsoid, Sphere, Ellipsoid, KeepInBox}
 )
 
-#: A barrier's fingerprint (``barrier_key``) and a barrier list's (``scene_key``).
+#: A barrier's fingerprint (``barrier_key``).
 BarrierKey = tuple[object, ...]
-SceneKey = tuple[BarrierKey, ...]
 
 
 def barrier_key(barrier: object) -> BarrierKey | None:
@@ -62,17 +61,3 @@ def barrier_key(barrier: object) -> BarrierKey | None:
         else:
             return None
     return tuple(key)
-
-
-def scene_key(barriers: object) -> SceneKey | None:
-    """Fingerprint of a barrier list (``barrier_key`` of each, in order), or None when any
-    barrier cannot be fingerprinted or ``barriers`` is not a ``tuple`` or ``list``."""
-    if type(barriers) is not tuple and type(barriers) is not list:
-        return None
-    keys = []
-    for barrier in barriers:
-        key = barrier_key(barrier)
-        if key is None:
-            return None
-        keys.append(key)
-    return tuple(keys)

@@ -20,7 +20,7 @@ from fmpc_shield.barriers import (
     KeepInEllipsoid,
     KeepOut,
 )
-from fmpc_shield.fingerprint import barrier_key, scene_key
+from fmpc_shield.fingerprint import barrier_key
 
 ARENA = KeepInEllipse((40.0, 0.0), (60.0, 45.0))
 coord = st.floats(-50, 50)
@@ -59,12 +59,3 @@ def test_no_key_where_contents_cannot_tell():
     assert barrier_key(MyCircle((1.0, 2.0), 3.0)) is None
     assert barrier_key(KeepOut(lambda z: 1.0, lambda z: z, lambda z: z)) is None  # callables
     assert barrier_key("circle") is None
-
-
-def test_scene_key_is_the_ordered_keys_of_a_list_or_tuple():
-    c = Circle((1.0, 2.0), 3.0)
-    assert scene_key([c, ARENA]) == scene_key((c, ARENA)) == (barrier_key(c), barrier_key(ARENA))
-    assert scene_key([c, ARENA]) != scene_key([ARENA, c])
-    assert scene_key([c, KeepOut(lambda z: 1.0, lambda z: z, lambda z: z)]) is None
-    assert scene_key(iter([c])) is None
-    assert scene_key([]) == ()
