@@ -5,7 +5,8 @@ the two tightest turns, ``fmpc_shield.backup_circles``; for the point mass, brak
 ``fmpc_shield.braking``; for the quadrotor, braking to hover, ``fmpc_shield.hover_braking``).
 ``Gatekeeper``, the filters' fallback and the environments' barrier events use only the
 members of ``BackupPolicy``, so a new flat model brings its own policy and registers it as its
-default with ``default_backup.register``.
+default with ``default_backup.register`` (and, if its maneuvers sweep ahead of the state, the
+clearance a shield's filter should plan with, ``default_clearance.register``).
 
 The certificate holds at the samples; between them, over one control period, the plant's
 path may stray from the maneuvers certified at the step's two ends by at most
@@ -39,6 +40,7 @@ __all__ = [
     "PeriodicBackupPolicy",
     "check_option",
     "default_backup",
+    "default_clearance",
 ]
 
 Array = NDArray[np.float64]
@@ -139,3 +141,26 @@ def _(model: Quadrotor, *, dt: float, margin: float = 0.2) -> BackupPolicy:
     from fmpc_shield.hover_braking import HoverBraking
 
     return HoverBraking(model, dt=dt, margin=margin)  # braking to hover, a discrete law for dt
+
+
+#: The quadrotor's default planning clearance, in margins (``default_clearance``).
+QUADROTOR_CLEARANCE_FACTOR = 1.5
+
+
+@singledispatch
+def default_clearance(model: FlatSystem, margin: float) -> float:
+    """The clearance (m) a shield's FMPC-CBF filter plans with by default for ``model``'s type,
+    given its certificate's ``margin`` (``fmpc_shield.mpc_params.MPCParams.clearance``).
+
+    0 (the paper's filter) unless the type registers more: the car's and the point mass's
+    results were measured so, their gatekeepers keeping up with plans that touch the barriers.
+    """
+    return 0.0
+
+
+@default_clearance.register(Quadrotor)
+def _(model: Quadrotor, margin: float) -> float:
+    # Braking to hover sweeps ahead of the state: a filter planning to the barriers (or to the
+    # margin only) leads into states the gatekeeper refuses, and the quadrotor stalls in front
+    # of them (docs/results/quadrotor.md: the wall demo hovers 21.5 m short with 0).
+    return QUADROTOR_CLEARANCE_FACTOR * margin

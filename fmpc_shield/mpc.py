@@ -23,27 +23,20 @@ after a reset give bit-identical results; pickling drops native solvers (set up 
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
 from time import perf_counter
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._validate import (
-    barrier_tuple,
-    finite_array,
-    nonnegative_float,
-    positive_float,
-    positive_int,
-    real_float,
-)
+from fmpc_shield._validate import barrier_tuple, finite_array
 from fmpc_shield.backends import QPBackend, QPOutcome, backend_from
 from fmpc_shield.backup_policy import default_backup
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.fallback import Fallback, violates
 from fmpc_shield.flat import FlatSystem, StateConstraints
 from fmpc_shield.input_set import InputSet
+from fmpc_shield.mpc_params import FILTER_WEIGHTS, MPCParams
 from fmpc_shield.mpc_problem import MPCProblem, MPCStructure
 from fmpc_shield.objective import CLFObjective, TrackingObjective
 from fmpc_shield.pruning import RowPruner
@@ -57,55 +50,6 @@ __all__ = ["FILTER_WEIGHTS", "FMPCCBF", "FMPCCLFCBF", "MPCParams", "StepTiming"]
 
 Array = NDArray[np.float64]
 Constraints = StateConstraints | None
-
-
-@dataclass(frozen=True)
-class MPCParams:
-    """Parameters of eq. 11 / eq. 12 (paper values as defaults, Section V).
-
-    Attributes:
-        dt: sample time (s), ``> 0``.
-        horizon: ``N``, an integer ``>= 1``.
-        alpha: CBF rate, ``0 < alpha <= 1``.
-        eps: slack reward ``epsilon``, ``>= 0``.
-        eta: weight of the nominal input, ``> 0`` (eq. 11 only).
-        xi_max: slack bound ``xi_bar``, ``>= 0``.
-        beta: stretch of the safe-set ellipsoid along the motion (Section III), ``> 0``.
-    """
-
-    dt: float = 0.05
-    horizon: int = 50
-    alpha: float = 0.8
-    eps: float = 2000.0
-    eta: float = 1e-4
-    xi_max: float = 5.0
-    beta: float = 3.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dt", positive_float(self.dt, "dt"))
-        object.__setattr__(self, "horizon", positive_int(self.horizon, "horizon"))
-        alpha = real_float(self.alpha, "alpha")
-        if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
-        object.__setattr__(self, "alpha", alpha)
-        object.__setattr__(self, "eps", nonnegative_float(self.eps, "eps"))
-        object.__setattr__(self, "eta", positive_float(self.eta, "eta"))
-        object.__setattr__(self, "xi_max", nonnegative_float(self.xi_max, "xi_max"))
-        object.__setattr__(self, "beta", positive_float(self.beta, "beta"))
-
-
-#: Named objective weights of eq. 11 (``eta``, ``eps``), for ``FMPCCBF(**FILTER_WEIGHTS[name])``.
-#:
-#: ``paper``: ``eta = 1e-4``, ``eps = 2000`` (Section V; ``MPCParams``' defaults): the slack
-#: reward outweighs the nominal term, so near any row the filter trades the nominal input for
-#: clearance (it changes a goal-seeking policy on most steps).
-#: ``minimal``: ``eta = 1e4``, ``eps = 10``: the nominal term dominates, so the filter keeps
-#: the nominal input unless a constraint binds (a minimal-intervention filter, what a shield
-#: for a learning agent should be). The constraints, and the safety argument, are the same.
-FILTER_WEIGHTS: dict[str, dict[str, float]] = {
-    "paper": {"eta": MPCParams.eta, "eps": MPCParams.eps},
-    "minimal": {"eta": 1e4, "eps": 10.0},
-}
 
 
 class _Laps:
@@ -230,15 +174,18 @@ class _FMPCBase:
         self, z: Array, barriers: tuple[Barrier, ...], inputs: InputSet, state: Constraints
     ) -> Polytope:
         """The safe-set polytope at ``z``, without the rows beyond the pruning distances (the
-        position rows' from the state rows' speed bound, when they have one)."""
+        position rows' from the state rows' speed bound, when they have one), moved inward by
+        the clearance."""
         if not barriers:  # nothing to avoid: no CBF rows
             return self._no_rows
         m, speed = self.model.output_dim, state and state.speed
         near = None if speed is None else self.pruner.position_reach(z, inputs, speed)
-        return approximate_safe_set_unchecked(
+        polytope = approximate_safe_set_unchecked(
             z, barriers, self.params.beta, reach=self.pruner.reach(z, inputs), output_dim=m,
             position_reach=near,
         )  # fmt: skip
+        clearance = self.params.clearance
+        return polytope.tightened(clearance) if clearance else polytope
 
     def _hint(self, u_nominal: Array) -> Array | None:
         """The backup maneuver's hint: the nominal clipped into the box (None without one)."""
@@ -290,7 +237,8 @@ class FMPCCBF(_FMPCBase):
 
     Each call, at the flat state ``z_t = phi^-1(x_t)`` with nominal flat input
     ``vbar = psi(x_t, u_nominal)``, builds the safe-set polytope ``{z : A z <= b}`` (unit rows,
-    ``h_i(z) = b_i - a_i^T z``, Section III) and solves the QP
+    ``h_i(z) = b_i - c - a_i^T z`` with the clearance ``c``, 0 in the paper; Section III) and
+    solves the QP
 
         minimise over v_0..v_{N-1}, z_1..z_N, xi
             1/2 eta ||v_0 - vbar||^2 + 1/2 sum_{k=1}^{N-1} ||v_k||^2 - eps xi
@@ -339,6 +287,8 @@ class FMPCCBF(_FMPCBase):
             ``fmpc_shield.backup_policy.default_backup(model, dt=dt)``.
         prune: drop the rows and steps that cannot bind before solving (default True; False
             solves with every row of the safe-set polytope, as the paper does).
+        clearance: distance (m) the CBF rows keep from the barriers, ``h_i(z) - clearance``
+            in place of ``h_i(z)`` (``MPCParams``; default 0, the paper's filter).
 
     Attributes:
         last_timing: a ``StepTiming`` of the last call.
@@ -359,9 +309,10 @@ class FMPCCBF(_FMPCBase):
         backup: BackupPolicy | None = None,
         *,
         prune: bool = True,
+        clearance: float = 0.0,
     ) -> None:
         model = _flat_model(model)
-        p = MPCParams(dt, horizon, alpha, eps, eta, xi_max, beta)
+        p = MPCParams(dt, horizon, alpha, eps, eta, xi_max, beta, clearance)
         objective = TrackingObjective(p.eta, p.eps, p.horizon, model.output_dim, model.flat_dim)
         super().__init__(model, p, objective, solver, solver_options, backup, prune)
 
@@ -399,7 +350,8 @@ class FMPCCLFCBF(_FMPCBase):
     ``u_nominal`` and hands it, clipped, to the backup maneuver as its hint.
 
     The arguments ``model``, ``dt``, ``horizon``, ``alpha``, ``eps``, ``eta``, ``xi_max``,
-    ``beta``, ``solver``, ``solver_options``, ``backup`` and ``prune`` are as for ``FMPCCBF``.
+    ``beta``, ``solver``, ``solver_options``, ``backup``, ``prune`` and ``clearance`` are as for
+    ``FMPCCBF``.
 
     Args:
         goal: flat goal state ``zbar``, shape ``(n,)`` (paper ``[80, 0, 0, 0]``).
@@ -426,9 +378,10 @@ class FMPCCLFCBF(_FMPCBase):
         R_c: ArrayLike | None = None,
         *,
         prune: bool = True,
+        clearance: float = 0.0,
     ) -> None:
         model = _flat_model(model)
-        p = MPCParams(dt, horizon, alpha, eps, eta, xi_max, beta)
+        p = MPCParams(dt, horizon, alpha, eps, eta, xi_max, beta, clearance)
         n, m = model.flat_dim, model.output_dim
         if Q_c is None:
             Q_c = 1e-5 * np.diag([2.0] * m + [1.0] * (n - m))

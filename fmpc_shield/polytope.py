@@ -128,6 +128,12 @@ class Polytope:
             object.__setattr__(out, name, _frozen(arr))
         return out
 
+    def tightened(self, clearance: float) -> Polytope:
+        """The polytope moved inward by ``clearance`` (m): ``{z : A z <= b - clearance}``, each
+        row's barrier ``h_i`` lowered by it (unit rows: every point of the result lies at least
+        ``clearance`` inside each row of this one). Trusts ``clearance`` (finite, ``>= 0``)."""
+        return Polytope._from_rows(self.A, self.b - clearance, self.source, self.fallback)
+
     @property
     def num_rows(self) -> int:
         """Number of rows ``r``."""

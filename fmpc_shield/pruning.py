@@ -36,7 +36,7 @@ from fmpc_shield._validate import (
 from fmpc_shield.input_set import InputSet
 
 if TYPE_CHECKING:
-    from fmpc_shield.mpc import MPCParams
+    from fmpc_shield.mpc_params import MPCParams
 
 __all__ = ["START_LEVELS", "CBFRows", "RowPruner", "StackedPowers", "prune_distance"]
 

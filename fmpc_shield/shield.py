@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import barrier_tuple, finite_array, nonnegative_float, positive_float
 from fmpc_shield.ackermann import Ackermann
-from fmpc_shield.backup_policy import BackupPolicy, default_backup
+from fmpc_shield.backup_policy import BackupPolicy, default_backup, default_clearance
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.ecbf import ECBF
 from fmpc_shield.flat import FlatSystem
@@ -183,7 +183,10 @@ class Shield:
             ``eta``/``eps`` in ``filter_options`` override them. ECBF and a filter instance
             have their own objectives and take only None.
         filter_options: keyword arguments for a named filter (e.g. ``horizon``, ``beta``,
-            ``solver``); not ``dt`` or ``backup``, which the shield passes itself.
+            ``solver``); not ``dt`` or ``backup``, which the shield passes itself. The
+            FMPC-CBF filter's ``clearance`` defaults to ``default_clearance(model, margin)``
+            (``fmpc_shield.backup_policy``: 0 for the car and the point mass, 1.5 margins for
+            the quadrotor, whose braking sweeps ahead of it).
 
     Raises:
         ValueError: among the argument checks, a margin below ``backup.step_deviation(dt)``
@@ -219,7 +222,8 @@ class Shield:
         #: The filter's name in ``FILTERS``, or the class name of a filter instance.
         self.filter_name = type(filter).__name__ if name is None else name
         if name == "fmpc_cbf":
-            options = {**FILTER_WEIGHTS[self.weights], **options}
+            clearance = default_clearance(model, self.margin)
+            options = {**FILTER_WEIGHTS[self.weights], "clearance": clearance, **options}
             self.filter = FMPCCBF(model, dt=self.dt, backup=self.backup, **options)
         elif name == "ecbf":
             self.filter = ECBF(model, **options)

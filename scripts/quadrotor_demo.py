@@ -7,8 +7,10 @@ x-axis, between them a closed wall of 4 x 3 spheres of radius 2 m in the y-z pla
 column the straight line hits, inside a keep-in box. Three closed loops on the plant's own
 ``Quadrotor.step``: the nominal alone (an LQR in jerk on the flat chain, flying straight at the
 goal: it goes through the spheres), the FMPC-CBF filter alone (``Shield(..., certify=False)``)
-and the full shield (filter + hover-braking gatekeeper); both filters see the spheres grown by
-``FILTER_INFLATION``, the gatekeeper the true ones. Writes into ``DIR``:
+and the full shield (filter + hover-braking gatekeeper), all against the true spheres; the
+filters plan with the shield's default clearance (1.5 margins, 0.3 m: ``fmpc_shield.
+backup_policy.default_clearance``; ``--clearance 0`` plans to the spheres' surfaces, and the
+shield then hovers in front of the wall, its braking refused nearer). Writes into ``DIR``:
 ``fig1_trajectories.png`` (from above and from the side), ``fig2_inputs.png`` (the physical
 inputs, thrust, tilt and speed against their limits), ``fig3_safe_set.png`` (slices of the
 shield's safe-set polytope near the wall, with the plan), ``summary.json``, and with
@@ -85,11 +87,6 @@ GOAL_RADIUS = 1.5
 #: The nominal's position error is clipped to this length (m): an LQR on the raw 40 m error
 #: flies at 13 m/s; clipped, it cruises at about 4.6 m/s, under the plans' 5 m/s per axis.
 NOMINAL_REACH = 12.0
-#: The filter sees each sphere grown by this (m), the gatekeeper the true one. Why: the
-#: certificate keeps its 0.2 m margin from the true spheres, so a filter planning to h = 0 on
-#: them wants states the gatekeeper refuses; in front of the wall it then brakes to hover and
-#: stays there (``--filter-inflation 0``: the shield hovers at x = 18.5 m for the rest of the run).
-FILTER_INFLATION = 0.3
 DPI = 90
 
 
@@ -107,10 +104,6 @@ class WallScene:
     @property
     def barriers(self) -> tuple[Any, ...]:
         return (self.arena, *self.spheres)
-
-    def inflated(self, by: float) -> tuple[Any, ...]:
-        """The barriers with every sphere grown by ``by`` (m)."""
-        return (self.arena, *(Sphere(s.center, s.radius + by) for s in self.spheres))
 
 
 def wall_scene() -> WallScene:
@@ -184,11 +177,16 @@ class Run:
     results: tuple[FilterResult, ...] | None
 
 
-def fly(sc: WallScene, name: str, steps: int, inflation: float) -> Run:
+def make_shield(sc: WallScene, certify: bool, clearance: float | None) -> Shield:
+    """The demo's shield; ``clearance`` None: the shield's default for the quadrotor."""
+    options = None if clearance is None else {"clearance": clearance}
+    return Shield(sc.model, sc.dt, certify=certify, filter_options=options)
+
+
+def fly(sc: WallScene, name: str, steps: int, clearance: float | None) -> Run:
     """Fly ``steps`` steps of controller ``name`` from ``sc.x0`` on ``model.step``."""
     model, nominal = sc.model, lqr_nominal(sc)
-    shield = None if name == "nominal" else Shield(model, sc.dt, certify=name == "shield")
-    seen = sc.inflated(inflation) if inflation > 0.0 else sc.barriers
+    shield = None if name == "nominal" else make_shield(sc, name == "shield", clearance)
     xs, us, ms, results = [sc.x0], [], [], []
     rows: list[tuple[str, bool, bool, bool]] = []  # status, QP solved, backup, certified
     x = sc.x0
@@ -198,7 +196,7 @@ def fly(sc: WallScene, name: str, steps: int, inflation: float) -> Run:
         if shield is None:
             rows.append(("none", True, False, True))
         else:
-            out = shield.step(x, u, seen, sc.barriers)
+            out = shield.step(x, u, sc.barriers)
             u = out.u
             results.append(res := out.filter_result)
             rows.append((res.status.value, qp_solved(res.solver_status), out.backup_used,
@@ -254,7 +252,8 @@ def summarise_run(sc: WallScene, run: Run) -> dict[str, Any]:
     }
 
 
-def scene_summary(sc: WallScene, inflation: float, duration: float) -> dict[str, Any]:
+def scene_summary(sc: WallScene, clearance: float | None, duration: float) -> dict[str, Any]:
+    shield = make_shield(sc, True, clearance)
     return {
         "spheres": [{"center": s.center.tolist(), "radius": s.radius} for s in sc.spheres],
         "arena": {"lower": sc.arena.lower.tolist(), "upper": sc.arena.upper.tolist()},
@@ -265,8 +264,8 @@ def scene_summary(sc: WallScene, inflation: float, duration: float) -> dict[str,
         "duration_s": duration,
         "nominal": "LQR on the flat chain, Q = diag(1, 2, 1 per axis), R = I, "
         f"position error clipped to {NOMINAL_REACH} m",
-        "filter_inflation_m": inflation,
-        "shield_margin_m": Shield(sc.model, sc.dt).margin,
+        "filter_clearance_m": shield.filter.params.clearance,
+        "shield_margin_m": shield.margin,
         "weights": "minimal",
     }
 
@@ -369,9 +368,10 @@ def fig3_moments(sc: WallScene, run: Run) -> list[int]:
     return sorted({min(has, key=lambda k, w=w: abs(k - w)) for w in wanted})
 
 
-def fig3_safe_set(path: Path, sc: WallScene, run: Run, inflation: float) -> list[float]:
-    """The polytope's rows on (x, y) at the state's altitude, velocity and acceleration, the
-    spheres' true slices at that altitude (and the grown ones the filter saw), the plan."""
+def fig3_safe_set(path: Path, sc: WallScene, run: Run, clearance: float) -> list[float]:
+    """The polytope's rows (moved in by the clearance) on (x, y) at the state's altitude,
+    velocity and acceleration, the spheres' slices at that altitude (and ``clearance`` out
+    from them), the plan."""
     moments = fig3_moments(sc, run)
     fig, axes = plt.subplots(1, max(len(moments), 1), figsize=(11, 5.2), squeeze=False)
     for ax, k in zip(axes[0], moments, strict=False):
@@ -384,8 +384,9 @@ def fig3_safe_set(path: Path, sc: WallScene, run: Run, inflation: float) -> list
             ax.add_patch(patches.Polygon(poly, closed=True, fc=(0, 0.4, 1, 0.12), ec="b", lw=1.2,
                                       label="safe-set polytope (slice)"))  # fmt: skip
         rings = [(0.0, "sphere slice", {"fc": (1, 0, 0, 0.25)})]
-        if inflation > 0.0:
-            rings.append((inflation, f"grown by {inflation} m (filter)", {"fc": "none", "ls": ":"}))
+        if clearance > 0.0:
+            rings.append((clearance, f"{clearance:g} m out (filter's clearance)",
+                          {"fc": "none", "ls": ":"}))  # fmt: skip
         for grow, what, style in rings:
             cut = [(s, (s.radius + grow) ** 2 - (z[2] - s.center[2]) ** 2) for s in sc.spheres]
             for i, (s, r2) in enumerate(c for c in cut if c[1] > 0.0):
@@ -411,14 +412,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--duration", type=float, default=DURATION_S,
                         help=f"simulated time (s, default {DURATION_S:g}; dt = {DT})")  # fmt: skip
-    parser.add_argument("--filter-inflation", type=float, default=FILTER_INFLATION,
-                        help="growth (m) of the spheres the filter sees (default "
-                        f"{FILTER_INFLATION}; 0: the true spheres)")  # fmt: skip
+    parser.add_argument("--clearance", type=float, default=None,
+                        help="the filters' clearance (m) from the spheres (default: the "
+                        "shield's for the quadrotor, 0.3; 0: plan to the surfaces)")  # fmt: skip
     parser.add_argument("--save-trajectories", action="store_true",
                         help="also write DIR/trajectories.npz (about 100 kB)")  # fmt: skip
     args = parser.parse_args(argv)
-    if not (args.duration >= DT and args.filter_inflation >= 0.0):
-        parser.error(f"need --duration >= {DT} and --filter-inflation >= 0")
+    if not (args.duration >= DT and (args.clearance is None or args.clearance >= 0.0)):
+        parser.error(f"need --duration >= {DT} and --clearance >= 0")
     return args
 
 
@@ -429,12 +430,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     sc = wall_scene()
     steps = round(args.duration / sc.dt)
     start = perf_counter()
-    runs = {name: fly(sc, name, steps, args.filter_inflation) for name in CONTROLLERS}
-    summary: dict[str, Any] = {"scene": scene_summary(sc, args.filter_inflation, steps * sc.dt)}
+    runs = {name: fly(sc, name, steps, args.clearance) for name in CONTROLLERS}
+    summary: dict[str, Any] = {"scene": scene_summary(sc, args.clearance, steps * sc.dt)}
     summary.update({name: summarise_run(sc, run) for name, run in runs.items()})
     fig1_trajectories(out / "fig1_trajectories.png", sc, runs)
     fig2_inputs(out / "fig2_inputs.png", sc, runs)
-    moments = fig3_safe_set(out / "fig3_safe_set.png", sc, runs["shield"], args.filter_inflation)
+    clearance = summary["scene"]["filter_clearance_m"]
+    moments = fig3_safe_set(out / "fig3_safe_set.png", sc, runs["shield"], clearance)
     summary["fig3_times_s"] = moments
     summary["wall_time_s"] = perf_counter() - start
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")

@@ -153,6 +153,6 @@ def test_a_short_run_writes_no_trajectories_unless_asked(tmp_path):
 
 def test_bad_arguments_are_refused(tmp_path):
     module = _load_script()
-    for bad in (["--duration", "0"], ["--filter-inflation", "-1"]):
+    for bad in (["--duration", "0"], ["--clearance", "-1"]):
         with pytest.raises(SystemExit):
             module.main(["--out", str(tmp_path), *bad])
