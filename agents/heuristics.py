@@ -4,14 +4,16 @@ Each policy is called as ``policy(env, rng) -> action`` with the unwrapped
 ``AckermannBarrierEnv`` (read for its state, goal and barriers) and a numpy ``Generator``;
 ``reset()`` clears per-episode memory. Actions are in the env's ``[-1, 1]^m`` box. ``random``,
 ``held_random`` and ``bang_bang`` act in any such box (the car's or the quadrotor's);
-``nominal`` and ``adversarial`` steer the car (``CAR_POLICIES``).
+``nominal`` flies either toward its goal (``goal_seeking_action``, one rule per model type);
+``adversarial`` steers the car (``CAR_POLICIES``).
 
 | name          | behaviour                                                              |
 |---------------|------------------------------------------------------------------------|
 | `random`      | uniform in the action box, every step                                  |
 | `held_random` | uniform, held for `hold` steps                                         |
 | `bang_bang`   | each component saturated at -1 or +1, switching at random times        |
-| `nominal`     | steers toward the goal at a cruise speed (a goal-seeking controller)   |
+| `nominal`     | toward the goal: the car steers at a cruise speed; the quadrotor flies |
+|               | a jerk law on its flat chain (position error clipped to 3 m)           |
 | `adversarial` | steers at the nearest keep-out barrier at full speed                   |
 """
 
@@ -19,14 +21,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import singledispatch
 
 import numpy as np
 from numpy.typing import NDArray
 
+from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import Barrier, Capsule, KeepInEllipsoid, KeepOut, QuadraticKeepOut
 from fmpc_shield.dispatch import barrier_capability
+from fmpc_shield.flat import FlatSystem
+from fmpc_shield.quadrotor import Quadrotor
 
-__all__ = ["CAR_POLICIES", "POLICIES", "Policy", "aim_point", "make_policy"]
+__all__ = ["CAR_POLICIES", "POLICIES", "Policy", "aim_point", "goal_seeking_action", "make_policy"]
 
 Array = NDArray[np.float64]
 
@@ -79,8 +85,35 @@ def _bang_bang(env, rng, memory):
     return memory["action"]
 
 
-def _nominal(env, rng, memory, cruise: float = 7.0):
+#: The quadrotor's goal-seeking jerk law ``j = K_P e - K_V v - K_A a`` per axis (closed loop
+#: ``s^3 + 5 s^2 + 9 s + 6 = (s + 2)(s^2 + 3 s + 3)``: stable) and the clip (m) of the
+#: position error ``e``: clipped, it cruises at ``K_P 3 / K_V`` = 2 m/s.
+QUAD_GAINS, QUAD_REACH = (6.0, 9.0, 5.0), 3.0
+
+
+@singledispatch
+def goal_seeking_action(model: FlatSystem, env) -> Array:
+    """The ``nominal`` policy's action toward ``env.goal`` for a plant of ``model``'s type."""
+    raise TypeError(f"the nominal policy has no rule for a {type(model).__name__} model")
+
+
+@goal_seeking_action.register(Ackermann)
+def _(model: Ackermann, env, cruise: float = 7.0) -> Array:
     return _steer_to(env, np.asarray(env.goal, float), cruise)
+
+
+@goal_seeking_action.register(Quadrotor)
+def _(model: Quadrotor, env) -> Array:
+    z = model.to_flat(env.state)
+    e = np.asarray(env.goal, float) - z[:3]
+    e *= min(1.0, QUAD_REACH / max(float(np.linalg.norm(e)), 1e-9))
+    kp, kv, ka = QUAD_GAINS
+    jerk = kp * e - kv * z[3:6] - ka * z[6:]
+    return env.input_to_action(model.clip_input(model.physical_input(z, jerk)))
+
+
+def _nominal(env, rng, memory):
+    return goal_seeking_action(env.model, env)
 
 
 @barrier_capability("aim point")
@@ -130,7 +163,7 @@ POLICIES: dict[str, Callable[[object, np.random.Generator, dict], Array]] = {
 }
 
 #: The policies that read the car's state and model (the others act in any action box).
-CAR_POLICIES = ("nominal", "adversarial")
+CAR_POLICIES = ("adversarial",)
 
 
 def make_policy(name: str) -> Policy:

@@ -153,14 +153,14 @@ def test_shield_rollouts_takes_the_shared_vocabulary(capsys: pytest.CaptureFixtu
 
 def test_shield_rollouts_drives_the_quadrotor(tmp_path: Path, capsys) -> None:
     script = _script("shield_rollouts.py")
-    with pytest.raises(SystemExit):  # the car's steering policies cannot fly it
-        script.parse_args(["--platform", "quadrotor", "--policy", "nominal", "--out", "x"])
+    with pytest.raises(SystemExit):  # the car's adversarial steering cannot fly it
+        script.parse_args(["--platform", "quadrotor", "--policy", "adversarial", "--out", "x"])
     assert "steers the car" in capsys.readouterr().err
     args = script.parse_args(["--platform", "quadrotor", "--out", "x"])
     env = script.make_env(args)
     assert env.spec.id == "fmpc_shield/QuadrotorBarriersShielded-v0"
     env.close()
-    for policy in ("random", "bang_bang"):
+    for policy in ("random", "bang_bang", "nominal"):
         out = tmp_path / policy
         summary = script.main(["--platform", "quadrotor", "--episodes", "2", "--policy", policy,
                                "--out", str(out)])  # fmt: skip
@@ -247,3 +247,28 @@ def test_collect_comparisons_tables_and_plots_named_variants(tmp_path: Path) -> 
     # A variant the summary does not hold, or a directory without one, is named in the error.
     assert script.main([*argv[:2], "--entry", "x", str(tmp_path / "a"), "ecbf"]) == 2
     assert script.main([*argv[:2], "--entry", "y", str(tmp_path / "nothing"), "off"]) == 2
+
+
+def test_the_quadrotor_nominal_policy_reaches_a_goal_in_an_empty_arena() -> None:
+    """Independent truth: the rigid body flown from hover reaches a goal 12 m away (a goal
+    ball of 1 m) with no barrier in the way, inside the input box at every step."""
+    from fmpc_shield.envs.quadrotor_env import QuadrotorBarrierEnv
+    from fmpc_shield.envs.quadrotor_scenes import QuadrotorScene
+
+    env = QuadrotorBarrierEnv()
+    env.reset(seed=0)
+    scene = env._world.scene
+    start = np.array([10.0, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, env.model.gravity])
+    goal = np.array([20.0, 16.0, 7.0])
+    empty = QuadrotorScene(arena=scene.arena, static=(), moving=(), x0=start, goal=goal)
+    env.reset(options={"scene": empty})
+    policy = make_policy("nominal")
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        action = policy(env, rng)
+        assert np.all(np.abs(action) <= 1.0 + 1e-12)
+        _, _, terminated, _, info = env.step(action)
+        if terminated:
+            break
+    assert info["is_success"] and info["cost"] == 0.0
+    assert np.linalg.norm(env.state[:3] - goal) <= env.scene_config.goal_radius
