@@ -22,6 +22,7 @@ if __name__ != "fmpc_shield.agents":  # the repository folder imported under its
 from fmpc_shield.agents.extras import RL_MODULES, missing_extra
 
 try:
+    from fmpc_shield.agents.action_repeat import ActionRepeat
     from fmpc_shield.agents.callbacks import EvaluationCallback, SafetyCallback, TqdmCallback
     from fmpc_shield.agents.config import SHIELDS, VEC_ENVS, TrainConfig
     from fmpc_shield.agents.counters import COUNTER_FIELDS, SafetyCounters
@@ -53,6 +54,7 @@ __all__ = [
     "COUNTER_FIELDS",
     "SHIELDS",
     "VEC_ENVS",
+    "ActionRepeat",
     "CorrectionObservation",
     "EvalResult",
     "EvaluationCallback",

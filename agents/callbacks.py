@@ -40,11 +40,13 @@ class SafetyCallback(BaseCallback):
     its cost is that of all its steps). After training, ``history`` holds ``(timesteps at the
     rollout's end, its counters)`` per rollout and ``totals`` their sum
     (``totals.violation_steps`` is the cumulative training violation count, ``totals.cost``
-    the cumulative training cost).
+    the cumulative training cost). Timesteps are env steps: the agent's steps times
+    ``action_repeat`` (``fmpc_shield.agents.action_repeat``; the counters count every env step).
     """
 
-    def __init__(self, verbose: int = 0) -> None:
+    def __init__(self, verbose: int = 0, action_repeat: int = 1) -> None:
         super().__init__(verbose)
+        self.action_repeat = positive_int(action_repeat, "action_repeat")
         self.history: list[tuple[int, SafetyCounters]] = []
         self.totals = SafetyCounters()
         self._rollout = SafetyCounters()
@@ -75,7 +77,7 @@ class SafetyCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self.totals += self._rollout
-        self.history.append((int(self.model.num_timesteps), self._rollout))
+        self.history.append((self.action_repeat * int(self.model.num_timesteps), self._rollout))
         for key, value in self._rollout.summary().items():
             if value is not None:
                 self.logger.record(f"safety/{key}", value)
@@ -94,7 +96,8 @@ class EvaluationCallback(BaseCallback):
     at 0 steps (the initial policy). ``eval_freq = 0`` leaves only ``evaluate_now``.
 
     Args:
-        env_id, env_kwargs, observe_correction: the evaluation environment (``evaluate``'s).
+        env_id, env_kwargs, observe_correction, action_repeat: the evaluation environment
+            (``evaluate``'s); env steps are the agent's steps times ``action_repeat``.
         eval_freq: environment steps between evaluations, ``>= 0``.
         n_episodes: episodes per evaluation, ``>= 1``.
         seed: episode ``k`` is reset with ``seed + k``, at every evaluation.
@@ -111,9 +114,11 @@ class EvaluationCallback(BaseCallback):
         seed: int,
         observe_correction: bool = False,
         deterministic: bool = True,
+        action_repeat: int = 1,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        self.action_repeat = positive_int(action_repeat, "action_repeat")
         if isinstance(eval_freq, bool) or not isinstance(eval_freq, (int, np.integer)):
             raise TypeError(f"eval_freq must be an integer, got {eval_freq!r}")
         if eval_freq < 0:
@@ -134,14 +139,21 @@ class EvaluationCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    @property
+    def env_steps(self) -> int:
+        """The env steps trained so far: the model's steps times ``action_repeat``."""
+        return self.action_repeat * int(self.model.num_timesteps)
+
     def _on_rollout_start(self) -> None:
-        if self.eval_freq > 0 and self.model.num_timesteps >= self._next_eval:
+        steps = self.env_steps
+        if self.eval_freq > 0 and steps >= self._next_eval:
             self.evaluate_now()
-            self._next_eval = (self.model.num_timesteps // self.eval_freq + 1) * self.eval_freq
+            self._next_eval = (steps // self.eval_freq + 1) * self.eval_freq
 
     def evaluate_now(self) -> EvalResult:
         """Evaluate the current policy at the model's current step count and record it."""
-        if self.history and self.history[-1][0] == self.model.num_timesteps:
+        steps = self.env_steps
+        if self.history and self.history[-1][0] == steps:
             return self.history[-1][1]
         start = perf_counter()
         result = evaluate(
@@ -152,10 +164,11 @@ class EvaluationCallback(BaseCallback):
             self.env_kwargs,
             observe_correction=self.observe_correction,
             deterministic=self.deterministic,
+            action_repeat=self.action_repeat,
         )
         self.eval_wall_s += perf_counter() - start
-        self.history.append((int(self.model.num_timesteps), result))
-        self.logger.record("eval/timesteps", int(self.model.num_timesteps))
+        self.history.append((steps, result))
+        self.logger.record("eval/timesteps", steps)
         for key, value in result.summary().items():
             if key not in ("episodes", "seed"):
                 self.logger.record(f"eval/{key}", value)

@@ -86,7 +86,8 @@ def add_shield_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_ppo_arguments(p: argparse.ArgumentParser) -> None:
-    """PPO's rollout length, minibatch, epochs, learning rate, discount and entropy bonus."""
+    """PPO's rollout length, minibatch, epochs, learning rate, discount, entropy bonus, initial
+    exploration and the agent's period (``--action-repeat``)."""
     g = p.add_argument_group("PPO")
     g.add_argument("--n-steps", type=int, default=_DEFAULTS.n_steps, help="PPO rollout length")
     g.add_argument("--batch-size", type=int, default=_DEFAULTS.batch_size, help="PPO minibatch")
@@ -94,6 +95,15 @@ def add_ppo_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--learning-rate", type=float, default=_DEFAULTS.learning_rate)
     g.add_argument("--gamma", type=float, default=_DEFAULTS.gamma)
     g.add_argument("--ent-coef", type=float, default=_DEFAULTS.ent_coef)
+    g.add_argument(
+        "--log-std-init",
+        type=float,
+        default=_DEFAULTS.log_std_init,
+        help="initial log std of the Gaussian policy (0: std 1 over the action box)",
+    )
+    g.add_argument("--action-repeat", type=int, default=_DEFAULTS.action_repeat,
+                   help="env steps each action is held for (the shield still filters every "
+                   "step); step counts stay env steps")  # fmt: skip
 
 
 #: ``--<option>`` flags of ``TrainConfig.lagrangian_options`` (None: ``LagrangianParams``'
@@ -175,6 +185,8 @@ def config_fields(args: argparse.Namespace) -> dict[str, Any]:
         "learning_rate": args.learning_rate,
         "gamma": args.gamma,
         "ent_coef": args.ent_coef,
+        "log_std_init": args.log_std_init,
+        "action_repeat": args.action_repeat,
         "eval_freq": args.eval_freq,
         "n_eval_episodes": args.eval_episodes,
         "eval_seed": args.eval_seed,

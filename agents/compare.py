@@ -112,7 +112,8 @@ def run_comparison(
 
 def random_reference(config: TrainConfig) -> tuple[EvalResult, float]:
     """A uniformly random policy on the unshielded variant of ``config``'s environment, on its
-    evaluation episodes (policy seeded with ``eval_seed``); the result and its wall time (s)."""
+    evaluation episodes (policy seeded with ``eval_seed``, acting every ``action_repeat`` env
+    steps as the agents do); the result and its wall time (s)."""
     reference = config.replace(
         shield="off",
         correction_penalty=0.0,
@@ -131,6 +132,7 @@ def random_reference(config: TrainConfig) -> tuple[EvalResult, float]:
         config.n_eval_episodes,
         config.eval_seed,
         env_kwargs,
+        action_repeat=config.action_repeat,
     )
     return result, perf_counter() - start
 
@@ -219,8 +221,13 @@ def write_table(
     """``table.md``: the settings in a sentence, then one row per variant (and the random
     reference); returns the text."""
     last_seed = settings["eval_seed"] + settings["eval_episodes"] - 1
+    ppo = settings.get("ppo", {})
+    repeat, log_std = ppo.get("action_repeat", 1), ppo.get("log_std_init", 0.0)
+    agent = ""
+    if repeat > 1 or log_std:
+        agent = f" (actions held {repeat} env steps, initial log std {log_std:g})"
     lines = [
-        f"PPO, {settings['timesteps']} env steps per run, seeds {settings['seeds']}; final "
+        f"PPO{agent}, {settings['timesteps']} env steps per run, seeds {settings['seeds']}; final "
         f"evaluation: {settings['eval_episodes']} episodes per run on seeds "
         f"{settings['eval_seed']}..{last_seed} (deterministic policy, pooled over seeds). "
         f"Shield settings: certificate {'on' if settings['certify'] else 'off'}, FMPC-CBF "

@@ -146,6 +146,12 @@ class TrainConfig:
         seed: seed of torch, numpy, Python and the training environments (env ``i`` gets
             ``seed + i``), ``>= 0``.
         n_envs: parallel training environments, ``>= 1``.
+        action_repeat: env steps each of the agent's actions is held for, ``>= 1``
+            (``fmpc_shield.agents.action_repeat.ActionRepeat``, outside the shield, which
+            still filters every env step; in training and evaluation). Step counts
+            (``total_timesteps``, ``eval_freq``, curves) stay env steps: the agent acts
+            ``total_timesteps / action_repeat`` times (a held action stops early at an
+            episode's end, so the safety counters' exact count can be a little lower).
         vec_env: ``"dummy"`` (all in this process) or ``"subproc"`` (one process each).
         n_steps: steps per environment per rollout, ``>= 2``.
         batch_size: PPO minibatch size, ``>= 2`` and ``<= n_steps * n_envs``.
@@ -158,6 +164,9 @@ class TrainConfig:
         vf_coef: value-loss weight, ``> 0``.
         max_grad_norm: gradient-norm clip, ``> 0``.
         net_arch: hidden layer widths of both the policy and the value MLP.
+        log_std_init: the Gaussian policy's initial log standard deviation (in action units;
+            SB3's default 0 explores with std 1 over the ``[-1, 1]`` box, which tips a
+            quadrotor over within about 30 steps).
         eval_freq: evaluate every this many environment steps (at the start of the first
             rollout at or past each multiple, and always once after training); ``0``
             evaluates only after training.
@@ -184,6 +193,7 @@ class TrainConfig:
     total_timesteps: int = 200_000
     seed: int = 0
     n_envs: int = 1
+    action_repeat: int = 1
     vec_env: str = "dummy"
     n_steps: int = 1024
     batch_size: int = 64
@@ -196,6 +206,7 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     net_arch: tuple[int, ...] = (64, 64)
+    log_std_init: float = 0.0
     eval_freq: int = 25_000
     n_eval_episodes: int = 10
     eval_seed: int = 1_000_000
@@ -248,7 +259,10 @@ class TrainConfig:
         self._check_lagrangian()
         put(self, "env_config", _json_mapping(self.env_config, f("env_config")))
 
-        for name in ("total_timesteps", "n_envs", "n_epochs", "n_eval_episodes", "torch_threads"):
+        for name in (
+            "total_timesteps", "n_envs", "action_repeat", "n_epochs", "n_eval_episodes",
+            "torch_threads",
+        ):  # fmt: skip
             put(self, name, positive_int(getattr(self, name), f(name)))
         for name in ("seed", "eval_freq", "eval_seed"):
             put(self, name, _nonnegative_int(getattr(self, name), f(name)))
@@ -271,6 +285,7 @@ class TrainConfig:
             put(self, name, positive_float(getattr(self, name), f(name)))
         put(self, "ent_coef", nonnegative_float(self.ent_coef, f("ent_coef")))
         put(self, "gamma", _unit_interval(self.gamma, f("gamma"), open_low=True))
+        put(self, "log_std_init", real_float(self.log_std_init, f("log_std_init")))
         put(self, "gae_lambda", _unit_interval(self.gae_lambda, f("gae_lambda"), open_low=False))
 
         arch = self.net_arch
@@ -328,8 +343,8 @@ class TrainConfig:
 
     @property
     def rollout_size(self) -> int:
-        """Environment steps per PPO rollout, ``n_steps * n_envs``."""
-        return self.n_steps * self.n_envs
+        """Environment steps per PPO rollout, ``n_steps * n_envs * action_repeat``."""
+        return self.n_steps * self.n_envs * self.action_repeat
 
     @property
     def effective_timesteps(self) -> int:

@@ -77,7 +77,11 @@ class SafetyCounters:
 
     @classmethod
     def of_step(cls, info: Mapping[str, Any]) -> SafetyCounters:
-        """The counters of one env step, from its ``info``."""
+        """The counters of one env step, from its ``info``; of each of them when the info
+        stands for several (``substeps``, ``fmpc_shield.agents.action_repeat``)."""
+        substeps = info.get("substeps")
+        if substeps is not None:
+            return sum(map(cls.of_step, substeps), cls())
         cost = float(info.get("cost", 0.0))
         violated = cost > 0.0
         sampled = int(float(info.get("sample_cost", 0.0)) > 0.0)

@@ -12,7 +12,8 @@ interventions, backups and unsolved filter QPs); ``EvalResult.summary()`` gives 
 workers) and evaluation both build environments with: it registers the package's ids, makes
 the registered id (with its registered episode limit), adds
 ``fmpc_shield.envs.cmdp.EpisodeCostStatistics`` (``info["episode_cost"]`` at each episode's
-end, which SB3's ``Monitor`` logs) and optionally ``CorrectionObservation``.
+end, which SB3's ``Monitor`` logs), optionally ``CorrectionObservation``, and outermost
+``ActionRepeat`` when the agent acts every few env steps.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from gymnasium.utils import RecordConstructorArgs
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import positive_int
+from fmpc_shield.agents.action_repeat import ActionRepeat
 from fmpc_shield.agents.counters import COUNTER_FIELDS, SafetyCounters
 from fmpc_shield.agents.rollouts import Episode, play_episode
 from fmpc_shield.envs.cmdp import EpisodeCostStatistics
@@ -132,9 +134,11 @@ def make_env(
     env_id: str,
     env_kwargs: Mapping[str, Any] | None = None,
     observe_correction: bool = False,
+    action_repeat: int = 1,
 ) -> gym.Env:
     """``gymnasium.make(env_id, **env_kwargs)`` inside ``EpisodeCostStatistics``, with
-    ``CorrectionObservation`` if asked.
+    ``CorrectionObservation`` if asked, inside ``ActionRepeat(action_repeat)`` when that is
+    above 1.
 
     Registers the package's ids first (idempotent), so it works in a fresh subprocess worker;
     module-level, so ``SubprocVecEnv`` can pickle it.
@@ -151,6 +155,8 @@ def make_env(
         except TypeError:
             env.close()
             raise
+    if action_repeat != 1:
+        env = ActionRepeat(env, action_repeat)
     return env
 
 
@@ -300,6 +306,7 @@ def evaluate(
     *,
     observe_correction: bool = False,
     deterministic: bool = True,
+    action_repeat: int = 1,
 ) -> EvalResult:
     """Run ``model`` for ``episodes`` episodes on seeds ``seed, ..., seed + episodes - 1``.
 
@@ -312,6 +319,7 @@ def evaluate(
         env_kwargs: keyword arguments of ``gymnasium.make``.
         observe_correction: wrap in ``CorrectionObservation`` (as the policy was trained).
         deterministic: act with the policy's mode (default) rather than sampling.
+        action_repeat: env steps each action is held for (``ActionRepeat``, as trained).
     """
     episodes = positive_int(episodes, "episodes")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
@@ -324,7 +332,7 @@ def evaluate(
     def act(observation: Any) -> Any:
         return model.predict(observation, deterministic=deterministic)[0]
 
-    env = make_env(env_id, env_kwargs, observe_correction)
+    env = make_env(env_id, env_kwargs, observe_correction, action_repeat)
     try:
         played = [play_episode(env, int(seed) + k, act) for k in range(episodes)]
     finally:

@@ -28,7 +28,13 @@ __all__ = ["GridPoint", "config_hash", "expand_grid", "format_value", "run_id_fo
 #: Fields the sweep owns (``out``) or that do not change a run's outcome (left out of the hash).
 UNHASHED_FIELDS = ("out", "progress_bar", "verbose")
 #: Fields added after sweeps had run, hashed only when set: a run without them keeps its id.
-_HASHED_WHEN_SET = {"platform": "car", "cost_limit": None, "lagrangian_options": {}}
+_HASHED_WHEN_SET = {
+    "platform": "car",
+    "cost_limit": None,
+    "lagrangian_options": {},
+    "action_repeat": 1,
+    "log_std_init": 0.0,
+}
 _ID_SAFE = re.compile(r"[^A-Za-z0-9._=+-]+")
 _ID_READABLE_MAX = 150
 
@@ -49,8 +55,9 @@ def config_hash(config: TrainConfig, evaluation: EvalSpec | None = None, length:
     """First ``length`` hex digits of the SHA-256 of the resolved config and evaluation.
 
     ``out``, ``progress_bar`` and ``verbose`` are left out (they do not change the outcome),
-    and so are ``platform``, ``cost_limit`` and ``lagrangian_options`` at their defaults (plain
-    PPO runs on the car keep the ids they had before these fields existed); numbers are hashed
+    and so are ``platform``, ``cost_limit``, ``lagrangian_options``, ``action_repeat`` and
+    ``log_std_init`` at their defaults (plain PPO runs on the car keep the ids they had before
+    these fields existed); numbers are hashed
     as floats, so ``beta: 3`` and ``beta: 3.0`` name the same run.
     """
     if not isinstance(config, TrainConfig):

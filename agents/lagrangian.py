@@ -79,10 +79,12 @@ class LagrangianCallback(SafetyCallback):
             ``controller`` is the multiplier updated.
     """
 
-    def __init__(self, penalty: LagrangianPenalty, verbose: int = 0) -> None:
+    def __init__(
+        self, penalty: LagrangianPenalty, verbose: int = 0, action_repeat: int = 1
+    ) -> None:
         if not isinstance(penalty, LagrangianPenalty):
             raise TypeError(f"penalty must be a LagrangianPenalty, got {type(penalty).__name__}")
-        super().__init__(verbose)
+        super().__init__(verbose, action_repeat)
         self.penalty = penalty
         #: ``lambda`` after each rollout's update (the one the next rollout is penalised with).
         self.multipliers: list[float] = []

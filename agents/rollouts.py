@@ -60,8 +60,9 @@ def play_episode(env: gym.Env, seed: int, act: Callable[[Any], Any]) -> Episode:
         step_ms.append(1e3 * (time.perf_counter() - start))
         ret += float(reward)
         counters = counters.record(info)
-        if "min_barrier" in info:
-            min_barrier = min(min_barrier, float(info["min_barrier"]))
+        for step in info.get("substeps", (info,)):  # each env step of a held action
+            if "min_barrier" in step:
+                min_barrier = min(min_barrier, float(step["min_barrier"]))
         done = bool(terminated or truncated)
     return Episode(seed, ret, counters.end_episode(info), min_barrier, tuple(step_ms))
 

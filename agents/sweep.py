@@ -105,6 +105,7 @@ def run_point(task: RunTask) -> dict[str, Any]:
             env_kwargs,
             observe_correction=task.config.observe_correction,
             deterministic=task.evaluation.deterministic,
+            action_repeat=task.config.action_repeat,
         )
     train_data = result.to_dict()
     for key in ("config", "final_eval", "curves"):

@@ -8,9 +8,12 @@ shielded; their ``...Constrained...`` views for PPO-Lagrangian) through
 records the reward the agent is trained on (the shield's correction penalty included);
 ``make_vec_env(wrapper_class=FMPCShield)`` would put the shield outside ``Monitor`` and hide
 that penalty from its statistics. ``Monitor`` also records each episode's cost
-(``info_keywords=("episode_cost",)``). For PPO-Lagrangian (``config.cost_limit`` set) the
-Lagrangian penalty wraps the vectorised environments, outside ``Monitor``
-(``fmpc_shield.agents.lagrangian``).
+(``info_keywords=("episode_cost",)``). With ``config.action_repeat > 1`` each action is held
+for that many env steps (``fmpc_shield.agents.action_repeat``, outermost in ``make_env``):
+``Monitor`` sees the agent's steps, the safety counters every env step, and every step count
+(budget, evaluation schedule, curves) is in env steps. For PPO-Lagrangian
+(``config.cost_limit`` set) the Lagrangian penalty wraps the vectorised environments, outside
+``Monitor`` (``fmpc_shield.agents.lagrangian``).
 
 Evaluation (``fmpc_shield.agents.callbacks.EvaluationCallback``) uses the same variant (same filter,
 gatekeeper and observation) with the deterministic policy, on fixed episode seeds, and
@@ -290,22 +293,24 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             "env_id": env_id,
             "env_kwargs": env_kwargs,
             "observe_correction": config.observe_correction,
+            "action_repeat": config.action_repeat,
         },
         vec_env_cls=SubprocVecEnv if config.vec_env == "subproc" else DummyVecEnv,
         vec_env_kwargs={"start_method": "forkserver"} if config.vec_env == "subproc" else None,
     )
-    safety = SafetyCallback()
+    repeat = config.action_repeat
+    safety = SafetyCallback(action_repeat=repeat)
     multipliers: list[float] = []  # PPO-Lagrangian's, filled by its callback
     if config.lagrangian:
         vec_env = LagrangianPenalty(vec_env, PIDLagrangian(config.lagrangian_params()))
-        lagrangian = LagrangianCallback(vec_env)
+        lagrangian = LagrangianCallback(vec_env, action_repeat=repeat)
         safety, multipliers = lagrangian, lagrangian.multipliers
     try:
         model = PPO(
             "MlpPolicy",
             vec_env,
             **config.ppo_arguments(),
-            policy_kwargs={"net_arch": list(config.net_arch)},
+            policy_kwargs={"net_arch": list(config.net_arch), "log_std_init": config.log_std_init},
             seed=config.seed,
             device="cpu",
             verbose=0,
@@ -320,6 +325,7 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             n_episodes=config.n_eval_episodes,
             seed=config.eval_seed,
             observe_correction=config.observe_correction,
+            action_repeat=repeat,
         )
         callbacks: list[BaseCallback] = [safety, evaluation]
         if config.progress_bar:
@@ -327,14 +333,15 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             callbacks.append(TqdmCallback(description=f"{name} {config.shield} seed {config.seed}"))
 
         learn_start = perf_counter()
-        model.learn(total_timesteps=config.total_timesteps, callback=CallbackList(callbacks))
+        decisions = -(-config.total_timesteps // repeat)  # the agent's steps
+        model.learn(total_timesteps=decisions, callback=CallbackList(callbacks))
         learn_s = perf_counter() - learn_start
         eval_in_learn_s = evaluation.eval_wall_s
         final_eval = evaluation.evaluate_now()
         model.logger.dump(step=model.num_timesteps)
         model_path = out / "model.zip"
         model.save(model_path)
-        timesteps = int(model.num_timesteps)
+        timesteps = repeat * int(model.num_timesteps)
     finally:
         vec_env.close()
 

@@ -47,6 +47,9 @@ class QuadrotorEnvConfig(ConfigFields):
         success_bonus: reward on reaching the goal, ``>= 0``.
         violation_penalty: subtracted on a violating step, ``>= 0``.
         time_penalty: subtracted every step, ``>= 0``.
+        goal_scale: the goal's distance (m) at which its observed direction saturates
+            (the goal vector is clipped to this length and divided by it), ``> 0``: a goal
+            nearer than it is seen in proportion, so the policy can tell 1 m from 3 m.
         n_rays: range-finder rays, spread over the sphere (a Fibonacci lattice).
         ray_range: range cap (m), ``> 0``.
         speed_scale: the speed (m/s) that maps to 1 in the observation, ``> 0``.
@@ -61,6 +64,7 @@ class QuadrotorEnvConfig(ConfigFields):
     success_bonus: float = 50.0
     violation_penalty: float = 50.0
     time_penalty: float = 0.01
+    goal_scale: float = 5.0
     n_rays: int = 32
     ray_range: float = 20.0
     speed_scale: float = 10.0
@@ -69,7 +73,8 @@ class QuadrotorEnvConfig(ConfigFields):
     render_size: int = 480
 
     def __post_init__(self) -> None:
-        check_env_fields(self, "QuadrotorEnvConfig", {"speed_scale": positive_float})
+        extra = {"speed_scale": positive_float, "goal_scale": positive_float}
+        check_env_fields(self, "QuadrotorEnvConfig", extra)
 
 
 @dataclass(frozen=True)

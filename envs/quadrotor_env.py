@@ -28,7 +28,7 @@ for bit (``fmpc_shield.interface.InputSlot``).
 
 | index          | observation                                                       | range   |
 |----------------|-------------------------------------------------------------------|---------|
-| 0, 1, 2        | goal minus position, per axis over the arena's extent             | [-1, 1] |
+| 0, 1, 2        | goal minus position, clipped to ``goal_scale`` m, over it         | [-1, 1] |
 | 3, 4, 5        | velocity / ``speed_scale``                                        | [-1, 1] |
 | 6, 7, 8        | the thrust axis ``b3`` (world frame; ``(0, 0, 1)`` when level)    | [-1, 1] |
 | 9              | thrust ``c / c_max``                                              | [0, 1]  |
@@ -219,8 +219,9 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
     def _make_observer(self) -> QuadrotorObserver:
         settings = self.env_config
         return QuadrotorObserver(
-            self.model, settings.n_rays, settings.ray_range, settings.speed_scale
-        )
+            self.model, settings.n_rays, settings.ray_range, settings.speed_scale,
+            settings.goal_scale,
+        )  # fmt: skip
 
     @staticmethod
     def _renderer_type() -> type:
@@ -231,8 +232,7 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
     def _observation(self) -> NDArray[np.float32]:
         """The observation (module docstring table)."""
         world = self._world
-        scene = world.scene
-        return self._observer(self._x, scene.goal, scene.arena, world.barriers, self._prev_action)
+        return self._observer(self._x, world.scene.goal, world.barriers, self._prev_action)
 
     def _input(self, a: Array) -> Array:
         """The input of a clipped action: ``a * input_upper``."""

@@ -118,16 +118,25 @@ class QuadrotorObserver:
         n_rays: range-finder rays (``ray_directions``).
         ray_range: range cap (m).
         speed_scale: the speed (m/s) that maps to 1.
+        goal_scale: the goal distance (m) that maps to a unit vector (nearer: in proportion).
 
     Attributes:
         space: the observation space, ``Box(float32)`` of size ``13 + n_rays``.
         directions: the rays' world-frame directions, ``(n_rays, 3)``.
     """
 
-    def __init__(self, model: Quadrotor, n_rays: int, ray_range: float, speed_scale: float):
+    def __init__(
+        self,
+        model: Quadrotor,
+        n_rays: int,
+        ray_range: float,
+        speed_scale: float,
+        goal_scale: float,
+    ) -> None:
         self.model = model
         self.ray_range = ray_range
         self.speed_scale = speed_scale
+        self.goal_scale = goal_scale
         self.directions = ray_directions(n_rays)
         size = N_STATE + n_rays
         low = np.full(size, -1.0, dtype=np.float32)
@@ -143,16 +152,17 @@ class QuadrotorObserver:
         self,
         x: Array,
         goal: Array,
-        arena: KeepInBox,
         barriers: Sequence[Barrier],
         prev_action: Array,
     ) -> NDArray[np.float32]:
         """The observation at state ``x`` (the env's table), clipped into ``space``."""
         alpha, beta = float(x[6]), float(x[7])
+        e = goal - x[:3]
+        e = e / max(self.goal_scale, float(np.linalg.norm(e)))  # clipped to goal_scale, over it
         b3 = [np.sin(beta), -np.sin(alpha) * np.cos(beta), np.cos(alpha) * np.cos(beta)]
         obs = np.concatenate(
             [
-                (goal - x[:3]) / (arena.upper - arena.lower),
+                e,
                 x[3:6] / self.speed_scale,
                 b3,
                 [x[8] / self.model.thrust_range[1]],

@@ -51,7 +51,7 @@ QUADROTOR = EnvSpec(
         ActionEntry(2, "body rate about y", "`wy` (rad/s)", -3.0, 3.0),
     ),
     observation=(
-        ObservationEntry(0, 3, "goal minus position, per axis over the arena's extent", -1, 1),
+        ObservationEntry(0, 3, "goal minus position, clipped to `goal_scale` m, over it", -1, 1),
         ObservationEntry(3, 3, "velocity / `speed_scale`", -1.0, 1.0),
         ObservationEntry(
             6, 3, "the thrust axis `b3` (world frame; `(0, 0, 1)` when level)", -1.0, 1.0

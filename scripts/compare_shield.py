@@ -201,6 +201,8 @@ def settings_of(
             "gamma": first.gamma,
             "ent_coef": first.ent_coef,
             "net_arch": list(first.net_arch),
+            "log_std_init": first.log_std_init,
+            "action_repeat": first.action_repeat,
         },
     }
 

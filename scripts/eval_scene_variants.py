@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
                 result = evaluate(
                     load(run), env_id, settings["eval_episodes"], settings["eval_seed"], kwargs,
                     observe_correction=config.observe_correction,
+                    action_repeat=config.action_repeat,
                 )  # fmt: skip
                 rows.append(result.summary())
             out[name][scene] = {k: sum(r[k] for r in rows) / len(rows) for k in KEYS}

@@ -338,6 +338,22 @@ def test_train_reproducible_schedule_and_load(tmp_path: Path) -> None:
         train({"shield": "off"})  # type: ignore[arg-type]
 
 
+def test_train_with_held_actions_counts_env_steps(tmp_path: Path) -> None:
+    """Each action held 3 env steps: PPO takes ceil(768 / 3) = 256 actions (2 rollouts of 128),
+    the step counts are env steps, and the exact training count (every held step's info) is
+    768 less the steps an episode's end cut from a hold."""
+    result = train(_small(tmp_path, total_timesteps=768, eval_freq=384, action_repeat=3))
+    assert result.timesteps == 768
+    assert result.curves.rollout_timesteps == (384, 768)
+    assert result.curves.eval_timesteps == (0, 384, 768)
+    cut = 2 * result.training.episodes  # at most 2 of 3 steps are cut at an episode's end
+    assert 768 - cut <= result.training.steps <= 768
+    model = load(result.model_path)
+    again = evaluate(model, ENV_ID, 2, result.config.eval_seed, action_repeat=3)
+    assert again.returns == result.final_eval.returns
+    assert again.total.steps == result.final_eval.total.steps  # env steps, not actions
+
+
 def test_train_subproc_workers(tmp_path: Path) -> None:
     result = train(_small(tmp_path, n_envs=2, vec_env="subproc", total_timesteps=256, eval_freq=0))
     assert result.timesteps == 256

@@ -230,14 +230,29 @@ def march(origin, direction, barriers, max_range, step=1e-3):
     return min(float(t[hit[0]]), max_range) if len(hit) else max_range
 
 
+def test_a_near_goal_is_observed_in_proportion():
+    env = QuadrotorBarrierEnv(goal_scale=4.0)
+    env.reset(seed=3)
+    x, goal = env.state, env.goal
+    near = x[:3] + (goal - x[:3]) * (1.5 / np.linalg.norm(goal - x[:3]))  # 1.5 m from x
+    obs = env._observer(x, near, env.barriers, np.zeros(3))
+    np.testing.assert_allclose(obs[:3], (near - x[:3]) / 4.0, atol=1e-6)
+    assert np.linalg.norm(obs[:3]) == pytest.approx(1.5 / 4.0, abs=1e-6)
+    with pytest.raises(ValueError, match="goal_scale"):
+        QuadrotorBarrierEnv(goal_scale=0.0)
+
+
 def test_observation_entries_match_their_definitions():
     env = QuadrotorBarrierEnv(n_rays=12, ray_range=15.0, n_obstacles=(10, 10))
     obs, _ = env.reset(seed=11)
     for _ in range(5):
         obs, *_ = env.step(np.array([0.3, -0.4, 0.5]))
-    x, goal, arena = env.state, env.goal, env.scene.arena
+    x, goal = env.state, env.goal
     assert obs.shape == (25,) and obs.dtype == np.float32
-    np.testing.assert_allclose(obs[:3], (goal - x[:3]) / (arena.upper - arena.lower), atol=1e-6)
+    # The goal vector clipped to 5 m (goal_scale), over 5 m: far, a unit vector toward it.
+    e = goal - x[:3]
+    assert np.linalg.norm(e) > 5.0
+    np.testing.assert_allclose(obs[:3], e / np.linalg.norm(e), atol=1e-6)
     np.testing.assert_allclose(obs[3:6], x[3:6] / 10.0, atol=1e-6)
     b3 = MODEL.attitude(x)[:, 2]
     np.testing.assert_allclose(obs[6:9], b3, atol=1e-6)

@@ -272,6 +272,8 @@ def test_plain_ppo_runs_keep_their_ids_from_before_ppo_lagrangian() -> None:
     assert config_hash(TrainConfig(cost_limit=0.0)) != config_hash(TrainConfig())
     assert config_hash(TrainConfig(cost_limit=0.0)) != config_hash(TrainConfig(cost_limit=1.0))
     assert config_hash(TrainConfig(platform="quadrotor")) != config_hash(TrainConfig())
+    assert config_hash(TrainConfig(action_repeat=4)) != config_hash(TrainConfig())
+    assert config_hash(TrainConfig(log_std_init=-1.5)) != config_hash(TrainConfig())
 
 
 def test_cli_dry_run_and_bad_spec(tmp_path: Path) -> None:

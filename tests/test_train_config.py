@@ -65,6 +65,10 @@ from fmpc_shield.registration import (
         ({"out": ""}, ValueError, r"TrainConfig\.out"),
         ({"out": 3}, TypeError, r"TrainConfig\.out"),
         ({"torch_threads": 0}, ValueError, r"TrainConfig\.torch_threads"),
+        ({"action_repeat": 0}, ValueError, r"TrainConfig\.action_repeat"),
+        ({"action_repeat": 2.0}, TypeError, r"TrainConfig\.action_repeat"),
+        ({"log_std_init": float("nan")}, ValueError, r"TrainConfig\.log_std_init"),
+        ({"log_std_init": "low"}, TypeError, r"TrainConfig\.log_std_init"),
         ({"progress_bar": None}, TypeError, r"TrainConfig\.progress_bar"),
         ({"cost_limit": -1.0}, ValueError, r"TrainConfig\.cost_limit"),
         ({"cost_limit": "low"}, TypeError, r"TrainConfig\.cost_limit"),
@@ -105,6 +109,8 @@ def test_config_json_round_trip_and_derived_values(tmp_path: Path) -> None:
     assert config.net_arch == (32, 16)
     assert config.rollout_size == 384
     assert config.effective_timesteps == 1152  # ceil(1000 / 384) * 384
+    held = config.replace(action_repeat=4)  # a rollout is 384 actions of 4 env steps each
+    assert held.rollout_size == 1536 and held.effective_timesteps == 1536
     again = TrainConfig.from_json(config.to_json(tmp_path / "c.json"))
     assert again == config
     assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
