@@ -99,3 +99,29 @@ def test_default_clearance_per_model_and_what_the_shield_plans_with():
     given_one = Shield(MODEL, DT, filter_options={"clearance": 0.05})
     assert given_one.filter.params.clearance == 0.05
     assert Shield(Ackermann(), DT).filter.params.clearance == 0.0
+
+
+@pytest.mark.parametrize(
+    ("env_id", "clearance"),
+    [
+        ("fmpc_shield/QuadrotorBarriersShielded-v0", 50.0),
+        ("fmpc_shield/AckermannBarriersShielded-v0", 500.0),
+    ],
+)
+def test_any_clearance_keeps_the_guarantee(env_id, clearance):
+    """A hostile clearance (wider than the arena: no plan satisfies it) leaves every QP
+    unsolved; the fallbacks and the gatekeeper still keep every step's path clear."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, filter_options={"clearance": clearance})
+    rng = np.random.default_rng(0)
+    env.reset(seed=2)
+    unsolved = 0
+    for _ in range(150):
+        _, _, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, env.action_space.shape))
+        assert info["cost"] == 0.0 and info["shield"]["certified"]
+        unsolved += info["shield"]["infeasible"]
+        if terminated or truncated:
+            env.reset(seed=3)
+    assert unsolved > 100
+    env.close()
