@@ -66,6 +66,7 @@ import numpy as np
 from matplotlib import patches
 from numpy.typing import NDArray
 
+from fmpc_shield.backup_policy import default_clearance
 from fmpc_shield.barriers3d import KeepInBox, Sphere
 from fmpc_shield.envs.geometry import halfplane_polygon
 from fmpc_shield.envs.quadrotor_rendering import view_patch
@@ -73,7 +74,7 @@ from fmpc_shield.flat import discretize_chain
 from fmpc_shield.lqr import LQRController
 from fmpc_shield.quadrotor import Quadrotor
 from fmpc_shield.result import FilterResult, qp_solved
-from fmpc_shield.shield import Shield
+from fmpc_shield.shield import DEFAULT_MARGIN, Shield
 
 Array = NDArray[np.float64]
 
@@ -177,16 +178,14 @@ class Run:
     results: tuple[FilterResult, ...] | None
 
 
-def make_shield(sc: WallScene, certify: bool, clearance: float | None) -> Shield:
-    """The demo's shield; ``clearance`` None: the shield's default for the quadrotor."""
-    options = None if clearance is None else {"clearance": clearance}
-    return Shield(sc.model, sc.dt, certify=certify, filter_options=options)
-
-
-def fly(sc: WallScene, name: str, steps: int, clearance: float | None) -> Run:
-    """Fly ``steps`` steps of controller ``name`` from ``sc.x0`` on ``model.step``."""
+def fly(sc: WallScene, name: str, steps: int, clearance: float) -> Run:
+    """Fly ``steps`` steps of controller ``name`` from ``sc.x0`` on ``model.step``, the
+    filters planning ``clearance`` (m) from the spheres."""
     model, nominal = sc.model, lqr_nominal(sc)
-    shield = None if name == "nominal" else make_shield(sc, name == "shield", clearance)
+    shield = None
+    if name != "nominal":
+        options = {"clearance": clearance}
+        shield = Shield(model, sc.dt, certify=name == "shield", filter_options=options)
     xs, us, ms, results = [sc.x0], [], [], []
     rows: list[tuple[str, bool, bool, bool]] = []  # status, QP solved, backup, certified
     x = sc.x0
@@ -252,8 +251,7 @@ def summarise_run(sc: WallScene, run: Run) -> dict[str, Any]:
     }
 
 
-def scene_summary(sc: WallScene, clearance: float | None, duration: float) -> dict[str, Any]:
-    shield = make_shield(sc, True, clearance)
+def scene_summary(sc: WallScene, clearance: float, duration: float) -> dict[str, Any]:
     return {
         "spheres": [{"center": s.center.tolist(), "radius": s.radius} for s in sc.spheres],
         "arena": {"lower": sc.arena.lower.tolist(), "upper": sc.arena.upper.tolist()},
@@ -264,8 +262,8 @@ def scene_summary(sc: WallScene, clearance: float | None, duration: float) -> di
         "duration_s": duration,
         "nominal": "LQR on the flat chain, Q = diag(1, 2, 1 per axis), R = I, "
         f"position error clipped to {NOMINAL_REACH} m",
-        "filter_clearance_m": shield.filter.params.clearance,
-        "shield_margin_m": shield.margin,
+        "filter_clearance_m": clearance,
+        "shield_margin_m": DEFAULT_MARGIN,
         "weights": "minimal",
     }
 
@@ -430,12 +428,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     sc = wall_scene()
     steps = round(args.duration / sc.dt)
     start = perf_counter()
-    runs = {name: fly(sc, name, steps, args.clearance) for name in CONTROLLERS}
-    summary: dict[str, Any] = {"scene": scene_summary(sc, args.clearance, steps * sc.dt)}
+    clearance = args.clearance  # None: what a Shield plans with for the quadrotor by default
+    if clearance is None:
+        clearance = default_clearance(sc.model, DEFAULT_MARGIN)
+    runs = {name: fly(sc, name, steps, clearance) for name in CONTROLLERS}
+    summary: dict[str, Any] = {"scene": scene_summary(sc, clearance, steps * sc.dt)}
     summary.update({name: summarise_run(sc, run) for name, run in runs.items()})
     fig1_trajectories(out / "fig1_trajectories.png", sc, runs)
     fig2_inputs(out / "fig2_inputs.png", sc, runs)
-    clearance = summary["scene"]["filter_clearance_m"]
     moments = fig3_safe_set(out / "fig3_safe_set.png", sc, runs["shield"], clearance)
     summary["fig3_times_s"] = moments
     summary["wall_time_s"] = perf_counter() - start
