@@ -171,8 +171,7 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
 
     def action_to_input(self, action: ArrayLike) -> Array:
         """``u = clip(a, -1, 1) * input_upper``, over leading axes."""
-        a = np.clip(finite_array(action, "action", last_dim=3), -1.0, 1.0)
-        return a * self._input_hi
+        return self._input(np.clip(finite_array(action, "action", last_dim=3), -1.0, 1.0))
 
     def input_to_action(self, u: ArrayLike) -> Array:
         """``a = u / input_upper`` (the inverse of ``action_to_input`` on the box; an input

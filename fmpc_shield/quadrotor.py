@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
-from fmpc_shield._validate import finite_array, positive_float, real_float
+from fmpc_shield._validate import all_finite, finite_array, positive_float, real_float
 from fmpc_shield.flat import FlatSystem, StateConstraints
 from fmpc_shield.quadrotor_limits import FlightLimits
 
@@ -227,14 +227,6 @@ def _fly(
     return _from_flat(zs, g)
 
 
-@kernel
-def _all_finite(a: Array) -> bool:
-    for value in a:  # noqa: SIM110 (a compiled loop)
-        if not math.isfinite(value):
-            return False
-    return True
-
-
 def _one(value: object, dim: int) -> Array | None:
     """``value`` as a ``(1, dim)`` view when it is one finite, contiguous float64 vector of
     ``dim`` entries (the filters' call: validated by one scan), else None."""
@@ -243,7 +235,7 @@ def _one(value: object, dim: int) -> Array | None:
         and value.shape == (dim,)
         and value.dtype == np.float64
         and value.flags.c_contiguous
-        and _all_finite(value)
+        and all_finite(value)
     ):
         return value.reshape(1, dim)
     return None
