@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 
 from fmpc_shield.agents.config import TrainConfig
-from fmpc_shield.agents.evaluate import EvalResult, RandomPolicy, evaluate, make_env
+from fmpc_shield.agents.evaluate import EvalResult, RandomPolicy, make_env
 from fmpc_shield.agents.grid import config_hash
 from fmpc_shield.agents.runner import Executor, RunTask, run_tasks
 from fmpc_shield.agents.store import ERROR_FILE, read_json
 from fmpc_shield.agents.sweep import run_point
-from fmpc_shield.agents.train import TrainResult, env_spec, load_result
+from fmpc_shield.agents.train import TrainResult, env_spec, evaluate_variant, load_result
 from fmpc_shield.agents.variants import RANDOM, variant_label, variant_of
 
 __all__ = [
@@ -126,14 +126,8 @@ def random_reference(config: TrainConfig) -> tuple[EvalResult, float]:
     action_space = probe.action_space
     probe.close()
     start = perf_counter()
-    result = evaluate(
-        RandomPolicy(action_space, seed=config.eval_seed),
-        env_id,
-        config.n_eval_episodes,
-        config.eval_seed,
-        env_kwargs,
-        action_repeat=config.action_repeat,
-    )
+    policy = RandomPolicy(action_space, seed=config.eval_seed)
+    result = evaluate_variant(policy, reference, config.n_eval_episodes, config.eval_seed)
     return result, perf_counter() - start
 
 

@@ -57,8 +57,8 @@ def config_hash(config: TrainConfig, evaluation: EvalSpec | None = None, length:
     ``out``, ``progress_bar`` and ``verbose`` are left out (they do not change the outcome),
     and so are ``platform``, ``cost_limit``, ``lagrangian_options``, ``action_repeat`` and
     ``log_std_init`` at their defaults (plain PPO runs on the car keep the ids they had before
-    these fields existed); numbers are hashed
-    as floats, so ``beta: 3`` and ``beta: 3.0`` name the same run.
+    these fields existed); numbers are hashed as floats, so ``beta: 3`` and ``beta: 3.0`` name
+    the same run.
     """
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")

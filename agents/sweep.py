@@ -32,7 +32,6 @@ from pathlib import Path
 from time import perf_counter
 from typing import Any
 
-from fmpc_shield.agents.evaluate import evaluate
 from fmpc_shield.agents.grid import GridPoint, config_hash, expand_grid, run_id_for
 from fmpc_shield.agents.report import HEADLINE_METRICS, aggregate, plot_sweep, write_markdown
 from fmpc_shield.agents.runner import (
@@ -53,7 +52,7 @@ from fmpc_shield.agents.store import (
     write_json_atomic,
 )
 from fmpc_shield.agents.sweep_spec import SEED_KEY, EvalSpec, SweepSpec
-from fmpc_shield.agents.train import env_spec, load, train
+from fmpc_shield.agents.train import evaluate_variant, load, train
 
 __all__ = [
     "ERROR_FILE",
@@ -95,17 +94,13 @@ def run_point(task: RunTask) -> dict[str, Any]:
     result = train(task.config, overwrite=True)  # the runner decided this run is (re)run
     final = result.final_eval
     if task.evaluation is not None:
-        env_id, env_kwargs = env_spec(task.config, evaluation=True)
         seed = task.config.eval_seed if task.evaluation.seed is None else task.evaluation.seed
-        final = evaluate(
+        final = evaluate_variant(
             load(task.run_dir),
-            env_id,
+            task.config,
             task.evaluation.episodes,
             seed,
-            env_kwargs,
-            observe_correction=task.config.observe_correction,
             deterministic=task.evaluation.deterministic,
-            action_repeat=task.config.action_repeat,
         )
     train_data = result.to_dict()
     for key in ("config", "final_eval", "curves"):

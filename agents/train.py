@@ -56,7 +56,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from fmpc_shield.agents.callbacks import EvaluationCallback, SafetyCallback, TqdmCallback
 from fmpc_shield.agents.config import TrainConfig
 from fmpc_shield.agents.counters import COUNTER_FIELDS, SafetyCounters
-from fmpc_shield.agents.evaluate import EvalResult, make_env
+from fmpc_shield.agents.evaluate import EvalResult, Policy, evaluate, make_env
 from fmpc_shield.agents.lagrangian import LagrangianCallback, LagrangianPenalty
 from fmpc_shield.agents.multiplier import PIDLagrangian
 from fmpc_shield.agents.run_dir import prepare_run_dir
@@ -71,7 +71,15 @@ from fmpc_shield.registration import (
     SHIELDED_ENV_ID,
 )
 
-__all__ = ["LearningCurves", "TrainResult", "env_spec", "load", "load_result", "train"]
+__all__ = [
+    "LearningCurves",
+    "TrainResult",
+    "env_spec",
+    "evaluate_variant",
+    "load",
+    "load_result",
+    "train",
+]
 
 #: Each platform's ids: (bare, shielded, constrained, constrained and shielded).
 _IDS = {
@@ -109,6 +117,20 @@ def env_spec(config: TrainConfig, *, evaluation: bool = False) -> tuple[str, dic
     if config.shield == "fmpc_cbf":
         kwargs["weights"] = config.filter_weights
     return (shielded_constrained if constrained else shielded), kwargs
+
+
+def evaluate_variant(
+    model: Policy, config: TrainConfig, episodes: int, seed: int, *, deterministic: bool = True
+) -> EvalResult:
+    """``model`` evaluated the way ``config``'s variant is: on ``env_spec(config,
+    evaluation=True)``, observing the shield's corrections and holding each action as it was
+    trained to (``fmpc_shield.agents.evaluate.evaluate`` with ``config``'s settings)."""
+    env_id, env_kwargs = env_spec(config, evaluation=True)
+    return evaluate(
+        model, env_id, episodes, seed, env_kwargs,
+        observe_correction=config.observe_correction, deterministic=deterministic,
+        action_repeat=config.action_repeat,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

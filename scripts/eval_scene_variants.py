@@ -6,9 +6,10 @@ For each variant of the comparison under ``--runs`` (its ``summary.json``: the v
 run directories and the scene config), the trained models are evaluated again on the same
 episodes (the comparison's evaluation seeds and count) on three scene sets: the comparison's
 own config, the same with ``moving=False``, and with ``moving=False, appear=False``. Each
-variant is evaluated the way the comparison evaluates it (``fmpc_shield.agents.train.env_spec``
-with ``evaluation=True``). Writes ``{variant: {scene: {success_rate, violation_rate,
-steps_per_episode, backups_per_episode}}}`` (the means over seeds) and prints it.
+variant is evaluated the way the comparison evaluates it
+(``fmpc_shield.agents.train.evaluate_variant``). Writes ``{variant: {scene: {success_rate,
+violation_rate, steps_per_episode, backups_per_episode}}}`` (the means over seeds) and prints
+it.
 """
 
 from __future__ import annotations
@@ -17,9 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from fmpc_shield.agents.config import TrainConfig
-from fmpc_shield.agents.evaluate import evaluate
-from fmpc_shield.agents.train import env_spec, load, load_result
+from fmpc_shield.agents.train import evaluate_variant, load, load_result
 
 KEYS = ("success_rate", "violation_rate", "steps_per_episode", "backups_per_episode")
 
@@ -48,14 +47,10 @@ def main(argv: list[str] | None = None) -> dict:
         for scene, env_config in scene_sets(settings["env_config"]).items():
             rows = []
             for run in variant["runs"]:
-                config: TrainConfig = load_result(run).config
-                config = TrainConfig(**{**config.to_dict(), "env_config": env_config})
-                env_id, kwargs = env_spec(config, evaluation=True)
-                result = evaluate(
-                    load(run), env_id, settings["eval_episodes"], settings["eval_seed"], kwargs,
-                    observe_correction=config.observe_correction,
-                    action_repeat=config.action_repeat,
-                )  # fmt: skip
+                config = load_result(run).config.replace(env_config=env_config)
+                result = evaluate_variant(
+                    load(run), config, settings["eval_episodes"], settings["eval_seed"]
+                )
                 rows.append(result.summary())
             out[name][scene] = {k: sum(r[k] for r in rows) / len(rows) for k in KEYS}
             print(name, scene, {k: round(v, 3) for k, v in out[name][scene].items()}, flush=True)
