@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out
 
-.PHONY: demo test test-fast bench lint format docs clean
+.PHONY: demo test test-fast bench lint lint-imports format docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python scripts/reproduce_paper.py --out $(OUT)/paper
 
-test: $(STAMP)
+test: $(STAMP) lint-imports
 	$(BIN)/python -m pytest
 
 test-fast: $(STAMP)
@@ -27,9 +27,13 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python scripts/bench.py --out $(OUT)/bench
 
-lint: $(STAMP)
+lint: $(STAMP) lint-imports
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# The import layers and no cycles (pyproject.toml [tool.importlinter]), on an installed copy.
+lint-imports: $(STAMP)
+	$(BIN)/python scripts/lint_imports.py
 
 # The documentation site, strictly (a warning fails), into site/ (not committed).
 docs: $(STAMP)

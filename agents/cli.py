@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fmpc_shield.agents.config import SHIELDS, TrainConfig
-from fmpc_shield.mpc import FILTER_WEIGHTS
+from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
 __all__ = [
     "SHIELD_HELP",
@@ -42,7 +42,7 @@ SHIELD_HELP = (
 )
 #: What ``--filter-weights`` means (the same in every script).
 WEIGHTS_HELP = (
-    "FMPC-CBF objective weights (fmpc_shield.mpc.FILTER_WEIGHTS): minimal = minimal "
+    "FMPC-CBF objective weights (fmpc_shield.filters.fmpc.FILTER_WEIGHTS): minimal = minimal "
     "intervention (eta 1e4, eps 10; what agents train with), paper = the paper's Section V "
     "weights (eta 1e-4, eps 2000; pass it for the paper's tables); used only with fmpc_cbf"
 )

@@ -21,7 +21,7 @@ import numpy as np
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int, real_float
 from fmpc_shield.agents.multiplier import LAGRANGIAN_OPTION_KEYS, LagrangianParams
-from fmpc_shield.mpc import FILTER_WEIGHTS
+from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
 __all__ = [
     "PLATFORMS",
@@ -124,7 +124,7 @@ class TrainConfig:
             (``fmpc_shield.agents.evaluate.CorrectionObservation``;
             needs a shield).
         filter_weights: the FMPC-CBF objective weights, a key of
-            ``fmpc_shield.mpc.FILTER_WEIGHTS``: ``"minimal"`` (default: the paper's weights
+            ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``: ``"minimal"`` (default: the paper's weights
             make the filter replace most of the agent's actions, and PPO behind it learns
             little; README, PPO section) or ``"paper"``. Used only when ``shield`` is
             ``"fmpc_cbf"``; ``eta``/``eps`` in ``shield_options["filter_options"]`` override

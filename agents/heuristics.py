@@ -26,11 +26,11 @@ from functools import singledispatch
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import Barrier, Capsule, KeepInEllipsoid, KeepOut, QuadraticKeepOut
-from fmpc_shield.dispatch import barrier_capability
-from fmpc_shield.flat import FlatSystem
-from fmpc_shield.quadrotor import Quadrotor
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.flat import FlatSystem
+from fmpc_shield.models.quadrotor import Quadrotor
 
 __all__ = ["CAR_POLICIES", "POLICIES", "Policy", "aim_point", "goal_seeking_action", "make_policy"]
 

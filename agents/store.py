@@ -15,17 +15,15 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from fmpc_shield.agents.grid import GridPoint
 
 __all__ = [
     "ERROR_FILE",
     "SUMMARY_FILE",
     "RunRecord",
+    "StoredPoint",
     "canonical_json",
     "load_records",
     "read_json",
@@ -36,6 +34,23 @@ __all__ = [
 
 SUMMARY_FILE = "summary.json"
 ERROR_FILE = "error.json"
+
+
+class StoredPoint(Protocol):
+    """What the store reads of a grid point (``fmpc_shield.agents.grid.GridPoint``): its
+    directory name, its grid values and its config (for the seed)."""
+
+    @property
+    def run_id(self) -> str: ...
+
+    @property
+    def values(self) -> dict[str, Any]: ...
+
+    @property
+    def config(self) -> Any: ...
+
+
+PointT = TypeVar("PointT", bound=StoredPoint)
 
 
 def _canonical(value: Any) -> Any:
@@ -124,7 +139,7 @@ class RunRecord:
             raise ValueError("RunRecord.metrics must be a mapping for a finished run")
 
 
-def load_records(points: Sequence[GridPoint], out: str | Path) -> list[RunRecord]:
+def load_records(points: Sequence[StoredPoint], out: str | Path) -> list[RunRecord]:
     """The ``RunRecord`` of every point, read from ``out/runs/<id>/``."""
     runs = Path(out) / "runs"
     records = []
@@ -152,12 +167,12 @@ def load_records(points: Sequence[GridPoint], out: str | Path) -> list[RunRecord
 
 
 def to_run(
-    points: Sequence[GridPoint], out: str | Path, *, rerun_failed: bool
-) -> tuple[list[GridPoint], list[str]]:
+    points: Sequence[PointT], out: str | Path, *, rerun_failed: bool
+) -> tuple[list[PointT], list[str]]:
     """The points a (re)run of the sweep in ``out`` launches, and the ids it skips: those that
     finished, and with ``rerun_failed=False`` those that failed."""
     runs = Path(out) / "runs"
-    todo: list[GridPoint] = []
+    todo: list[PointT] = []
     skipped: list[str] = []
     for point in points:
         run_dir = runs / point.run_id

@@ -41,8 +41,9 @@ if __name__ != "fmpc_shield.envs":  # the repository folder imported under its b
 
 # spec before anything imports quadrotor_spec, which builds on it (spec registers it in SPECS)
 from fmpc_shield.envs import spec as _spec  # noqa: F401
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
-from fmpc_shield.envs.config import EnvConfig, SceneConfig
+from fmpc_shield.envs.car.config import EnvConfig, SceneConfig
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.envs.car.scenes import Scene, generate_scene, paper_scene
 from fmpc_shield.envs.events import EpisodeBarriers
 from fmpc_shield.envs.geometry import (
     distance_to_ellipse,
@@ -52,10 +53,9 @@ from fmpc_shield.envs.geometry import (
     segment_distance,
     signed_clearance,
 )
-from fmpc_shield.envs.quadrotor_config import QuadrotorEnvConfig, QuadrotorSceneConfig
-from fmpc_shield.envs.quadrotor_env import QuadrotorBarrierEnv
-from fmpc_shield.envs.quadrotor_scenes import QuadrotorScene, generate_quadrotor_scene
-from fmpc_shield.envs.scenes import Scene, generate_scene, paper_scene
+from fmpc_shield.envs.quadrotor.config import QuadrotorEnvConfig, QuadrotorSceneConfig
+from fmpc_shield.envs.quadrotor.env import QuadrotorBarrierEnv
+from fmpc_shield.envs.quadrotor.scenes import QuadrotorScene, generate_quadrotor_scene
 
 __all__ = [
     "AckermannBarrierEnv",

@@ -1,7 +1,7 @@
 """``BarrierEnv``: the skeleton both barrier environments share (reset, step, the shield's view).
 
-The Ackermann car (``fmpc_shield.envs.ackermann_env``) and the quadrotor
-(``fmpc_shield.envs.quadrotor_env``) run the same episode: a scene drawn at reset (or given),
+The Ackermann car (``fmpc_shield.envs.car.env``) and the quadrotor
+(``fmpc_shield.envs.quadrotor.env``) run the same episode: a scene drawn at reset (or given),
 barriers that move and appear over time (an ``EpisodeBarriers``), an action mapped onto the
 input box or the shield's certified input applied bit for bit (``InputSlot``), the path of the
 step checked against the barriers, then reward, episode end and info. This class holds that
@@ -34,8 +34,8 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array
-from fmpc_shield.backup_policy import BackupPolicy, default_backup
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.certificates.backup import BackupPolicy, default_backup
 from fmpc_shield.envs.events import EpisodeBarriers
 from fmpc_shield.interface import InputHandoff, InputSlot
 

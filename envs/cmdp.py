@@ -43,7 +43,7 @@ import gymnasium as gym
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import positive_int
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
 
 __all__ = [
     "CONSTRAINED_CONFIG",

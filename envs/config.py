@@ -1,186 +1,207 @@
-"""Configuration of the Ackermann barrier environment, validated once at construction.
+"""What the environments' configurations share: field checks and the split of a user's mapping.
 
-``EnvConfig`` holds the environment's own keys (period, episode length, reward weights, rays,
-the appear guard, rendering), ``SceneConfig`` what the scene generator draws. Together their
-fields are the keys of ``AckermannBarrierEnv.default_config()``; ``split_config`` checks a
-user's mapping against them and builds both. ``generate_scene`` (``fmpc_shield.envs.scenes``)
-checks the scene fields that depend on the car (the start speed and the obstacles' speed
-against its speed box).
+Each environment's configuration is two frozen dataclasses, its own keys (``EnvConfig``,
+``QuadrotorEnvConfig``) and its scene generator's (``SceneConfig``, ``QuadrotorSceneConfig``),
+whose fields together are the keys of ``default_config()``. The checks here take the full name
+of the field (``"SceneConfig.n_obstacles"``) so that every error names the key; ``check_fields``
+runs a table of them in ``__post_init__`` and stores what they return (the normalised value).
+``split_config`` checks a user's mapping against the keys and builds both dataclasses, so that
+the two environments reject the same mistakes with the same messages.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import fields
 from numbers import Integral
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from fmpc_shield._validate import finite_array
-from fmpc_shield.barriers import KeepInEllipse
-from fmpc_shield.envs import config_checks
-from fmpc_shield.envs.config_checks import (
-    ConfigFields,
-    check_env_fields,
-    check_scene_fields,
-    fraction,
-    pair,
-    positive_pair,
+from fmpc_shield._validate import (
+    nonnegative_float,
+    positive_float,
+    positive_int,
+    real_float,
 )
+from fmpc_shield.registration import MAX_EPISODE_STEPS
 
-__all__ = ["EnvConfig", "SceneConfig", "default_config", "split_config"]
+__all__ = [
+    "ConfigFields",
+    "check_env_fields",
+    "check_fields",
+    "check_scene_fields",
+    "count_pair",
+    "default_config",
+    "flag",
+    "fraction",
+    "pair",
+    "positive_pair",
+    "split_config",
+]
 
-#: The scenarios: a new random scene at every reset, or the paper's fixed scene.
-SCENARIOS = ("random", "paper")
-
-
-def _appear_count(value: object, name: str) -> int:
-    """An int ``>= 0`` (a bool refused)."""
-    if isinstance(value, bool) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int, got {value!r}")
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
-    return int(value)
-
-
-@dataclass(frozen=True)
-class EnvConfig(ConfigFields):
-    """The environment's own keys (the module docstring of ``ackermann_env`` for their use).
-
-    Attributes:
-        scenario: ``"random"`` (a new scene each reset) or ``"paper"`` (the paper's scene).
-        dt: control period (s), ``> 0``.
-        terminate_on_violation: end the episode when a barrier is violated.
-        progress_weight: reward per metre of progress toward the goal, ``>= 0``.
-        success_bonus: reward on reaching the goal, ``>= 0``.
-        violation_penalty: subtracted on a violating step, ``>= 0``.
-        time_penalty: subtracted every step, ``>= 0``.
-        n_rays: range-finder rays.
-        ray_range: range cap (m), ``> 0``.
-        appear_guard: admit appearing barriers only when they keep the certificate.
-        appear_max_delay: how long (s) an appear event may be postponed, ``>= 0``.
-        render_size: frame side (pixels), ``>= 64``.
-    """
-
-    scenario: str = "random"
-    dt: float = 0.05
-    terminate_on_violation: bool = True
-    progress_weight: float = 1.0
-    success_bonus: float = 50.0
-    violation_penalty: float = 50.0
-    time_penalty: float = 0.01
-    n_rays: int = 16
-    ray_range: float = 30.0
-    appear_guard: bool = True
-    appear_max_delay: float = 2.0
-    render_size: int = 480
-
-    def __post_init__(self) -> None:
-        if self.scenario not in SCENARIOS:
-            raise ValueError(
-                f"EnvConfig.scenario must be one of {SCENARIOS}, got {self.scenario!r}"
-            )
-        check_env_fields(self, "EnvConfig")
+E = TypeVar("E", bound="ConfigFields")
+S = TypeVar("S", bound="ConfigFields")
+#: A field check: ``check(value, full_name)`` returns the normalised value or raises.
+Check = Callable[[object, str], Any]
 
 
-@dataclass(frozen=True)
-class SceneConfig(ConfigFields):
-    """What ``generate_scene`` draws. Lengths in m, times in s, speeds in m/s.
+class ConfigFields:
+    """Mixin of the configuration dataclasses: their field names, in declaration order."""
 
-    Ranges are ``(low, high)`` pairs, drawn uniformly (``n_obstacles``: integers, inclusive).
-
-    Attributes:
-        arena_center: centre of the keep-in ellipse (paper: ``(40, 0)``).
-        arena_semi_axes: its semi-axes (paper: ``(60, 45)``).
-        n_obstacles: number of keep-out obstacles (static and moving together).
-        circle_radius: radius of a circular obstacle (and of an appearing barrier).
-        ellipse_semi_axes: range of each semi-axis of an elliptic obstacle.
-        ellipse_fraction: probability that an obstacle is an ellipse rather than a circle.
-        min_gap: least clearance between obstacles, and between an obstacle and the arena wall.
-        start_speed: initial speed; must lie in the car's speed box.
-        goal_distance: straight-line distance from the start to the goal; low > goal_radius.
-        moving: make some obstacles move back and forth along a segment.
-        moving_fraction: share of the obstacles that move (at least one when ``moving``).
-        moving_speed_max: largest speed of a moving obstacle; must be below the car's minimum
-            speed (a barrier faster than the car defeats any fixed backup circle).
-        moving_segment: length of the segment a moving obstacle's centre shuttles along.
-        appear: schedule barriers that appear during the episode.
-        n_appear: number of appear events when ``appear``.
-        appear_time: window of the appear times.
-        goal_radius: radius of the goal disc (success when the car is inside it).
-        margin: clearance of the env's own backup circles, which certify the start and guard
-            appearing barriers until a shield attaches its certificate (its margin rules).
-    """
-
-    arena_center: tuple[float, float] = (40.0, 0.0)
-    arena_semi_axes: tuple[float, float] = (60.0, 45.0)
-    n_obstacles: tuple[int, int] = (3, 8)
-    circle_radius: tuple[float, float] = (2.0, 6.0)
-    ellipse_semi_axes: tuple[float, float] = (2.0, 7.0)
-    ellipse_fraction: float = 0.3
-    min_gap: float = 1.0
-    start_speed: tuple[float, float] = (3.0, 8.0)
-    goal_distance: tuple[float, float] = (20.0, 80.0)
-    moving: bool = False
-    moving_fraction: float = 0.3
-    moving_speed_max: float = 1.5
-    moving_segment: tuple[float, float] = (5.0, 15.0)
-    appear: bool = False
-    n_appear: int = 2
-    appear_time: tuple[float, float] = (2.0, 20.0)
-    goal_radius: float = 2.0
-    margin: float = 0.2
-
-    def __post_init__(self) -> None:
-        center = finite_array(self.arena_center, "SceneConfig.arena_center", shape=(2,))
-        axes = finite_array(self.arena_semi_axes, "SceneConfig.arena_semi_axes", shape=(2,))
-        if np.any(axes <= 0.0):
-            raise ValueError(f"SceneConfig.arena_semi_axes must be > 0, got {tuple(axes)}")
-        object.__setattr__(self, "arena_center", (float(center[0]), float(center[1])))
-        object.__setattr__(self, "arena_semi_axes", (float(axes[0]), float(axes[1])))
-
-        extra = {
-            "circle_radius": positive_pair,
-            "ellipse_semi_axes": positive_pair,
-            "appear_time": pair,
-            "ellipse_fraction": fraction,
-            "n_appear": _appear_count,
-        }
-        check_scene_fields(self, "SceneConfig", extra)
-        if self.appear_time[0] <= 0.0:
-            raise ValueError(
-                f"SceneConfig.appear_time low must be > 0 (barriers appear during the episode), "
-                f"got {self.appear_time}"
-            )
-
-    def arena(self) -> KeepInEllipse:
-        """The keep-in ellipse."""
-        return KeepInEllipse(center=self.arena_center, semi_axes=self.arena_semi_axes)
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """Names of the fields, in declaration order."""
+        return tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
 
 
-def default_config() -> dict[str, Any]:
-    """Every key with its default: the fields of ``EnvConfig``, then those of ``SceneConfig``."""
-    return config_checks.default_config(EnvConfig, SceneConfig)
+def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> None:
+    """Replace each field ``name`` of the frozen ``config`` by ``check(value, owner.name)``."""
+    for name, check in checks.items():
+        object.__setattr__(config, name, check(getattr(config, name), f"{owner}.{name}"))
+
+
+def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | None = None) -> None:
+    """Check the keys every environment has (period, reward weights, rays, the appear
+    guard, rendering), then ``extra``, the environment's own."""
+    checks: dict[str, Check] = {
+        "dt": positive_float,
+        "progress_weight": nonnegative_float,
+        "success_bonus": nonnegative_float,
+        "violation_penalty": nonnegative_float,
+        "time_penalty": nonnegative_float,
+        "n_rays": positive_int,
+        "ray_range": positive_float,
+        **(extra or {}),
+        "appear_max_delay": nonnegative_float,
+        "render_size": positive_int,
+        "terminate_on_violation": flag,
+        "appear_guard": flag,
+    }
+    check_fields(config, owner, checks)
+    size = config.render_size  # type: ignore[attr-defined]
+    if size < 64:  # a smaller figure cannot hold the drawing's text
+        raise ValueError(f"{owner}.render_size must be >= 64, got {size}")
+
+
+def check_scene_fields(config: object, owner: str, extra: Mapping[str, Check]) -> None:
+    """Check ``extra`` (the generator's own keys), then the keys every scene generator has
+    (obstacle counts, moving and appearing barriers, start, goal, margin); the goal must lie
+    beyond ``goal_radius`` of the start, so that an episode does not start at the goal."""
+    checks: dict[str, Check] = {
+        "n_obstacles": count_pair,
+        **extra,
+        "moving_segment": positive_pair,
+        "start_speed": pair,
+        "goal_distance": pair,
+        "moving_fraction": fraction,
+        "moving": flag,
+        "appear": flag,
+        "min_gap": nonnegative_float,
+        "margin": nonnegative_float,
+        "goal_radius": positive_float,
+        "moving_speed_max": positive_float,
+    }
+    check_fields(config, owner, checks)
+    low, radius = config.goal_distance[0], config.goal_radius  # type: ignore[attr-defined]
+    if low <= radius:
+        raise ValueError(
+            f"{owner}.goal_distance low must exceed goal_radius ({radius}) so that an episode "
+            f"does not start at the goal, got {config.goal_distance}"  # type: ignore[attr-defined]
+        )
+
+
+def flag(value: object, name: str) -> bool:
+    """A bool (numpy's too); an int is refused, so that ``1`` is not taken for ``True``."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
+    return bool(value)
+
+
+def fraction(value: object, name: str) -> float:
+    """A finite float in ``[0, 1]`` (a probability or a share)."""
+    out = real_float(value, name)
+    if not 0.0 <= out <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {out}")
+    return out
+
+
+def pair(
+    value: object, name: str, *, minimum: float = 0.0, strict: bool = False
+) -> tuple[float, float]:
+    """A ``(lo, hi)`` pair of finite floats with ``minimum <= lo <= hi`` (``<`` if strict)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise TypeError(f"{name} must be a (low, high) pair, got {value!r}")
+    lo, hi = real_float(value[0], f"{name}[0]"), real_float(value[1], f"{name}[1]")
+    if lo > hi:
+        raise ValueError(f"{name} must have low <= high, got ({lo}, {hi})")
+    if lo < minimum or (strict and lo == minimum):
+        rule = ">" if strict else ">="
+        raise ValueError(f"{name} must have low {rule} {minimum}, got ({lo}, {hi})")
+    return (lo, hi)
+
+
+def positive_pair(value: object, name: str) -> tuple[float, float]:
+    """``pair`` with ``0 < lo <= hi`` (a size or a length)."""
+    return pair(value, name, strict=True)
+
+
+def count_pair(value: object, name: str) -> tuple[int, int]:
+    """A ``(lo, hi)`` pair of ints with ``0 <= lo <= hi`` (bools refused): an inclusive range
+    of counts."""
+    if (
+        isinstance(value, (str, bytes))
+        or not isinstance(value, Sequence)
+        or len(value) != 2
+        or not all(isinstance(k, Integral) and not isinstance(k, bool) for k in value)
+    ):
+        raise TypeError(f"{name} must be a (low, high) pair of ints, got {value}")
+    if not 0 <= value[0] <= value[1]:
+        raise ValueError(f"{name} must satisfy 0 <= low <= high, got {value}")
+    return (int(value[0]), int(value[1]))
+
+
+def default_config(env_class: type[ConfigFields], scene_class: type[ConfigFields]) -> dict:
+    """Every key with its default: the fields of ``env_class``, then those of
+    ``scene_class``; a fresh dict each call."""
+    env, scene = env_class(), scene_class()
+    cfg = {name: getattr(env, name) for name in env_class.field_names()}
+    cfg.update({name: getattr(scene, name) for name in scene_class.field_names()})
+    return cfg
 
 
 def split_config(
-    config: Mapping[str, Any] | None, overrides: Mapping[str, Any] | None = None
-) -> tuple[EnvConfig, SceneConfig, dict[str, Any]]:
-    """The defaults updated by ``config``, then by ``overrides``, as ``(EnvConfig,
-    SceneConfig, full mapping)`` (``config_checks.split_config``).
+    env_class: type[E],
+    scene_class: type[S],
+    config: Mapping[str, Any] | None,
+    overrides: Mapping[str, Any] | None,
+    *,
+    owner: str,
+) -> tuple[E, S, dict[str, Any]]:
+    """The defaults updated by ``config``, then by ``overrides``, as ``(env_class(...),
+    scene_class(...), full mapping)``; ``owner`` (the environment's name) heads the message of
+    an unknown key.
 
     Raises:
-        ValueError: an unknown key, an invalid value, or the paper's scenario with moving or
-            appearing barriers.
+        ValueError: an unknown key (``max_steps`` with where the episode limit is), or an
+            invalid value.
         TypeError: ``config`` is not a mapping, or a value is of the wrong type.
     """
-    env, scene, cfg = config_checks.split_config(
-        EnvConfig, SceneConfig, config, overrides, owner="AckermannBarrierEnv"
-    )
-    if env.scenario == "paper" and (scene.moving or scene.appear):
+    if config is not None and not isinstance(config, Mapping):
+        raise TypeError(f"config must be a mapping or None, got {type(config).__name__}")
+    requested = {**(config or {}), **(overrides or {})}
+    cfg = default_config(env_class, scene_class)
+    if "max_steps" in requested:  # the one truncation mechanism is the registered TimeLimit
         raise ValueError(
-            "config['scenario'] = 'paper' is the paper's fixed static scene; "
-            "it cannot be combined with moving=True or appear=True"
+            "config['max_steps'] is not a key: the episode limit is the TimeLimit gymnasium.make "
+            f"adds (fmpc_shield.registration.MAX_EPISODE_STEPS = {MAX_EPISODE_STEPS}); pass "
+            "gymnasium.make(id, max_episode_steps=N), or wrap a directly constructed env in "
+            "gymnasium.wrappers.TimeLimit(env, N)"
         )
+    unknown = sorted(set(requested) - set(cfg))
+    if unknown:
+        raise ValueError(f"{owner}: unknown config keys {unknown}; valid keys are {sorted(cfg)}")
+    cfg.update(requested)
+    env = env_class(**{k: cfg[k] for k in env_class.field_names()})
+    scene = scene_class(**{k: cfg[k] for k in scene_class.field_names()})
     return env, scene, cfg

@@ -8,7 +8,7 @@ due at their times. With the guard on, a due barrier is admitted only if
 * it clears the car by the certificate's margin (``signed_clearance(barrier, p) >= margin``),
 * the state keeps a certified backup option with the barrier added, and
 * it revokes no backup option certified at that moment: every option of the certificate
-  (a ``fmpc_shield.backup_policy.BackupPolicy``) certified against the certification barriers
+  (a ``fmpc_shield.certificates.backup.BackupPolicy``) certified against the certification barriers
   stays certified with the barrier added;
 
 else it is retried every step for ``max_delay`` s and then dropped (``skipped``). In a state
@@ -23,7 +23,7 @@ episode's barriers as the continuous path check reads them (``fmpc_shield.envs.p
 the appeared barriers are added to it when they are admitted.
 
 Two pieces depend on the plant, each one method a subclass overrides
-(``fmpc_shield.envs.quadrotor_events``): the path check (``_path_barriers``) and the clearance
+(``fmpc_shield.envs.quadrotor.events``): the path check (``_path_barriers``) and the clearance
 of a barrier from the plant's position (``_clearance``).
 """
 
@@ -32,11 +32,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield.backup_policy import BackupPolicy
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.envs.car.scenes import Scene
 from fmpc_shield.envs.geometry import signed_clearance
 from fmpc_shield.envs.path_cost import PathBarriers
-from fmpc_shield.envs.scenes import Scene
 
 __all__ = ["EpisodeBarriers"]
 

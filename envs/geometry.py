@@ -12,7 +12,8 @@ What the observation, the appear guard, the scene generator and the renderer mea
   fixed velocity, and the polygon they cut from a box.
 
 Each capability that depends on the barrier's kind (``ray_quadric``, ``signed_clearance``) is
-one ``fmpc_shield.dispatch.barrier_capability``; a barrier type it does not implement raises
+one ``fmpc_shield.barriers.dispatch.barrier_capability``; a barrier type it does not implement
+raises
 ``UnsupportedBarrierError``.
 """
 
@@ -36,7 +37,7 @@ from fmpc_shield.barriers import (
     QuadraticKeepOut,
     rotation,
 )
-from fmpc_shield.dispatch import barrier_capability
+from fmpc_shield.barriers.dispatch import barrier_capability
 
 __all__ = [
     "RayQuadric",

@@ -68,7 +68,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import (
     Barrier,
     Circle,
@@ -77,7 +76,8 @@ from fmpc_shield.barriers import (
     MovingBarrier,
     QuadraticKeepOut,
 )
-from fmpc_shield.dispatch import barrier_capability
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.models.ackermann import Ackermann
 
 __all__ = ["CHUNK", "RESOLUTION", "FiledBarriers", "PathBarriers", "StepArc", "least_h"]
 
@@ -257,7 +257,7 @@ def _chunk_samples(chunks: Array, n_chunks: int, span: float, delta: float) -> A
 class FiledBarriers:
     """The static barriers of a path check, filed by kind (``_file``) and stacked into the
     arrays of its reach test (``_stack``), again whenever one appears (``add``): the scheme of
-    ``PathBarriers`` and ``fmpc_shield.envs.quadrotor_path.QuadrotorPathBarriers``."""
+    ``PathBarriers`` and ``fmpc_shield.envs.quadrotor.path.QuadrotorPathBarriers``."""
 
     def _file_all(self, static: Sequence[Barrier]) -> None:
         """File every barrier of ``static``, then stack."""

@@ -35,9 +35,9 @@ from fmpc_shield.barriers import (
     QuadraticKeepOut,
     rotation,
 )
-from fmpc_shield.dispatch import barrier_capability
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.envs.car.scenes import Scene
 from fmpc_shield.envs.geometry import halfplane_polygon, position_slice
-from fmpc_shield.envs.scenes import Scene
 
 __all__ = [
     "Frame",

@@ -1,338 +1,287 @@
-"""Scenes of the Ackermann barrier environment, and the random scene generator.
+"""What the car's and the quadrotor's scenes share: the barrier schedule, footprints, checks.
 
-A ``Scene`` is a keep-in arena (the paper's keep-in ellipse, eq. 8), static keep-out circles and
-ellipses (eq. 17), barriers that shuttle along a segment (``MovingBarrier``), barriers that
-appear during the episode, a start state and a goal. ``generate_scene`` draws one from a
-``SceneConfig`` with a ``numpy.random.Generator`` (deterministic given the generator's state)
-and guarantees:
-
-* every obstacle (a moving one: the capsule it sweeps) lies inside the arena, at least
-  ``min_gap`` from the arena boundary and from every other obstacle;
-* the goal disc of radius ``goal_radius`` clears every barrier (moving envelopes and appearing
-  barriers included) and lies inside the arena;
-* the start lies outside every barrier and is *certified*: at least one of the car's two
-  backup circles clears every certification barrier at ``t = 0`` by ``margin`` (the car's
-  default backup policy, ``fmpc_shield.backup_policy.default_backup``; see
-  ``docs/design/safety.md``). Starts, then whole scenes, are redrawn until this holds, a
-  bounded number of times.
-
-``SceneConfig`` (``fmpc_shield.envs.scene_config``) says what is drawn; the distances come
-from ``fmpc_shield.envs.geometry``.
-
-Whether an appearing barrier may actually appear is decided by the environment at the event
-time (it must not revoke the car's certificate), not here.
-
-``Scene`` checks each ellipse's conditioning (``MIN_AXIS_RATIO``) where a scene enters;
-``check_start`` checks, where an episode starts on a given scene, what ``generate_scene``
-guarantees by construction: the start speed in the car's range, the start and goal inside the
-arena, the start outside every barrier and certified by the certificate in use.
+Both scene types (``fmpc_shield.envs.car.scenes.Scene``, ``fmpc_shield.envs.quadrotor.scenes.
+QuadrotorScene``) hold an arena, static and moving keep-out barriers and appear events, and
+read them over time the same way (``SceneLayout``). Both generators place obstacles by
+rejection, each held in a capsule (``Footprint``, ``clear_of``: the dimension enters only
+through the segment distance), and validate their arguments alike (``generator_arguments``).
+A scene given from outside is checked at the start of an episode by the same rules
+(``check_start_barriers``): start and goal inside the arena, the start outside every barrier
+and certified by the certificate in use.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield._validate import finite_array
-from fmpc_shield.ackermann import Ackermann
-from fmpc_shield.backup_policy import BackupPolicy
-from fmpc_shield.barriers import (
-    Circle,
-    Ellipse,
-    KeepInEllipse,
-    MovingBarrier,
-    QuadraticKeepOut,
-    rotation,
-)
-from fmpc_shield.ellipse_distance import MIN_EIGENVALUE_RATIO
-from fmpc_shield.envs import scene_common as common
-from fmpc_shield.envs.config import SceneConfig
-from fmpc_shield.envs.geometry import distance_to_ellipse, segment_distance
-from fmpc_shield.envs.scene_common import Footprint
-from fmpc_shield.scenarios import paper_scenario
+from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
+from fmpc_shield.barriers import Barrier, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.certificates.backup import BackupPolicy, default_backup
 
-__all__ = ["MIN_AXIS_RATIO", "Scene", "check_start", "generate_scene", "paper_scene"]
+__all__ = [
+    "Footprint",
+    "SceneLayout",
+    "appear_events",
+    "certified_start",
+    "check_start_barriers",
+    "clear_of",
+    "draw_goal",
+    "generator_arguments",
+    "place_obstacles",
+    "shuttle",
+]
 
 Array = NDArray[np.float64]
 
-#: Least ratio of an ellipse's minor to major semi-axis a scene accepts: a factor 10 clear of
-#: what the backup certificate's ellipse distance bounds support
-#: (``fmpc_shield.ellipse_distance.MIN_EIGENVALUE_RATIO``, an eigenvalue ratio).
-MIN_AXIS_RATIO = 10.0 * float(np.sqrt(MIN_EIGENVALUE_RATIO))
-
-
-def _check_conditioning(barrier: QuadraticKeepOut | KeepInEllipse, where: str) -> None:
-    """The region's minor/major semi-axis ratio, from its shape matrix ``E``, is at least
-    ``MIN_AXIS_RATIO``."""
-    lam = np.linalg.eigvalsh(barrier.E)  # 1 / a_major^2, 1 / a_minor^2
-    ratio = float(np.sqrt(lam[0] / lam[1]))
-    if not ratio >= MIN_AXIS_RATIO * (1.0 - 1e-5):  # the eigenvalues' rounding
-        raise ValueError(
-            f"Scene: {where} has semi-axes {1.0 / np.sqrt(lam[0]):.6g} and "
-            f"{1.0 / np.sqrt(lam[1]):.6g} m, a minor/major ratio of {ratio:.3g}; the backup "
-            f"certificate supports ellipses with a ratio of at least {MIN_AXIS_RATIO:g} (a "
-            f"shape matrix with condition number at most {MIN_AXIS_RATIO**-2:.0e})"
-        )
-
-
-def _is_keep_out(barrier: object) -> bool:
-    return isinstance(barrier, QuadraticKeepOut)
-
 
 @dataclass(frozen=True, eq=False)
-class Scene(common.SceneLayout):
-    """One environment layout.
+class SceneLayout:
+    """The fields of a scene and its barriers at a time (the base of ``Scene`` and
+    ``QuadrotorScene``, which check the fields in their ``__post_init__``).
 
     Attributes:
-        arena: keep-in ellipse (eq. 8).
-        static: keep-out circles and ellipses that never move (eq. 17).
+        arena: the keep-in barrier.
+        static: keep-out barriers that never move.
         moving: keep-out barriers shuttling along a segment.
-        x0: start state ``[px, py, theta, s]``.
-        goal: goal position (m), shape ``(2,)``.
+        x0: start state.
+        goal: goal position (m).
         appear: ``(time_s, barrier)`` events, sorted by time: a keep-out barrier scheduled to
             appear at ``time_s`` (the environment decides at that time whether it may).
     """
 
-    arena: KeepInEllipse
+    arena: Any
+    static: tuple[QuadraticKeepOut, ...]
+    moving: tuple[MovingBarrier, ...]
+    x0: Array
+    goal: Array
+    appear: tuple[tuple[float, QuadraticKeepOut], ...] = ()
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.arena, KeepInEllipse):
-            raise TypeError(f"Scene: arena must be a KeepInEllipse, got {type(self.arena)}")
-        static = tuple(self.static)
-        for i, b in enumerate(static):
-            if not isinstance(b, QuadraticKeepOut):
-                raise TypeError(f"Scene: static[{i}] must be a Circle or Ellipse, got {b!r}")
-        moving = tuple(self.moving)
-        for i, m in enumerate(moving):
-            if not isinstance(m, MovingBarrier):
-                raise TypeError(f"Scene: moving[{i}] must be a MovingBarrier, got {m!r}")
-        events = common.appear_events(
-            self.appear, "Scene", _is_keep_out, "Circle or Ellipse", _check_conditioning
-        )
-        _check_conditioning(self.arena, "arena")
-        for what, items in (("static", static), ("moving", [m.base for m in moving])):
-            for i, b in enumerate(items):
-                _check_conditioning(b, f"{what}[{i}]")
-        object.__setattr__(self, "static", static)
-        object.__setattr__(self, "moving", moving)
-        object.__setattr__(self, "appear", events)
-        object.__setattr__(self, "x0", finite_array(self.x0, "Scene: x0", shape=(4,)))
-        object.__setattr__(self, "goal", finite_array(self.goal, "Scene: goal", shape=(2,)))
+    def scheduled(self, t: float) -> tuple[QuadraticKeepOut, ...]:
+        """Barriers whose appear event is scheduled at or before ``t`` (s)."""
+        return tuple(b for time, b in self.appear if time <= t)
 
+    def barriers_at(
+        self, t: float, appeared: Sequence[Barrier] | None = None
+    ) -> tuple[Barrier, ...]:
+        """The barriers as they are at time ``t`` (s): arena, static, moving at ``t``, appeared.
 
-def paper_scene() -> Scene:
-    """The paper's fixed static scene (``fmpc_shield.scenarios.paper_scenario``, eq. 17)."""
-    sc = paper_scenario()
-    return Scene(sc.arena, tuple(sc.obstacles), (), sc.x0, sc.goal, ())
+        ``appeared`` is the barriers that have appeared so far (the environment's record,
+        since it may postpone or skip events); ``None`` takes the schedule, ``scheduled(t)``.
+        """
+        extra = self.scheduled(t) if appeared is None else tuple(appeared)
+        return (self.arena, *self.static, *(m.at(t) for m in self.moving), *extra)
 
-
-# --------------------------------------------------------------------------------------------
-# Generator
-# --------------------------------------------------------------------------------------------
+    def certification_barriers(
+        self, t: float, appeared: Sequence[Barrier] | None = None
+    ) -> tuple[Barrier, ...]:
+        """What a backup option must clear from time ``t`` on: arena, static, the capsule each
+        moving barrier sweeps (``MovingBarrier.envelope``), appeared (as in ``barriers_at``).
+        """
+        extra = self.scheduled(t) if appeared is None else tuple(appeared)
+        return (self.arena, *self.static, *(m.envelope() for m in self.moving), *extra)
 
 
-def _uniform_in_ellipse(rng: np.random.Generator, arena: KeepInEllipse) -> Array:
-    """A point drawn uniformly from the arena ellipse (polar map, no rejection)."""
-    radius = np.sqrt(rng.uniform())
-    phi = rng.uniform(0.0, 2.0 * np.pi)
-    local = arena.semi_axes * radius * np.array([np.cos(phi), np.sin(phi)])
-    return arena.center + rotation(arena.angle) @ local
+def appear_events(
+    appear: Sequence[Any],
+    owner: str,
+    is_barrier: Callable[[object], bool],
+    kinds: str,
+    check: Callable[[Any, str], None] | None = None,
+) -> tuple[tuple[float, QuadraticKeepOut], ...]:
+    """The appear events as ``(time_s, barrier)`` pairs sorted by time; ``TypeError`` for an
+    event that is not a pair with a barrier ``is_barrier`` accepts (``kinds`` names them).
+    ``check(barrier, "appear[i]")``, if given, vets each barrier further (raising)."""
+    events = []
+    for i, event in enumerate(appear):
+        if len(event) != 2 or not is_barrier(event[1]):
+            raise TypeError(f"{owner}: appear[{i}] must be a (time_s, {kinds}) pair, got {event!r}")
+        if check is not None:
+            check(event[1], f"appear[{i}]")
+        events.append((nonnegative_float(event[0], f"{owner}: appear[{i}] time"), event[1]))
+    events.sort(key=lambda e: e[0])
+    return tuple(events)
 
 
-def _inside_with_clearance(arena: KeepInEllipse, points: Array, clearance: Array) -> Array:
-    """``points`` lie inside ``arena`` at least ``clearance`` (m) from its boundary."""
-    inside = arena.h(points) > 0.0
-    dist = distance_to_ellipse(points, arena.center, arena.semi_axes, arena.angle)
-    return inside & (dist >= clearance)
+@dataclass(frozen=True)
+class Footprint:
+    """A placed region held in a capsule: the points within ``radius`` of ``[a, b]``."""
+
+    a: Array
+    b: Array
+    radius: float
 
 
-def _clear_of(fp: Footprint, placed: list[Footprint], gap: float) -> bool:
-    return common.clear_of(fp, placed, gap, segment_distance)
-
-
-def _draw_shape(rng: np.random.Generator, cfg: SceneConfig, center: Array) -> QuadraticKeepOut:
-    if rng.uniform() < cfg.ellipse_fraction:
-        axes = rng.uniform(*cfg.ellipse_semi_axes, size=2)
-        return Ellipse(center, axes, rng.uniform(0.0, np.pi))
-    return Circle(center, rng.uniform(*cfg.circle_radius))
-
-
-def _place(
-    rng: np.random.Generator,
-    cfg: SceneConfig,
-    arena: KeepInEllipse,
+def clear_of(
+    fp: Footprint,
     placed: list[Footprint],
-    *,
-    moving: bool,
-    circle_only: bool,
+    gap: float,
+    segment_distance: Callable[[Array, Array, Array, Array], Array],
+) -> bool:
+    """``fp`` clears every footprint of ``placed`` by ``gap`` (m); ``segment_distance`` is the
+    distance from one segment to each of ``k`` (the plane's or space's)."""
+    if not placed:
+        return True
+    a = np.stack([q.a for q in placed])
+    b = np.stack([q.b for q in placed])
+    r = np.array([q.radius for q in placed])
+    return bool(np.all(segment_distance(fp.a, fp.b, a, b) >= fp.radius + r + gap))
+
+
+#: ``place(placed, moving, extra)``: an obstacle (moving or not; ``extra``: one of those drawn
+#: after the obstacles) and its footprint, clear of ``placed``, or None when none was found.
+Place = Callable[[list[Footprint], bool, bool], "tuple[Any, Footprint] | None"]
+
+
+def place_obstacles(
+    rng: np.random.Generator, cfg: Any, n_extra: int, place: Place
+) -> tuple[list[Footprint], list[Any], list[Any], list[Any]] | None:
+    """Draw how many obstacles (``cfg.n_obstacles``) and how many of them move
+    (``cfg.moving_fraction``, at least one when ``cfg.moving``), then place them, the moving
+    ones first, and ``n_extra`` more after them, each clear of those before it.
+
+    Returns:
+        ``(footprints, static, moving, extra)``, or None when one could not be placed.
+    """
+    n = int(rng.integers(cfg.n_obstacles[0], cfg.n_obstacles[1] + 1))
+    n_moving = min(n, max(1, round(cfg.moving_fraction * n))) if cfg.moving else 0
+    placed: list[Footprint] = []
+    items: list[Any] = []
+    for i in range(n + n_extra):
+        out = place(placed, i < n_moving, i >= n)
+        if out is None:
+            return None
+        item, fp = out
+        placed.append(fp)
+        items.append(item)
+    return placed, items[n_moving:n], items[:n_moving], items[n:]
+
+
+def shuttle(
+    rng: np.random.Generator, cfg: Any, shape: QuadraticKeepOut, end: Array, length: float
+) -> MovingBarrier:
+    """``shape`` shuttling to ``end`` (``length`` m away) and back, at a speed drawn up to
+    ``cfg.moving_speed_max``, from a random phase."""
+    speed = rng.uniform(0.5, 1.0) * cfg.moving_speed_max
+    return MovingBarrier(
+        shape, end, period=np.pi * length / speed, phase=rng.uniform(0.0, 2.0 * np.pi)
+    )
+
+
+def certified_start(
+    draw: Callable[[], tuple[Array, Array]],
+    cert: Sequence[Barrier],
+    backup: BackupPolicy,
     tries: int,
-) -> tuple[QuadraticKeepOut | MovingBarrier, Footprint] | None:
-    """Draw an obstacle clear of ``placed`` and of the arena wall, or ``None`` after ``tries``."""
+) -> tuple[Array, Array] | None:
+    """The first ``(p, x0) = draw()`` of ``tries`` whose state lies outside every barrier of
+    ``cert`` and has a certified backup option against them, or None."""
     for _ in range(tries):
-        center = _uniform_in_ellipse(rng, arena)
-        if circle_only:
-            shape: QuadraticKeepOut = Circle(center, rng.uniform(*cfg.circle_radius))
-        else:
-            shape = _draw_shape(rng, cfg, center)
-        radius = shape.bounding_radius
-        end = center
-        item: QuadraticKeepOut | MovingBarrier = shape
-        if moving:
-            length = rng.uniform(*cfg.moving_segment)
-            heading = rng.uniform(0.0, 2.0 * np.pi)
-            end = center + length * np.array([np.cos(heading), np.sin(heading)])
-            item = common.shuttle(rng, cfg, shape, end, length)
-        fp = Footprint(center, end, radius)
-        # A capsule lies in the (convex) arena iff both of its end discs do.
-        ends = np.stack([center, end])
-        if not np.all(_inside_with_clearance(arena, ends, np.full(2, radius + cfg.min_gap))):
+        p, x0 = draw()
+        if min(float(b.h(x0)) for b in cert) <= 0.0 or not np.any(backup.certify(x0, cert)):
             continue
-        if _clear_of(fp, placed, cfg.min_gap):
-            return item, fp
+        return p, x0
     return None
 
 
-def _goal_clear(
-    goal: Array, goal_radius: float, arena: KeepInEllipse, footprints: list[Footprint]
-) -> bool:
-    """The goal disc lies in the arena and clears every footprint (no contact)."""
-    if not _inside_with_clearance(arena, goal[None], np.array([goal_radius]))[0]:
-        return False
-    return _clear_of(Footprint(goal, goal, goal_radius), footprints, 0.0)
+def draw_goal(
+    draw: Callable[[], Array],
+    clear: Callable[[Array], bool],
+    start: Array,
+    distance: tuple[float, float],
+    tries: int,
+) -> Array | None:
+    """The first point ``draw()`` of ``tries`` within ``distance`` (a range, m) of ``start``
+    that ``clear`` accepts (its goal region in the arena, clear of every footprint), or None."""
+    lo, hi = distance
+    for _ in range(tries):
+        goal = draw()
+        if lo <= float(np.linalg.norm(goal - start)) <= hi and clear(goal):
+            return goal
+    return None
 
 
-def generate_scene(
-    rng: np.random.Generator,
-    config: SceneConfig | None = None,
-    model: Ackermann | None = None,
+def generator_arguments(
+    rng: object,
+    config: Any,
+    config_type: type,
+    model: Any,
+    model_type: type,
     *,
-    dt: float = 0.05,
-    max_scene_tries: int = 50,
-    max_start_tries: int = 200,
-    max_place_tries: int = 200,
-    backup: BackupPolicy | None = None,
-) -> Scene:
-    """Draw a scene whose start is certified (module docstring for the guarantees).
+    dt: float,
+    tries: tuple[int, int, int],
+    backup: BackupPolicy | None,
+) -> tuple[Any, Any, float, tuple[int, int, int], BackupPolicy]:
+    """A generator's arguments checked, defaults filled in: ``(config, model, dt, (scene,
+    start, place) tries, backup)``; ``backup`` defaults to the model's ``default_backup`` at
+    ``dt`` with the config's margin."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    cfg = config_type() if config is None else config
+    if not isinstance(cfg, config_type):
+        raise TypeError(f"config must be a {config_type.__name__}, got {type(cfg).__name__}")
+    model = model_type() if model is None else model
+    if not isinstance(model, model_type):
+        raise TypeError(f"model must be a {_article(model_type)}, got {type(model).__name__}")
+    names = ("max_scene_tries", "max_start_tries", "max_place_tries")
+    checked = tuple(positive_int(v, name) for v, name in zip(tries, names, strict=True))
+    dt = positive_float(dt, "dt")
+    if backup is None:
+        backup = default_backup(model, dt=dt, margin=cfg.margin)
+    elif not isinstance(backup, BackupPolicy):
+        raise TypeError(f"backup must be a BackupPolicy, got {type(backup).__name__}")
+    return cfg, model, dt, checked, backup  # type: ignore[return-value]
 
-    Order of the draws: the obstacles one by one (rejection against the arena wall and the ones
-    already placed, using each obstacle's bounding disc, or the capsule a moving one sweeps),
-    the appearing barriers (circles, placed like obstacles), then the start (position uniform in
-    the arena, heading uniform, speed uniform in ``start_speed``) until it is certified, then
-    the goal (uniform in the arena at a distance in ``goal_distance``, its disc clear of all).
-    A failure at any stage redraws the whole scene.
+
+def _article(cls: type) -> str:
+    """``"an Ackermann"``, ``"a Quadrotor"``: the class name with its article."""
+    name = cls.__name__
+    return f"{'an' if name[0] in 'AEIOU' else 'a'} {name}"
+
+
+def check_start_barriers(
+    scene: Any,
+    position: Array,
+    sample: Array,
+    certificate: BackupPolicy,
+    *,
+    owner: str,
+    where: str,
+    plant: str,
+) -> None:
+    """Check the start of ``scene`` against its barriers (``check_start``'s shared rules).
 
     Args:
-        rng: the only source of randomness; the same generator state gives the same scene.
-        config: what to draw (default ``SceneConfig()``).
-        model: the car (default ``Ackermann()``): its speed box bounds ``start_speed`` and
-            ``moving_speed_max``, and its turning radius sets the backup circles.
-        dt: the control period (s) of the backup policy that certifies the start
-            (``default_backup(model, dt=dt, margin=config.margin)``).
-        max_scene_tries: whole scenes to draw before giving up.
-        max_start_tries: starts to draw per scene before redrawing the scene.
-        max_place_tries: positions to draw per obstacle (and per goal) before redrawing.
-        backup: the certificate the start must be certified by (an environment passes the
-            one in use, e.g. a shield's); default ``default_backup(model, dt=dt,
-            margin=config.margin)``.
+        scene: the scene (``SceneLayout``, with ``x0`` and ``goal``).
+        position: the start's position, named ``where`` in the messages (``"x0[:2]"``).
+        sample: what each barrier's ``h`` reads at the start (the state or its flat state).
+        certificate: the backup policy that must certify the start.
+        owner: the scene type's name, heading each message.
+        plant: what the certificate keeps safe (``"car"``), for the message.
 
     Raises:
-        RuntimeError: no scene with a certified start and a clear goal within the tries.
+        ValueError: the start or the goal outside the arena, the start inside a barrier
+            (moving ones where they are at ``t = 0``), or no backup option of
+            ``certificate`` certified at the start.
     """
-    tries = (max_scene_tries, max_start_tries, max_place_tries)
-    cfg, model, dt, tries, backup = common.generator_arguments(
-        rng, config, SceneConfig, model, Ackermann, dt=dt, tries=tries, backup=backup
-    )
-    max_scene_tries, max_start_tries, max_place_tries = tries
-    s_lo, s_hi = model.speed_range
-    if cfg.start_speed[0] < s_lo or cfg.start_speed[1] > s_hi:
-        raise ValueError(
-            f"SceneConfig.start_speed must lie in the car's speed box [{s_lo}, {s_hi}], "
-            f"got {cfg.start_speed}"
-        )
-    if cfg.moving and cfg.moving_speed_max >= s_lo:
-        raise ValueError(
-            f"SceneConfig.moving_speed_max must be below the car's minimum speed {s_lo} m/s, "
-            f"got {cfg.moving_speed_max}"
-        )
-
-    arena = cfg.arena()
-    for _ in range(max_scene_tries):
-        scene = _try_scene(rng, cfg, arena, backup, max_start_tries, max_place_tries)
-        if scene is not None:
-            return scene
-    raise RuntimeError(
-        f"generate_scene: no scene with a certified start and a clear goal in {max_scene_tries} "
-        f"tries ({max_start_tries} starts each); the arena may be too crowded for "
-        f"n_obstacles={cfg.n_obstacles}, circle_radius={cfg.circle_radius}, "
-        f"min_gap={cfg.min_gap}"
-    )
-
-
-def _try_scene(
-    rng: np.random.Generator,
-    cfg: SceneConfig,
-    arena: KeepInEllipse,
-    backup: BackupPolicy,
-    max_start_tries: int,
-    max_place_tries: int,
-) -> Scene | None:
-    """One scene (the draws in ``generate_scene``'s order), or None when a stage failed."""
-
-    def place(placed: list[Footprint], moving: bool, extra: bool) -> tuple[Any, Footprint] | None:
-        out = _place(
-            rng, cfg, arena, placed, moving=moving, circle_only=extra, tries=max_place_tries
-        )
-        if out is None or not extra:
-            return out
-        # an appearing barrier: its time is drawn as soon as it is placed
-        return (float(rng.uniform(*cfg.appear_time)), out[0]), out[1]
-
-    obstacles = common.place_obstacles(rng, cfg, cfg.n_appear if cfg.appear else 0, place)
-    if obstacles is None:
-        return None
-    placed, static, moving, events = obstacles
-
-    def draw_start() -> tuple[Array, Array]:
-        p = _uniform_in_ellipse(rng, arena)
-        x0 = np.array([p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(*cfg.start_speed)])
-        return p, x0
-
-    cert = (arena, *static, *(m.envelope() for m in moving))
-    start = common.certified_start(draw_start, cert, backup, max_start_tries)
-    if start is None:
-        return None
-    goal = common.draw_goal(
-        lambda: _uniform_in_ellipse(rng, arena),
-        lambda goal: _goal_clear(goal, cfg.goal_radius, arena, placed),
-        start[0],
-        cfg.goal_distance,
-        max_place_tries,
-    )
-    if goal is None:
-        return None
-    return Scene(arena, tuple(static), tuple(moving), start[1], goal, tuple(events))
-
-
-def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> None:
-    """Check that an episode can start on ``scene`` (a scene given from outside).
-
-    Raises:
-        ValueError: naming the rule broken: the start speed ``x0[3]`` outside the car's
-            ``speed_range``; the start or the goal outside the arena; the start inside a
-            barrier (moving ones where they are at ``t = 0``); or no backup option of
-            ``certificate`` certified at the start (against the static barriers and the
-            envelopes of the moving ones, with the certificate's margin).
-    """
+    for what, point in ((f"start {where}", position), ("goal", scene.goal)):
+        if not float(scene.arena.h(point)) > 0.0:
+            raise ValueError(f"{owner}: the {what} {point.tolist()} must lie inside the arena")
+    for i, b in enumerate(scene.barriers_at(0.0, ())[1:]):
+        if not float(b.h(sample)) > 0.0:
+            raise ValueError(
+                f"{owner}: the start {where} = {position.tolist()} lies inside barrier {i} "
+                f"({type(b).__name__}) of the static and moving ones at t = 0"
+            )
     x0 = scene.x0
-    s_lo, s_hi = model.speed_range
-    if not s_lo <= x0[3] <= s_hi:
+    if not np.any(certificate.certify(x0, scene.certification_barriers(0.0, ()))):
         raise ValueError(
-            f"Scene: the start speed x0[3] must lie in the car's speed range [{s_lo}, {s_hi}] "
-            f"m/s, got {x0[3]}"
+            f"{owner}: the start x0 = {x0.tolist()} is not certified: no backup option of the "
+            f"certificate ({type(certificate).__name__}, margin {certificate.margin} m) clears "
+            "every barrier by the margin (moving ones: the regions they sweep), so no shield "
+            f"could keep the {plant} safe from it"
         )
-    common.check_start_barriers(
-        scene, x0[:2], x0, certificate, owner="Scene", where="x0[:2]", plant="car"
-    )

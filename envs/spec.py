@@ -21,7 +21,7 @@ import re
 from dataclasses import MISSING, dataclass, fields
 from typing import Any
 
-from fmpc_shield.envs.config import EnvConfig, SceneConfig
+from fmpc_shield.envs.car.config import EnvConfig, SceneConfig
 from fmpc_shield.registration import (
     CONSTRAINED_ENV_ID,
     CONSTRAINED_SHIELDED_ENV_ID,
@@ -382,7 +382,7 @@ SHIELD_INFO = (
     ),
 )
 
-from fmpc_shield.envs.quadrotor_spec import QUADROTOR  # noqa: E402  (it builds on the above)
+from fmpc_shield.envs.quadrotor.spec import QUADROTOR  # noqa: E402  (it builds on the above)
 
 #: Every environment with a page, by page name (``docs/envs/<name>.md``).
 SPECS: dict[str, EnvSpec] = {"ackermann": ACKERMANN, "quadrotor": QUADROTOR}

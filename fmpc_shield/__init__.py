@@ -13,10 +13,10 @@ The public surface, in one screen:
   ``BackupPolicy`` (a model's backup maneuvers) and ``ShieldableEnv`` (what an environment
   exposes to be shielded).
 
-Everything else stays in its module: the safe set (``fmpc_shield.safe_set``), the stages of
-a filter (``input_set``, ``pruning``, ``objective``, ``backends``, ``fallback``), the
+Everything else stays in its module: the safe set (``fmpc_shield.safe_set.approximation``), the
+stages of a filter (``input_set``, ``pruning``, ``objective``, ``backends``, ``fallback``), the
 certificates (``backup_circles``, ``braking``, ``gatekeeper``), the objective weights
-(``fmpc_shield.mpc.FILTER_WEIGHTS``), simulation and the paper's scene (``simulate``,
+(``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``), simulation and the paper's scene (``simulate``,
 ``scenarios``), the environments (``fmpc_shield.envs``) and PPO training
 (``fmpc_shield.agents``, the ``rl`` extra).
 
@@ -25,17 +25,17 @@ Importing the package registers the Gymnasium ids ``fmpc_shield/AckermannBarrier
 """
 
 from fmpc_shield._version import __version__
-from fmpc_shield.ackermann import Ackermann
-from fmpc_shield.backup_policy import BackupPolicy
 from fmpc_shield.barriers import Barrier, Capsule, Circle, Ellipse, KeepInEllipse, MovingBarrier
-from fmpc_shield.double_integrator import DoubleIntegrator
-from fmpc_shield.ecbf import ECBF
-from fmpc_shield.flat import FlatSystem
+from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.filters.ecbf import ECBF
+from fmpc_shield.filters.fmpc import FMPCCBF, FMPCCLFCBF
+from fmpc_shield.filters.protocol import SafetyFilter
+from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.interface import ShieldableEnv
-from fmpc_shield.mpc import FMPCCBF, FMPCCLFCBF
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.double_integrator import DoubleIntegrator
+from fmpc_shield.models.flat import FlatSystem
 from fmpc_shield.registration import register_envs
-from fmpc_shield.result import FilterResult, FilterStatus
-from fmpc_shield.safety_filter import SafetyFilter
 from fmpc_shield.shield import Shield, ShieldResult
 from fmpc_shield.wrappers import FMPCShield
 

@@ -7,16 +7,10 @@ with a message that names the argument and the rule it broke.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from functools import lru_cache
 from numbers import Real
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-
-if TYPE_CHECKING:
-    from fmpc_shield.barriers import Barrier
 
 _FLOAT64 = np.dtype(np.float64)
 #: Arrays up to this size are checked finite through the sum of their entries (a NaN or an
@@ -86,54 +80,6 @@ def _is_real(value: object) -> bool:
     return isinstance(value, (Real, np.floating, np.integer)) and not isinstance(
         value, (bool, np.bool_)
     )
-
-
-def barrier_tuple(
-    barriers: object, name: str = "barriers", *, allow_moving: bool = False
-) -> tuple[Barrier, ...]:
-    """``barriers`` as a tuple, checked to be a sequence of ``Barrier`` (the one check of a
-    barrier list, for every entry point).
-
-    Args:
-        barriers: the sequence to check.
-        name: the argument's name, for errors.
-        allow_moving: also accept ``MovingBarrier`` entries (where the caller evaluates each
-            where it is at each time, as ``fmpc_shield.simulate`` does).
-
-    Raises:
-        TypeError: not a sequence (a single barrier or a string included), or an entry is not
-            a ``Barrier``; a ``MovingBarrier`` is named with what to pass instead.
-    """
-    if type(barriers) is not tuple:
-        from fmpc_shield.barriers import Barrier, MovingBarrier  # barriers imports this module
-
-        if isinstance(barriers, (Barrier, MovingBarrier, str, bytes)) or not isinstance(
-            barriers, Sequence
-        ):
-            raise TypeError(f"{name} must be a sequence of Barrier, got {type(barriers).__name__}")
-    for i, b in enumerate(barriers):
-        kind = _kind(type(b))
-        if kind == "barrier" or (kind == "moving" and allow_moving):
-            continue
-        if kind == "moving":
-            raise TypeError(
-                f"{name}[{i}] is a MovingBarrier: pass .at(t), where it is now, to a filter, "
-                "and the region it can occupy, its envelope(), to a certificate"
-            )
-        raise TypeError(f"{name}[{i}] must be a Barrier, got {type(b).__name__}")
-    return tuple(barriers)
-
-
-@lru_cache(maxsize=256)
-def _kind(cls: type) -> str:
-    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``) or ``"other"``: what instances of
-    ``cls`` are (a pure function of the class: the barrier classes register no virtual
-    subclasses)."""
-    from fmpc_shield.barriers import Barrier, MovingBarrier
-
-    if issubclass(cls, MovingBarrier):
-        return "moving"
-    return "barrier" if issubclass(cls, Barrier) else "other"
 
 
 def real_float(value: object, name: str) -> float:

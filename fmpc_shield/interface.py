@@ -28,10 +28,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield.barriers import Barrier
-from fmpc_shield.flat import FlatSystem
+from fmpc_shield.models.flat import FlatSystem
 
 if TYPE_CHECKING:
-    from fmpc_shield.backup_policy import BackupPolicy
+    from fmpc_shield.certificates.backup import BackupPolicy
 
 __all__ = ["InputHandoff", "InputSlot", "ShieldableEnv"]
 

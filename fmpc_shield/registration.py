@@ -7,8 +7,8 @@
 * ``CONSTRAINED_SHIELDED_ENV_ID``: the constrained view inside ``FMPCShield``;
 * ``QUADROTOR_ENV_ID``, ``QUADROTOR_SHIELDED_ENV_ID``, ``QUADROTOR_CONSTRAINED_ENV_ID``,
   ``QUADROTOR_CONSTRAINED_SHIELDED_ENV_ID``: the same four for the quadrotor among spheres and
-  ellipsoids (``fmpc_shield.envs.quadrotor_env``, entry points in
-  ``fmpc_shield.envs.quadrotor_ids``).
+  ellipsoids (``fmpc_shield.envs.quadrotor.env``, entry points in
+  ``fmpc_shield.envs.quadrotor.ids``).
 
 Every id is registered with ``max_episode_steps = MAX_EPISODE_STEPS``: ``gymnasium.make`` adds
 the ``TimeLimit`` that truncates the episode (the one truncation mechanism; the environment
@@ -54,15 +54,15 @@ QUADROTOR_CONSTRAINED_SHIELDED_ENV_ID = "fmpc_shield/QuadrotorBarriersConstraine
 MAX_EPISODE_STEPS = 500
 
 _ENTRY_POINTS = {
-    ENV_ID: "fmpc_shield.envs.ackermann_env:AckermannBarrierEnv",
+    ENV_ID: "fmpc_shield.envs.car.env:AckermannBarrierEnv",
     SHIELDED_ENV_ID: "fmpc_shield.wrappers:make_shielded_env",
     CONSTRAINED_ENV_ID: "fmpc_shield.envs.cmdp:make_constrained_env",
     CONSTRAINED_SHIELDED_ENV_ID: "fmpc_shield.envs.cmdp:make_constrained_shielded_env",
-    QUADROTOR_ENV_ID: "fmpc_shield.envs.quadrotor_env:QuadrotorBarrierEnv",
-    QUADROTOR_SHIELDED_ENV_ID: "fmpc_shield.envs.quadrotor_ids:make_shielded_quadrotor_env",
-    QUADROTOR_CONSTRAINED_ENV_ID: "fmpc_shield.envs.quadrotor_ids:make_constrained_quadrotor_env",
+    QUADROTOR_ENV_ID: "fmpc_shield.envs.quadrotor.env:QuadrotorBarrierEnv",
+    QUADROTOR_SHIELDED_ENV_ID: "fmpc_shield.envs.quadrotor.ids:make_shielded_quadrotor_env",
+    QUADROTOR_CONSTRAINED_ENV_ID: "fmpc_shield.envs.quadrotor.ids:make_constrained_quadrotor_env",
     QUADROTOR_CONSTRAINED_SHIELDED_ENV_ID: (
-        "fmpc_shield.envs.quadrotor_ids:make_constrained_shielded_quadrotor_env"
+        "fmpc_shield.envs.quadrotor.ids:make_constrained_shielded_quadrotor_env"
     ),
 }
 #: Every registered id.

@@ -8,8 +8,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_float, positive_int
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import Barrier, Circle, KeepInEllipse
+from fmpc_shield.models.ackermann import Ackermann
 
 __all__ = ["PAPER_OBSTACLE_CENTERS", "Scenario", "paper_scenario"]
 

@@ -6,8 +6,8 @@ imports no gymnasium, so it can run inside any control loop, for any ``FlatSyste
     u_nominal --clip--> filter (psi, QP, psi^-1) --clip--> gatekeeper --> u
 
 The filter decides *how* to stay safe (the paper's method); the gatekeeper
-(``fmpc_shield.gatekeeper``) guarantees it with the model's backup policy (the car's backup
-circles, ``docs/design/safety.md``; the point mass's braking, ``docs/design/braking.md``): it
+(``fmpc_shield.certificates.gatekeeper``) guarantees it with the model's backup policy (the car's
+backup circles, ``docs/design/safety.md``; the point mass's braking, ``docs/design/braking.md``): it
 applies the filter's input only when the next state is still certified, and otherwise flies
 the backup certified at the current state. ``certify=False`` runs the filter bare (the
 paper's setting, an ablation).
@@ -28,16 +28,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._validate import barrier_tuple, finite_array, nonnegative_float, positive_float
-from fmpc_shield.ackermann import Ackermann
-from fmpc_shield.backup_policy import BackupPolicy, default_backup, default_clearance
+from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
 from fmpc_shield.barriers import Barrier
-from fmpc_shield.ecbf import ECBF
-from fmpc_shield.flat import FlatSystem
-from fmpc_shield.gatekeeper import Gatekeeper, GateResult
-from fmpc_shield.mpc import FILTER_WEIGHTS, FMPCCBF
-from fmpc_shield.result import FilterResult, FilterStatus
-from fmpc_shield.safety_filter import SafetyFilter
+from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.certificates.backup import BackupPolicy, default_backup, default_clearance
+from fmpc_shield.certificates.gatekeeper import Gatekeeper, GateResult
+from fmpc_shield.filters.ecbf import ECBF
+from fmpc_shield.filters.fmpc import FILTER_WEIGHTS, FMPCCBF
+from fmpc_shield.filters.protocol import SafetyFilter
+from fmpc_shield.filters.result import FilterResult, FilterStatus
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.flat import FlatSystem
 
 __all__ = ["DEFAULT_MARGIN", "DEFAULT_WEIGHTS", "FILTERS", "Shield", "ShieldResult"]
 
@@ -48,7 +49,7 @@ FILTERS = ("fmpc_cbf", "ecbf")
 #: Margin (m) of the default backup policy.
 DEFAULT_MARGIN = 0.2
 #: The FMPC-CBF objective weights a shield uses unless told otherwise: minimal intervention
-#: (the paper's weights make the filter drive: ``fmpc_shield.mpc.FILTER_WEIGHTS``).
+#: (the paper's weights make the filter drive: ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``).
 DEFAULT_WEIGHTS = "minimal"
 #: The class of each named filter (its keyword arguments are the valid ``filter_options``).
 _FILTER_CLASSES = {"fmpc_cbf": FMPCCBF, "ecbf": ECBF}
@@ -178,14 +179,14 @@ class Shield:
             samples, ``margin >= backup.step_deviation(dt)`` (the car: ``(kappa_max -
             kappa_min) l_max^2 / 8``, 9 mm at the paper's dt; ``docs/design/safety.md``).
         weights: objective weights of the FMPC-CBF filter, a key of
-            ``fmpc_shield.mpc.FILTER_WEIGHTS``: ``"minimal"`` (minimal intervention, what
+            ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``: ``"minimal"`` (minimal intervention, what
             ``DEFAULT_WEIGHTS`` and None give) or ``"paper"`` (the paper's Section V).
             ``eta``/``eps`` in ``filter_options`` override them. ECBF and a filter instance
             have their own objectives and take only None.
         filter_options: keyword arguments for a named filter (e.g. ``horizon``, ``beta``,
             ``solver``); not ``dt`` or ``backup``, which the shield passes itself. The
             FMPC-CBF filter's ``clearance`` defaults to ``default_clearance(model, margin)``
-            (``fmpc_shield.backup_policy``: 0 for the car and the point mass, 1.5 margins for
+            (``fmpc_shield.certificates.backup``: 0 for the car and the point mass, 1.5 margins for
             the quadrotor, whose braking sweeps ahead of it).
 
     Raises:

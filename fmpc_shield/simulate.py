@@ -21,16 +21,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from tqdm import tqdm
 
-from fmpc_shield._validate import (
-    barrier_tuple,
-    finite_array,
-    nonnegative_float,
-    positive_float,
-    positive_int,
-)
+from fmpc_shield._validate import finite_array, nonnegative_float, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, MovingBarrier
-from fmpc_shield.flat import FlatSystem
-from fmpc_shield.result import FilterResult, FilterStatus, qp_solved
+from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.filters.result import FilterResult, FilterStatus, qp_solved
+from fmpc_shield.models.flat import FlatSystem
 
 __all__ = ["Controller", "Rollout", "barrier_values", "simulate"]
 

@@ -38,7 +38,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import finite_array, nonnegative_float
-from fmpc_shield.backup_policy import BackupPolicy
+from fmpc_shield.certificates.backup import BackupPolicy
 from fmpc_shield.interface import InputHandoff, ShieldableEnv
 from fmpc_shield.shield import Shield, ShieldResult
 
@@ -64,7 +64,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             ``certify`` at least ``backup.step_deviation(env.dt)`` (``ValueError`` otherwise).
         weights: FMPC-CBF objective weights: None or ``"minimal"`` (minimal intervention, the
             default, what ``agents`` trains with) or ``"paper"`` (the paper's); see
-            ``fmpc_shield.mpc.FILTER_WEIGHTS``. ECBF and filter instances take only None.
+            ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``. ECBF and filter instances take only None.
         filter_options: keyword arguments for the filter (``horizon``, ``beta``, ``solver``, ...).
         backup: the backup policy (default: the plant model's, ``default_backup``).
     """
@@ -213,7 +213,7 @@ def shielded_entry_point(
     inside ``FMPCShield``, the arguments after ``render_mode`` being the shield's.
 
     One signature serves every platform's id (``make_shielded_env`` here,
-    ``fmpc_shield.envs.quadrotor_ids.make_shielded_quadrotor_env``); the function is named
+    ``fmpc_shield.envs.quadrotor.ids.make_shielded_quadrotor_env``); the function is named
     ``module.name`` so that Gymnasium's entry point string and pickling find it there.
     """
 
@@ -246,7 +246,7 @@ def shielded_entry_point(
 def _ackermann_env(**kwargs: Any) -> gym.Env:
     """``AckermannBarrierEnv(**kwargs)``, imported when first made (the envs need the wrapper
     module, not the other way round)."""
-    from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+    from fmpc_shield.envs.car.env import AckermannBarrierEnv
 
     return AckermannBarrierEnv(**kwargs)
 

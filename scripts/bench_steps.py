@@ -26,18 +26,18 @@ from typing import Any
 import numpy as np
 from qpsolvers import Problem, solve_problem
 
-from fmpc_shield.backends.qpsolvers import PD_REGULARIZATION
 from fmpc_shield.barriers import Barrier, Circle
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
-from fmpc_shield.envs.quadrotor_env import QuadrotorBarrierEnv
-from fmpc_shield.input_set import InputSet
-from fmpc_shield.lqr import LQRController
-from fmpc_shield.mpc import FMPCCBF
-from fmpc_shield.mpc_problem import MPCProblem, MPCStructure
-from fmpc_shield.objective import TrackingObjective
-from fmpc_shield.pruning import CBFRows
-from fmpc_shield.qp_sparse import SparseMPCQP
-from fmpc_shield.safe_set import approximate_safe_set
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.envs.quadrotor.env import QuadrotorBarrierEnv
+from fmpc_shield.filters.fmpc import FMPCCBF
+from fmpc_shield.models.lqr import LQRController
+from fmpc_shield.qp.backends.qpsolvers import PD_REGULARIZATION
+from fmpc_shield.qp.input_set import InputSet
+from fmpc_shield.qp.objective import TrackingObjective
+from fmpc_shield.qp.problem import MPCProblem, MPCStructure
+from fmpc_shield.qp.pruning import CBFRows
+from fmpc_shield.qp.sparse import SparseMPCQP
+from fmpc_shield.safe_set.approximation import approximate_safe_set
 from fmpc_shield.scenarios import Scenario, paper_scenario
 from fmpc_shield.shield import Shield
 from fmpc_shield.wrappers import FMPCShield
@@ -254,7 +254,7 @@ def paper_pipeline(work: Workload) -> dict[str, Any]:
 
 
 def _weights(name: str) -> dict[str, float]:
-    from fmpc_shield.mpc import FILTER_WEIGHTS
+    from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
     return dict(FILTER_WEIGHTS[name])
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
 from fmpc_shield.wrappers import FMPCShield
 
 

@@ -39,12 +39,12 @@ import numpy as np
 import qpsolvers
 import quadprog
 
-from fmpc_shield.backends import QPBackend, QPOutcome
-from fmpc_shield.backends.daqp import DAQPBackend
-from fmpc_shield.backends.piqp import PIQPBackend
-from fmpc_shield.backends.qpsolvers import QPSolversBackend
-from fmpc_shield.mpc_problem import MPCProblem
-from fmpc_shield.qp_condensed import CondensedMPCQP
+from fmpc_shield.qp.backends import QPBackend, QPOutcome
+from fmpc_shield.qp.backends.daqp import DAQPBackend
+from fmpc_shield.qp.backends.piqp import PIQPBackend
+from fmpc_shield.qp.backends.qpsolvers import QPSolversBackend
+from fmpc_shield.qp.condensed import CondensedMPCQP
+from fmpc_shield.qp.problem import MPCProblem
 from fmpc_shield.shield import Shield
 
 #: quadprog's Hessian on ``xi``.

@@ -66,14 +66,14 @@ import numpy as np
 from matplotlib import patches
 from numpy.typing import NDArray
 
-from fmpc_shield.backup_policy import default_clearance
-from fmpc_shield.barriers3d import KeepInBox, Sphere
+from fmpc_shield.barriers import KeepInBox, Sphere
+from fmpc_shield.certificates.backup import default_clearance
 from fmpc_shield.envs.geometry import halfplane_polygon
-from fmpc_shield.envs.quadrotor_rendering import view_patch
-from fmpc_shield.flat import discretize_chain
-from fmpc_shield.lqr import LQRController
-from fmpc_shield.quadrotor import Quadrotor
-from fmpc_shield.result import FilterResult, qp_solved
+from fmpc_shield.envs.quadrotor.rendering import view_patch
+from fmpc_shield.filters.result import FilterResult, qp_solved
+from fmpc_shield.models.flat import discretize_chain
+from fmpc_shield.models.lqr import LQRController
+from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.shield import DEFAULT_MARGIN, Shield
 
 Array = NDArray[np.float64]

@@ -30,13 +30,13 @@ from matplotlib.patches import Polygon as PolygonPatch
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
-from fmpc_shield.backends import BACKENDS
 from fmpc_shield.barriers import Circle, KeepInEllipse
-from fmpc_shield.ecbf import ECBF
-from fmpc_shield.lqr import LQRController
-from fmpc_shield.mpc import FMPCCBF, FMPCCLFCBF
-from fmpc_shield.result import qp_solved
-from fmpc_shield.safe_set import approximate_safe_set
+from fmpc_shield.filters.ecbf import ECBF
+from fmpc_shield.filters.fmpc import FMPCCBF, FMPCCLFCBF
+from fmpc_shield.filters.result import qp_solved
+from fmpc_shield.models.lqr import LQRController
+from fmpc_shield.qp.backends import BACKENDS
+from fmpc_shield.safe_set.approximation import approximate_safe_set
 from fmpc_shield.scenarios import Scenario, paper_scenario
 from fmpc_shield.simulate import Rollout, simulate
 
@@ -49,7 +49,7 @@ DPI = 100
 
 def solver_arguments(solver: str | None) -> dict[str, Any]:
     """``--solver`` as the controllers' arguments: None for each controller's default, a
-    backend name of ``fmpc_shield.backends``, or any other name as a ``qpsolvers`` solver
+    backend name of ``fmpc_shield.qp.backends``, or any other name as a ``qpsolvers`` solver
     through the ``"qpsolvers"`` backend."""
     if solver is None:
         return {}

@@ -10,7 +10,7 @@ seed) on the registered environment (``fmpc_shield/AckermannBarriersShielded-v0`
 ``--shield`` takes the vocabulary of every script (``off``, ``fmpc_cbf``, ``ecbf``);
 ``--filter-weights`` the FMPC-CBF objective weights (``minimal`` by default, the
 minimal-intervention ones agents train with; the paper's tables pass ``paper``;
-``fmpc_shield.mpc.FILTER_WEIGHTS``). Writes ``DIR/summary.json``:
+``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``). Writes ``DIR/summary.json``:
 
 | key                        | meaning                                                     |
 |----------------------------|-------------------------------------------------------------|

@@ -12,8 +12,8 @@ observation wrapper sits between the shield and the car. Besides the scene kinds
 dense, moving, appearing, fast starts) the types push the accepted limits of the guarantee
 between samples, ``margin >= step_deviation(dt)`` (``(kappa_max - kappa_min) l_max^2 / 8``
 with ``l_max`` the longest arc of a step, ``s_max dt`` for the paper's car;
-``fmpc_shield.gatekeeper.check_margin``): ``large_dt`` runs the largest ``dt`` the default
-margin accepts, ``small_margin`` the smallest margin at ``dt = 0.05``, ``appearing_margin``
+``fmpc_shield.certificates.gatekeeper.check_margin``): ``large_dt`` runs the largest ``dt`` the
+default margin accepts, ``small_margin`` the smallest margin at ``dt = 0.05``, ``appearing_margin``
 appearing barriers with a shield margin below the scene's, ``observation_wrapper`` a
 ``RescaleObservation`` between the shield and the car. ``DIR/summary.json``:
 
@@ -58,12 +58,12 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.agents.counters import SafetyCounters
 from fmpc_shield.agents.heuristics import make_policy
 from fmpc_shield.agents.rollouts import Episode, run_episode, timing_summary
-from fmpc_shield.backup_policy import default_backup
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.certificates.backup import default_backup
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.registration import MAX_EPISODE_STEPS
 from fmpc_shield.shield import DEFAULT_MARGIN
 from fmpc_shield.wrappers import FMPCShield

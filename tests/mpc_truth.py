@@ -19,17 +19,17 @@ from hypothesis import strategies as st
 from oracles import car_states, chain, flat_state, input_rows, psi, psi_inv
 from qpsolvers import Problem, solve_problem
 
-import fmpc_shield.mpc as mpc
-from fmpc_shield.ackermann import Ackermann
+import fmpc_shield.filters.fmpc as mpc
 from fmpc_shield.barriers import Circle, KeepInEllipse
-from fmpc_shield.flat import FlatSystem
-from fmpc_shield.input_set import InputSet
-from fmpc_shield.mpc_problem import MPCProblem, MPCStructure
-from fmpc_shield.objective import TrackingObjective
-from fmpc_shield.pruning import CBFRows
-from fmpc_shield.qp_reduced import ReducedMPCQP
-from fmpc_shield.qp_sparse import SparseMPCQP
-from fmpc_shield.safe_set import Polytope
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.flat import FlatSystem
+from fmpc_shield.qp.input_set import InputSet
+from fmpc_shield.qp.objective import TrackingObjective
+from fmpc_shield.qp.problem import MPCProblem, MPCStructure
+from fmpc_shield.qp.pruning import CBFRows
+from fmpc_shield.qp.reduced import ReducedMPCQP
+from fmpc_shield.qp.sparse import SparseMPCQP
+from fmpc_shield.safe_set.approximation import Polytope
 
 MODEL = Ackermann()
 DT = 0.05

@@ -15,9 +15,9 @@ import math
 import numpy as np
 from hypothesis import strategies as st
 
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import Barrier, Capsule, Circle, Ellipse, KeepInEllipse, rotation
-from fmpc_shield.quadrotor import Quadrotor
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.quadrotor import Quadrotor
 
 #: The paper's control period (s).
 DT = 0.05

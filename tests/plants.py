@@ -24,17 +24,24 @@ from gymnasium import spaces
 from oracles import random_obstacle
 
 from fmpc_shield._validate import finite_array
-from fmpc_shield.ackermann import Ackermann
-from fmpc_shield.backup_policy import default_backup
-from fmpc_shield.barriers import Barrier, Circle, KeepInEllipse
-from fmpc_shield.barriers3d import Ellipsoid, KeepInBox, Sphere, rotation_zyx
-from fmpc_shield.braking import BrakingBackup
-from fmpc_shield.double_integrator import DoubleIntegrator
-from fmpc_shield.flat import FlatSystem
-from fmpc_shield.hover_braking import accel_limit
+from fmpc_shield.barriers import (
+    Barrier,
+    Circle,
+    Ellipsoid,
+    KeepInBox,
+    KeepInEllipse,
+    Sphere,
+    rotation_zyx,
+)
+from fmpc_shield.certificates.backup import default_backup
+from fmpc_shield.certificates.braking import BrakingBackup
+from fmpc_shield.certificates.hover_braking import accel_limit
+from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.interface import InputHandoff, InputSlot
-from fmpc_shield.quadrotor import Quadrotor
-from fmpc_shield.result import FilterResult, FilterStatus
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.double_integrator import DoubleIntegrator
+from fmpc_shield.models.flat import FlatSystem
+from fmpc_shield.models.quadrotor import Quadrotor
 
 ACTION_BOUND = 2.0
 ARENA = KeepInEllipse((0.0, 0.0), (20.0, 14.0))
@@ -282,7 +289,7 @@ class PassThrough:
 
 
 def _car_env():
-    from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+    from fmpc_shield.envs.car.env import AckermannBarrierEnv
 
     return AckermannBarrierEnv()
 

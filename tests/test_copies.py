@@ -4,7 +4,7 @@ middle of an episode steps exactly as the original does.
 Truth is the original itself: both are stepped with the same inputs for 120 steps and every
 state, input and status must have the same bytes. The persistent PIQP solver is the part
 that needs care (its answers depend on the data it was set up with:
-``fmpc_shield.backends.piqp``); the gatekeeper's memo and the filter's stored plan are copied
+``fmpc_shield.qp.backends.piqp``); the gatekeeper's memo and the filter's stored plan are copied
 with the rest.
 """
 

@@ -33,7 +33,7 @@ import pytest
 from docs_site import ROOT, _bare, _need, _page, _tables
 
 from fmpc_shield.envs import AckermannBarrierEnv
-from fmpc_shield.envs import ackermann_env as ackermann_module
+from fmpc_shield.envs.car import env as ackermann_module
 from fmpc_shield.envs.spec import SPECS, TABLES, attribute_docs
 from fmpc_shield.registration import ENV_ID, ENV_IDS, MAX_EPISODE_STEPS
 

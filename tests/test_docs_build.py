@@ -109,6 +109,6 @@ def test_page_examples_run(page: str) -> None:
     blocks = re.findall(r"^```python\n(.*?)^```", text, re.MULTILINE | re.DOTALL)
     assert blocks
     for block in blocks:
-        if "train(" in block:  # minutes of PPO: tests/test_agents.py trains
+        if "train(" in block:  # minutes of PPO: tests/agents/test_agents.py trains
             continue
         exec(compile(block, page, "exec"), {"__name__": "__docs__"})

@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env
 from plants import CAR, CASES, POINT, PassThrough, PointMassEnv
 
 from fmpc_shield import FMPCShield
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
 
 cases = pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 

@@ -16,7 +16,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import fmpc_shield
 from fmpc_shield import FMPCShield
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
 from fmpc_shield.registration import ENV_ID, SHIELDED_ENV_ID
 
 # ----------------------------------------------------------------------------- the registered ids

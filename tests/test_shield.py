@@ -15,8 +15,8 @@ from plants import CAR, CASES, POINT, PassThrough, PointMassEnv
 
 from fmpc_shield import FMPCShield
 from fmpc_shield.barriers import Circle, MovingBarrier
-from fmpc_shield.envs.ackermann_env import AckermannBarrierEnv
-from fmpc_shield.mpc import FMPCCBF
+from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.filters.fmpc import FMPCCBF
 from fmpc_shield.shield import Shield
 
 cases = pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from fmpc_shield.ackermann import Ackermann
 from fmpc_shield.barriers import Circle, KeepInEllipse, MovingBarrier
-from fmpc_shield.result import FilterResult, FilterStatus
+from fmpc_shield.filters.result import FilterResult, FilterStatus
+from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.scenarios import paper_scenario
 from fmpc_shield.simulate import Rollout, barrier_values, simulate
 
@@ -180,7 +180,7 @@ def test_validation():
         simulate(object(), x0, ok, ())
     with pytest.raises(TypeError, match=r"barriers\[1\] must be a Barrier"):
         simulate(MODEL, x0, ok, (KeepInEllipse((0, 0), (5, 5)), 3))
-    # The one barrier-list check of the package (fmpc_shield._validate.barrier_tuple).
+    # The one barrier-list check of the package (fmpc_shield.barriers.checks.barrier_tuple).
     for bad in (Circle((1.0, 1.0), 1.0), "arena", {KeepInEllipse((0, 0), (5, 5))}):
         with pytest.raises(TypeError, match="barriers must be a sequence of Barrier"):
             simulate(MODEL, x0, ok, bad)

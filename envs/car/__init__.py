@@ -1,0 +1,1 @@
+"""The Ackermann car among circles and ellipses: its env, configuration, scenes, observation."""

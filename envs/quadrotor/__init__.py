@@ -1,0 +1,1 @@
+"""The quadrotor among spheres and ellipsoids: its env, configuration, scenes, observation."""

@@ -1,0 +1,55 @@
+"""``barrier_tuple``: the one check of a list of barriers, for every entry point."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import lru_cache
+
+from fmpc_shield.barriers.base import Barrier
+from fmpc_shield.barriers.moving import MovingBarrier
+
+__all__ = ["barrier_tuple"]
+
+
+def barrier_tuple(
+    barriers: object, name: str = "barriers", *, allow_moving: bool = False
+) -> tuple[Barrier, ...]:
+    """``barriers`` as a tuple, checked to be a sequence of ``Barrier`` (the one check of a
+    barrier list, for every entry point).
+
+    Args:
+        barriers: the sequence to check.
+        name: the argument's name, for errors.
+        allow_moving: also accept ``MovingBarrier`` entries (where the caller evaluates each
+            where it is at each time, as ``fmpc_shield.simulate`` does).
+
+    Raises:
+        TypeError: not a sequence (a single barrier or a string included), or an entry is not
+            a ``Barrier``; a ``MovingBarrier`` is named with what to pass instead.
+    """
+    if type(barriers) is not tuple and (
+        isinstance(barriers, (Barrier, MovingBarrier, str, bytes))
+        or not isinstance(barriers, Sequence)
+    ):
+        raise TypeError(f"{name} must be a sequence of Barrier, got {type(barriers).__name__}")
+    for i, b in enumerate(barriers):
+        kind = _kind(type(b))
+        if kind == "barrier" or (kind == "moving" and allow_moving):
+            continue
+        if kind == "moving":
+            raise TypeError(
+                f"{name}[{i}] is a MovingBarrier: pass .at(t), where it is now, to a filter, "
+                "and the region it can occupy, its envelope(), to a certificate"
+            )
+        raise TypeError(f"{name}[{i}] must be a Barrier, got {type(b).__name__}")
+    return tuple(barriers)
+
+
+@lru_cache(maxsize=256)
+def _kind(cls: type) -> str:
+    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``) or ``"other"``: what instances of
+    ``cls`` are (a pure function of the class: the barrier classes register no virtual
+    subclasses)."""
+    if issubclass(cls, MovingBarrier):
+        return "moving"
+    return "barrier" if issubclass(cls, Barrier) else "other"

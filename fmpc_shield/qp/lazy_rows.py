@@ -1,0 +1,245 @@
+"""The condensed QP's constraints imposed as a working set: the rows a dense solver is given.
+
+The condensed form (``fmpc_shield.qp.condensed``) writes one dense row per constraint: CBF row
+``i`` at step ``k >= starts[i]`` and state row ``j`` on ``z_{k+1}``. DAQP's time grows with its
+rows (setting up its factors costs every row ``n`` flops), while at an optimum only a few of them
+bind: on the quadrotor's QPs about 290 CBF constraints of which 1 or 2 bind (DAQP: 0.4-0.6 ms with
+all of them, 0.04-0.09 ms with those), and 1,150 state constraints of which a few dozen do.
+``PendingRows`` holds one step's constraints and hands the solver the pairs of a working set
+``S``: a first guess, then, solve by solve, every pair the last answer violates
+(``scan``), until the answer violates none.
+
+**Exact.** An answer that is optimal with a subset of the constraints and satisfies all of them
+is optimal with all of them (the feasible set shrinks, the answer stays in it); a subset that is
+infeasible means the whole QP is. The answer is the QP's whatever the guess; the guess only
+saves solves. A pair joins ``S`` when an answer exceeds it by more than ``VIOLATION_TOL``
+relative to its size, far below the tolerance an answer is held to (``FEASIBILITY_TOL``).
+
+Compiled kernels (``fmpc_shield._jit``) do the work: ``_prepare`` every pair's bound, ``_scan``
+the excess of a plan, ``_take`` the dense rows of the pairs taken (the Toeplitz band of each
+row computed once).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield.models.flat import StateConstraints
+from fmpc_shield.qp.pruning import CBFRows
+
+__all__ = ["GUESS_TOL", "VIOLATION_TOL", "PendingRows"]
+
+Array = NDArray[np.float64]
+Mask = NDArray[np.bool_]
+
+#: A pair joins the working set when an answer exceeds it by more than this, relative to
+#: ``1 + |b_i| + |a_i^T z_t|`` (CBF) or ``1 + |h_j|`` (state): above rounding, below any solver
+#: tolerance.
+VIOLATION_TOL = 1e-9
+#: The first guess: the pairs that a predicted plan (the last one, shifted by a step) has within
+#: this of binding, on the same scale (1e-2 took 1.5 solves a step on the quadrotor's closed
+#: loop, 1e-5 took 1.8).
+GUESS_TOL = 1e-2
+
+
+@kernel
+def _band(a: Array, P: Array, T: Array) -> Array:
+    """``a^T P_q T`` for ``q = 0..N-1`` (``P (N, n, m)``), lag ``q`` at block ``N - 1 - q``:
+    the row of step ``k`` is the slice from block ``N - 1 - k`` on."""
+    N, n, m = P.shape
+    rev = np.empty(N * m)
+    for q in range(N):
+        for c in range(m):
+            acc = 0.0
+            for e in range(m):
+                ap = 0.0
+                for j in range(n):
+                    ap += a[j] * P[q, j, e]
+                acc += ap * T[e, c]
+            rev[(N - 1 - q) * m + c] = acc
+    return rev
+
+
+@kernel
+def _take(
+    marked: Mask, every: bool, imposed: Mask, current: Mask, A: Array, rhs: Array, P: Array,
+    T: Array, xi: float,
+) -> tuple[Array, Array]:  # fmt: skip
+    """The dense rows in ``(w, xi)`` and bounds of the pairs ``(k, j)`` marked (or ``every``
+    one), imposed and not yet ``current`` (which they join): ``sum_{p<=k} a_j^T P_{k-p} T w_p +
+    xi xi <= rhs[k, j]``, the band of each row ``j`` computed once."""
+    N, _, m = P.shape
+    count = 0
+    for k in range(N):
+        for j in range(A.shape[0]):
+            count += (every or marked[k, j]) and imposed[k, j] and not current[k, j]
+    rows = np.zeros((count, N * m + 1))
+    upper = np.empty(count)
+    bands = np.empty((A.shape[0], N * m))
+    done = np.zeros(A.shape[0], dtype=np.bool_)
+    r = 0
+    for k in range(N):
+        for j in range(A.shape[0]):
+            if not ((every or marked[k, j]) and imposed[k, j] and not current[k, j]):
+                continue
+            if not done[j]:
+                bands[j] = _band(A[j], P, T)
+                done[j] = True
+            current[k, j] = True
+            rows[r, : (k + 1) * m] = bands[j, (N - 1 - k) * m :]
+            rows[r, N * m] = xi
+            upper[r] = rhs[k, j]
+            r += 1
+    return rows, upper
+
+
+@kernel
+def _prepare(
+    A: Array, b: Array, starts: NDArray[np.int64], G: Array, h: Array, z0: Array, E: Array,
+    F: Array, alpha: float,
+) -> tuple[Array, Array, Mask, Array]:  # fmt: skip
+    """The bounds of every pair (CBF: ``alpha b_i - a_i^T E_k z_t``; state: ``h_j - g_j^T
+    F_d^{k+1} z_t``), the CBF rows' scales ``1 + |b_i| + |a_i^T z_t|`` and the imposed pairs."""
+    n = z0.size
+    N = E.shape[0] // n
+    Ez, Fz = np.zeros((N, n)), np.zeros((N, n))
+    for k in range(N):
+        for a in range(n):
+            for c in range(n):
+                Ez[k, a] += E[k * n + a, c] * z0[c]
+                Fz[k, a] += F[k * n + a, c] * z0[c]
+    r, s = A.shape[0], G.shape[0]
+    cbf_rhs, state_rhs = np.empty((N, r)), np.empty((N, s))
+    scale = np.empty(r)
+    imposed = np.zeros((N, r), dtype=np.bool_)
+    for i in range(r):
+        az = 0.0
+        for a in range(n):
+            az += A[i, a] * z0[a]
+        scale[i] = 1.0 + abs(b[i]) + abs(az)
+        for k in range(N):
+            acc = alpha * b[i]
+            for a in range(n):
+                acc -= A[i, a] * Ez[k, a]
+            cbf_rhs[k, i] = acc
+            imposed[k, i] = k >= starts[i]
+    for j in range(s):
+        for k in range(N):
+            acc = h[j]
+            for a in range(n):
+                acc -= G[j, a] * Fz[k, a]
+            state_rhs[k, j] = acc
+    return cbf_rhs, state_rhs, imposed, scale
+
+
+@kernel
+def _scan(
+    z: Array, xi: float, A: Array, b: Array, starts: NDArray[np.int64], alpha: float,
+    G: Array, h: Array, cbf_set: Mask, state_set: Mask, cbf_scale: Array, tol: float,
+) -> tuple[Mask, Mask, float]:  # fmt: skip
+    """At the plan ``(z (N + 1, n), xi)``: the pairs outside the working set whose excess
+    (CBF: ``xi - (h_i(z_{k+1}) - (1 - alpha) h_i(z_k))``; state: ``g_j^T z_{k+1} - h_j``) is above
+    ``tol`` times their scale, and the largest excess in the set (0 when it is empty)."""
+    N, n = z.shape[0] - 1, z.shape[1]
+    hot_cbf = np.zeros(cbf_set.shape, dtype=np.bool_)
+    hot_state = np.zeros(state_set.shape, dtype=np.bool_)
+    worst = 0.0
+    for i in range(A.shape[0]):
+        h_prev = b[i]
+        for a in range(n):
+            h_prev -= A[i, a] * z[0, a]
+        for k in range(N):
+            h_next = b[i]
+            for a in range(n):
+                h_next -= A[i, a] * z[k + 1, a]
+            if k >= starts[i]:
+                e = xi - (h_next - (1.0 - alpha) * h_prev)
+                if cbf_set[k, i]:
+                    worst = max(worst, e)
+                elif e > tol * cbf_scale[i]:
+                    hot_cbf[k, i] = True
+            h_prev = h_next
+    for j in range(G.shape[0]):
+        for k in range(N):
+            e = -h[j]
+            for a in range(n):
+                e += G[j, a] * z[k + 1, a]
+            if state_set[k, j]:
+                worst = max(worst, e)
+            elif e > tol * (1.0 + abs(h[j])):
+                hot_state[k, j] = True
+    return hot_cbf, hot_state, worst
+
+
+class PendingRows:
+    """One step's CBF and state constraints of the condensed QP, and the working set among them.
+
+    A pair is ``(k, i)``: CBF row ``i`` at step ``k`` (``k >= starts[i]``), or state row ``j`` on
+    ``z_{k+1}``; masks are ``(N, r)`` and ``(N, s)``.
+
+    Args:
+        rows: the CBF rows (``h_i(z) = b_i - a_i^T z`` from step ``starts[i]``).
+        state: the state rows ``G z <= h``, or None.
+        z0: ``z_t``; T: the box coordinates' ``v = T w``; alpha: the CBF rate.
+        powers: ``(E, M, F, FG)`` (``fmpc_shield.qp.pruning.StackedPowers``): ``E_k`` stacked
+            ``(N n, n)``, ``M_p`` as ``(N, n, m)``, ``F_d^{k+1}`` stacked ``(N n, n)`` and
+            ``F_d^q G_d`` as ``(N, n, m)``.
+
+    Attributes:
+        cbf_set, state_set: the working set's masks.
+    """
+
+    def __init__(
+        self,
+        rows: CBFRows,
+        state: StateConstraints | None,
+        z0: Array,
+        T: Array,
+        alpha: float,
+        powers: tuple[Array, Array, Array, Array],
+    ) -> None:
+        E, M, F, FG = powers
+        N, n = M.shape[0], z0.size
+        self._alpha, self._T, self._M, self._FG = alpha, T, M, FG
+        self._A, self._b = np.ascontiguousarray(rows.A), np.ascontiguousarray(rows.b)
+        self._starts = np.array(rows.starts, dtype=np.int64)
+        if state is None:
+            self._G, self._h = np.zeros((0, n)), np.zeros(0)
+        else:
+            self._G, self._h = np.ascontiguousarray(state.G), np.ascontiguousarray(state.h)
+        out = _prepare(self._A, self._b, self._starts, self._G, self._h, z0, E, F, alpha)
+        self._cbf_rhs, self._state_rhs, self._imposed, self._cbf_scale = out
+        self._every_state = np.ones((N, self._h.size), dtype=bool)
+        self.cbf_set = np.zeros((N, self._b.size), dtype=bool)
+        self.state_set = np.zeros((N, self._h.size), dtype=bool)
+        self._scanned: tuple | None = None  # the last scan (its plan, slack, tolerance, result)
+
+    def scan(self, z: Array, xi: float, tol: float = VIOLATION_TOL) -> tuple[Mask, Mask, float]:
+        """At the plan's states ``z (N + 1, n)`` and slack ``xi``: the pairs outside the working
+        set whose excess is above ``tol`` times their scale (a negative ``tol``: within ``-tol``
+        of binding), and the largest excess over the working set (0 when it is empty)."""
+        last = self._scanned
+        if last is not None and last[0] is z and last[1] == xi and last[2] == tol:
+            return last[3]  # the same plan, checked and then scanned for the working set
+        rows = (self._A, self._b, self._starts, self._alpha, self._G, self._h)
+        out = _scan(np.ascontiguousarray(z), xi, *rows, self.cbf_set, self.state_set,
+                    self._cbf_scale, tol)  # fmt: skip
+        self._scanned = (z, xi, tol, out)
+        return out
+
+    def take(self, cbf: Mask | None, state: Mask | None) -> tuple[Array, Array]:
+        """The dense rows and upper bounds of the pairs marked (None: every pair) that are not
+        yet in the working set, CBF pairs first; they join it."""
+        self._scanned = None
+        marked = self.cbf_set if cbf is None else cbf  # (not read when every pair is taken)
+        rows, upper = _take(marked, cbf is None, self._imposed, self.cbf_set, self._A,
+                            self._cbf_rhs, self._M, self._T, 1.0)  # fmt: skip
+        if self._h.size:
+            marked = self.state_set if state is None else state
+            more, bound = _take(marked, state is None, self._every_state, self.state_set,
+                                self._G, self._state_rhs, self._FG, self._T, 0.0)  # fmt: skip
+            if bound.size:
+                rows, upper = np.concatenate([rows, more]), np.concatenate([upper, bound])
+        return rows, upper

@@ -1,0 +1,378 @@
+"""Convex approximation of the safe set around the current flat state (paper Section III).
+
+The composite safe set ``C = {z : h_j(z) >= 0 for all j}`` (eq. 7) is replaced, at each step,
+by a polytope ``{z : A z <= b}`` (``Polytope``) that lies inside ``C`` and contains the current
+flat state ``z_t`` (up to the thin shell a keep-in facet cuts off, see below). Each row gives an
+affine barrier ``h_i(z) = b_i - a_i^T z`` (Section III-C) for the MPC of eq. 11.
+
+* Keep-out barriers (the paper's "concave" barriers; ``{h < 0}`` convex): inflate the ellipsoid
+  ``(z - d)^T Q (z - d)`` about ``d = z_t`` until it touches the barrier (eq. 9); the tangent
+  plane of the ellipsoid at the contact point ``z*`` gives the row ``a = 2 Q (z* - d)``,
+  ``b = a^T z*`` (``fmpc_shield.safe_set.contacts``). The ellipsoid is stretched along the direction
+  of motion, the velocity block of ``F z_t`` (``stretch_matrix``; math.md section 5 fixes the
+  paper's ambiguous ``Q``).
+* Keep-in ellipsoids ``h = 1 - (z - p)^T W (z - p)`` (eq. 8): the convex hull of points on the
+  unit ``c``-sphere (``c = rank W``) is mapped onto the ellipsoid (eq. 10,
+  ``fmpc_shield.safe_set.keep_in``); a keep-in box gives its faces.
+
+Every row is scaled to a unit normal, so that ``h_i(z)`` is a signed distance in metres for
+every barrier (math.md section 5: "the decision that matters most").
+
+This module is the validated entry: ``approximate_safe_set``, ``contact_points`` and
+``stretch_matrix`` check their arguments once, then call internals that trust them. A filter
+that has checked its own arguments calls ``approximate_safe_set_unchecked`` (the same call and
+result, no checks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield._validate import finite_array, positive_float, positive_int
+from fmpc_shield.barriers import Barrier, Capsule, KeepInBox, KeepInEllipse, QuadraticKeepOut
+from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.safe_set.contacts import keep_out_contacts
+from fmpc_shield.safe_set.keep_in import DEFAULT_HULL_POINTS, keep_in_rows
+from fmpc_shield.safe_set.polytope import Polytope
+
+__all__ = [
+    "DEFAULT_HULL_POINTS",
+    "Polytope",
+    "approximate_safe_set",
+    "approximate_safe_set_unchecked",
+    "check_flat_dims",
+    "contact_points",
+    "position_dim",
+    "stretch_matrix",
+]
+
+Array = NDArray[np.float64]
+
+
+# --------------------------------------------------------------------------------------------
+# The stretched ellipsoid (Section III-A, math.md section 5)
+# --------------------------------------------------------------------------------------------
+
+
+@kernel
+def _stretch(z: Array, beta: float, q: int) -> Array:
+    """``stretch_matrix`` with trusted arguments (compiled: it runs every filter step)."""
+    n = z.size
+    k = min(q, n - q)  # the velocity block of F z (none for a chain of order 1)
+    norm2 = 0.0
+    for i in range(k):
+        norm2 += z[q + i] * z[q + i]
+    Q = np.eye(n)
+    if norm2 == 0.0:
+        return Q
+    c = (1.0 / beta**2 - 1.0) / norm2  # zhat zhat^T = zdot zdot^T / |zdot|^2
+    for i in range(k):
+        for j in range(k):
+            Q[i, j] += c * z[q + i] * z[q + j]
+    return Q
+
+
+def stretch_matrix(z: ArrayLike, beta: float, output_dim: int = 2) -> Array:
+    """The inflation metric ``Q`` of eq. 9, stretched along the direction of motion.
+
+    ``zhat`` is the unit vector of the velocity block of the autonomous flat derivative ``F z``
+    (eq. 5), in the position block: for a chain of integrators on ``output_dim = m`` outputs,
+    ``zhat = [y', 0, ..., 0] / |y'|`` with ``y' = z[m:2m]``. For the car (``m = 2``, order 2)
+    that is ``F z = [z3, z4, 0, 0]`` itself (the paper's); of order 3 the rest of ``F z``, the
+    acceleration, has other units and is left out (``docs/design/quadrotor.md`` section 10).
+    With ``R = [zhat, Null(zhat^T)]``,
+
+        Q = R diag(1 / beta^2, 1, ..., 1) R^T = I + (1 / beta^2 - 1) zhat zhat^T,
+
+    so the level sets of ``(z - d)^T Q (z - d)`` have semi-axis ``beta`` (relative) along
+    ``zhat``: a larger ``beta`` gives more room along the motion (math.md section 5 fixes the
+    paper's ``Q = R^T M M R``, which shrinks the ellipsoid along ``zhat`` instead). At rest
+    (``y' = 0``) the direction is undefined and ``beta = 1`` is used: ``Q = I``.
+
+    Args:
+        z: current flat state, shape ``(n,)``, ``n`` a multiple of ``output_dim``.
+        beta: stretch factor, ``> 0``.
+        output_dim: number of flat outputs ``m``.
+    """
+    z = finite_array(z, "z")
+    if z.ndim != 1:
+        raise ValueError(f"z must be a 1-D flat state, got shape {z.shape}")
+    beta = positive_float(beta, "beta")
+    q = positive_int(output_dim, "output_dim")
+    if z.size % q != 0:
+        raise ValueError(
+            f"z: its dimension {z.size} must be a multiple of output_dim = {q} "
+            "(flat state of an integrator chain)"
+        )
+    return _stretch(z, beta, q)
+
+
+# --------------------------------------------------------------------------------------------
+# Argument checks (once, here)
+# --------------------------------------------------------------------------------------------
+
+
+def _state(value: ArrayLike, name: str) -> Array:
+    z = finite_array(value, name)
+    if z.ndim != 1 or z.size < 1:
+        raise ValueError(f"{name} must be a non-empty 1-D flat state, got shape {z.shape}")
+    return z
+
+
+@barrier_capability("position dimension")
+def position_dim(barrier: Barrier) -> int | None:
+    """The dimension ``d`` of the position ``z[:d]`` a position barrier reads, None for a barrier
+    on the whole flat state (``KeepInEllipsoid``, ``KeepOut``). A position barrier's
+    ``min_flat_dim`` is its ``d``."""
+
+
+@position_dim.register
+def _(barrier: Barrier) -> int | None:
+    return None
+
+
+@position_dim.register(QuadraticKeepOut)
+@position_dim.register(Capsule)
+@position_dim.register(KeepInEllipse)
+@position_dim.register(KeepInBox)
+def _(barrier: Barrier) -> int | None:
+    return barrier.min_flat_dim
+
+
+def check_flat_dims(
+    barriers: Sequence[Barrier], n: int, name: str, output_dim: int | None = None
+) -> None:
+    """Check that each barrier acts on the flat state ``name`` of dimension ``n``
+    (``Barrier.min_flat_dim``) and, given the model's ``output_dim = m``, that a position
+    barrier reads no more than the position ``z[:m]`` (``position_dim``: a planar barrier in a
+    3-D flat state is a vertical prism; a sphere in the car's state would read its velocity).
+    A filter checks its barriers with this once a step.
+
+    Raises:
+        ValueError: a barrier reads more of the state than it has, or more than the position.
+    """
+    for i, bar in enumerate(barriers):
+        d = bar.min_flat_dim
+        if n < d:
+            raise ValueError(
+                f"barriers[{i}] ({type(bar).__name__}) reads {name}[:{d}]: "
+                f"{name} must have dimension >= {d}, got {n}"
+            )
+        if output_dim is not None and d > output_dim and position_dim(bar) is not None:
+            raise ValueError(
+                f"barriers[{i}] ({type(bar).__name__}) is a barrier on a {d}-D position, but "
+                f"the model's position is {name}[:{output_dim}]: a barrier's position dimension "
+                f"must not exceed the model's output dimension ({output_dim})"
+            )
+
+
+def _barrier_list(barriers: object, n: int, name: str, output_dim: int | None) -> list[Barrier]:
+    """A non-empty list of ``Barrier``, each acting on the flat state ``name`` of dimension
+    ``n`` (``check_flat_dims``)."""
+    barriers = barrier_tuple(barriers)
+    if len(barriers) == 0:
+        raise ValueError("barriers must be a non-empty sequence")
+    check_flat_dims(barriers, n, name, output_dim)
+    return list(barriers)
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------------
+
+
+def contact_points(d: ArrayLike, Q: ArrayLike, barriers: Sequence[Barrier]) -> tuple[Array, Array]:
+    """Contact points of eq. 9 for keep-out barriers.
+
+    For each barrier ``h_j``: ``z_j* = argmin (z - d)^T Q (z - d)`` s.t. ``h_j(z) = 0``, where
+    the ellipsoid inflated about ``d`` first touches the barrier, with its multiplier
+    ``lam_j > 0`` in ``2 Q (z_j* - d) + lam_j grad h_j(z_j*) = 0``.
+
+    Args:
+        d: centre of the inflation (the current flat state), shape ``(n,)``; outside every
+            barrier (``h_j(d) >= 0``).
+        Q: symmetric positive-definite ``(n, n)`` metric (``stretch_matrix``).
+        barriers: keep-out barriers (``keep_in`` False).
+
+    Returns:
+        ``(z_star, lam)``, shapes ``(k, n)`` and ``(k,)``, in the order of ``barriers``. Where
+        Newton's method did not converge, ``z_star`` is the boundary point of the conservative
+        fallback row (see ``approximate_safe_set``) and ``lam`` is ``nan``. For ``d`` on a
+        barrier's boundary, ``z_star = d`` and ``lam = 0``.
+
+    Raises:
+        TypeError: ``barriers`` is not a sequence of ``Barrier``.
+        ValueError: bad ``d`` or ``Q``; a keep-in barrier; ``d`` inside a barrier.
+    """
+    d = _state(d, "d")
+    n = d.size
+    Q = finite_array(Q, "Q", shape=(n, n))
+    if not np.allclose(Q, Q.T, rtol=1e-10, atol=1e-12):
+        raise ValueError("Q must be symmetric")
+    try:
+        np.linalg.cholesky(Q)
+    except np.linalg.LinAlgError:
+        raise ValueError("Q must be positive definite") from None
+    Q = 0.5 * (Q + Q.T)
+    bars = _barrier_list(barriers, n, "d", None)
+    for i, bar in enumerate(bars):
+        if bar.keep_in:
+            raise ValueError(
+                f"barriers[{i}] is a keep-in barrier; contact points (eq. 9) are for keep-out "
+                "barriers (keep-in ellipsoids use eq. 10)"
+            )
+    c = keep_out_contacts(d, Q, bars, list(range(len(bars))), "d")
+    return c.z_star, c.lam
+
+
+def approximate_safe_set(
+    z: ArrayLike,
+    barriers: Sequence[Barrier],
+    beta: float = 3.0,
+    *,
+    reach: float | None = None,
+    hull_points: int | None = None,
+    output_dim: int = 2,
+    position_reach: float | None = None,
+) -> Polytope:
+    """Convex polytope approximation of the safe set around ``z`` (Section III, eq. 9, 10).
+
+    Rows, each scaled to ``||a_i|| = 1`` (math.md section 5), stacked as in the paper
+    (Section III-C): first one row per keep-out barrier, then the facets of each keep-in
+    ellipsoid, each group in the order of ``barriers`` (``Polytope.source`` maps rows back):
+
+    * keep-out barrier ``j`` (eq. 9): with ``Q = stretch_matrix(z, beta, output_dim)`` and
+      ``d = z``, the contact point ``z_j* = argmin (z' - d)^T Q (z' - d)`` s.t. ``h_j(z') = 0``
+      gives ``a_j = 2 Q (z_j* - d)``, ``b_j = a_j^T z_j*``, normalised; ``a_j^T d < b_j``. The
+      row is tangent to the barrier at ``z_j*``, so the whole (convex) unsafe region violates
+      it. Circles and ellipses are solved together by a safeguarded Newton iteration on their
+      secular equation; other keep-outs (``Capsule``, ``KeepOut``) by safeguarded Newton on the
+      KKT system (the method per kind: ``fmpc_shield.safe_set.contacts.contact_solver``). If a
+      contact does not converge, a conservative valid row is used instead and flagged in
+      ``Polytope.fallback``: the barrier's tangent plane at the boundary point on the ray from
+      its centre through ``z`` (circles, ellipses), or at a boundary point found by bisection
+      towards a point inside it / the linearisation of ``h`` at ``z`` (others). Each still
+      separates ``z`` from the barrier; nothing is raised.
+    * keep-in ellipsoid (eq. 10): the facets of ``unit_sphere_hull(c, hull_points)`` mapped onto
+      the ellipsoid (``c = rank W``; the kinds: ``fmpc_shield.safe_set.keep_in.keep_in_facets``).
+      The polytope lies inside the ellipsoid; a state in the thin shell between them has
+      ``h_i(z) < 0`` for a facet, which is not an error. A ``KeepInBox`` gives its faces.
+
+    With unit rows, ``h_i(z) = b_i - a_i^T z`` is the signed distance from ``z`` to row ``i``.
+
+    Args:
+        z: current flat state ``z_t``, shape ``(n,)``; the planar barriers read ``z[:2]``, the
+            3-D ones ``z[:3]``.
+        barriers: non-empty sequence of ``Barrier`` (keep-out barriers, ``KeepInEllipsoid`` /
+            ``KeepInEllipse``, ``KeepInBox``); ``source`` indexes into it. A position barrier
+            may read no more than the position ``z[:output_dim]`` (``check_flat_dims``).
+        beta: ellipsoid stretch along the motion, ``> 0`` (paper: 3).
+        reach: if given (``> 0``, m), drop rows farther than ``reach`` from ``z``
+            (``b_i - a_i^T z > reach``): rows the MPC cannot reach within its horizon
+            (math.md section 5). No row is dropped otherwise.
+        hull_points: cube-grid points per axis for the keep-in hull (``>= 2``), or None
+            (default) for ``fmpc_shield.safe_set.keep_in.hull_points_for(c)`` by the rank: 24 facets
+            for a planar ellipse, 78 for an ellipsoid of rank 3 (the count grows like
+            ``hull_points^(c-1)``).
+        output_dim: number of flat outputs (the integrator chain's ``m``): the position is
+            ``z[:m]``, the velocity ``z[m:2m]``.
+        position_reach: if given (``> 0``, m), also drop the rows on the position alone (zero
+            beyond ``z[:m]``) farther than it (``fmpc_shield.qp.pruning.RowPruner.
+            position_reach``, from a speed bound); the other rows are kept.
+
+    Raises:
+        TypeError: ``barriers`` is not a sequence of ``Barrier``; ``UnsupportedBarrierError``
+            (a ``TypeError`` naming the type and the capability) for a keep-in barrier of a
+            kind that gives no facets (not an ellipsoid).
+        ValueError: bad ``z``, ``beta``, ``reach``, ``position_reach`` or ``hull_points``; a
+            barrier that needs more of ``z`` than it has or more than the position; ``z``
+            inside a keep-out barrier (``h_j(z) < 0``) or outside a keep-in one.
+    """
+    z = _state(z, "z")
+    n = z.size
+    beta = positive_float(beta, "beta")
+    if reach is not None:
+        reach = positive_float(reach, "reach")
+    if position_reach is not None:
+        position_reach = positive_float(position_reach, "position_reach")
+    if hull_points is not None:
+        hull_points = positive_int(hull_points, "hull_points")
+        if hull_points < 2:
+            raise ValueError(f"hull_points must be >= 2, got {hull_points}")
+    q = positive_int(output_dim, "output_dim")
+    if n % q != 0:
+        raise ValueError(f"z: its dimension {n} must be a multiple of output_dim = {q}")
+    bars = _barrier_list(barriers, n, "z", q)
+    return approximate_safe_set_unchecked(
+        z, bars, beta, reach=reach, hull_points=hull_points, output_dim=q,
+        position_reach=position_reach,
+    )  # fmt: skip
+
+
+def approximate_safe_set_unchecked(
+    z: Array,
+    barriers: Sequence[Barrier],
+    beta: float = 3.0,
+    *,
+    reach: float | None = None,
+    hull_points: int | None = None,
+    output_dim: int = 2,
+    position_reach: float | None = None,
+) -> Polytope:
+    """``approximate_safe_set``, the same rows bit for bit, with trusted arguments: ``z`` a
+    finite float64 ``(n,)`` state, ``barriers`` a sequence of ``Barrier`` that act on it (empty:
+    no rows), ``beta > 0``, ``reach`` and ``position_reach`` None or ``> 0``, ``hull_points``
+    None or ``>= 2``, ``output_dim`` dividing ``n``. Raises ``ValueError`` only for ``z`` inside a
+    keep-out or outside a keep-in barrier, and ``UnsupportedBarrierError`` for a barrier kind
+    that gives no rows."""
+    n = z.size
+    out_idx = [i for i, bar in enumerate(barriers) if not bar.keep_in]
+    in_idx = [i for i, bar in enumerate(barriers) if bar.keep_in]
+
+    A_blocks: list[Array] = []
+    b_blocks: list[Array] = []
+    src_blocks: list[NDArray[np.int64]] = []
+    fb_blocks: list[NDArray[np.bool_]] = []
+    if out_idx:
+        Q = _stretch(z, beta, output_dim)
+        c = keep_out_contacts(z, Q, [barriers[i] for i in out_idx], out_idx, "z")
+        A_blocks.append(c.A)
+        b_blocks.append(c.b)
+        src_blocks.append(np.array(out_idx, dtype=np.int64))
+        fb_blocks.append(c.fallback)
+    for i in in_idx:
+        bar = barriers[i]
+        try:
+            h_i = float(bar.h(z))
+        except ValueError as exc:
+            raise ValueError(f"barriers[{i}]: {exc}") from None
+        if h_i < 0.0:
+            raise ValueError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
+        Ae, be = keep_in_rows(bar, n, hull_points)
+        A_blocks.append(Ae)
+        b_blocks.append(be)
+        src_blocks.append(np.full(be.size, i, dtype=np.int64))
+        fb_blocks.append(np.zeros(be.size, dtype=bool))
+
+    if not A_blocks:
+        A_blocks, b_blocks = [np.zeros((0, n))], [np.zeros(0)]
+        src_blocks, fb_blocks = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=bool)]
+    if len(A_blocks) == 1:  # (memoised keep-in rows are read-only: _from_rows copies them)
+        A, b, source, fallback = A_blocks[0], b_blocks[0], src_blocks[0], fb_blocks[0]
+    else:
+        A = np.concatenate(A_blocks)
+        b = np.concatenate(b_blocks)
+        source = np.concatenate(src_blocks)
+        fallback = np.concatenate(fb_blocks)
+    if reach is not None or position_reach is not None:
+        dist = b - A @ z
+        keep = np.ones(dist.size, dtype=bool) if reach is None else dist <= reach
+        if position_reach is not None:  # a row with other components is kept
+            keep &= (dist <= position_reach) | np.any(A[:, output_dim:] != 0.0, axis=1)
+        A, b, source, fallback = A[keep], b[keep], source[keep], fallback[keep]
+    return Polytope._from_rows(A, b, source, fallback)
