@@ -39,6 +39,7 @@ nav:
       - The quadrotor: design/quadrotor.md
       - Solvers: design/solvers.md
       - Stack notes: design/stack-notes.md
+  - Contributing: contributing.md
   - API reference: api.md
   - Changelog: changelog.md
 

@@ -36,15 +36,8 @@ try:
     from fmpc_shield.agents.lagrangian import LagrangianCallback, LagrangianPenalty
     from fmpc_shield.agents.multiplier import LagrangianParams, PIDLagrangian
     from fmpc_shield.agents.run_dir import RunExistsError
-    from fmpc_shield.agents.train import (
-        LearningCurves,
-        TrainResult,
-        env_spec,
-        evaluate_variant,
-        load,
-        load_result,
-        train,
-    )
+    from fmpc_shield.agents.train import env_spec, evaluate_variant, load, load_result, train
+    from fmpc_shield.agents.train_result import LearningCurves, TrainResult
 except ImportError as exc:  # name the extra that installs what is missing
     _missing = (exc.name or "").split(".")[0]
     if _missing not in RL_MODULES:

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from fmpc_shield._validate import positive_int
 from fmpc_shield.agents.counters import SafetyCounters
 from fmpc_shield.agents.evaluate import EvalResult, evaluate
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["EvaluationCallback", "SafetyCallback", "TqdmCallback"]
 
@@ -120,9 +121,9 @@ class EvaluationCallback(BaseCallback):
         super().__init__(verbose)
         self.action_repeat = positive_int(action_repeat, "action_repeat")
         if isinstance(eval_freq, bool) or not isinstance(eval_freq, (int, np.integer)):
-            raise TypeError(f"eval_freq must be an integer, got {eval_freq!r}")
+            raise ArgumentTypeError(f"eval_freq must be an integer, got {eval_freq!r}")
         if eval_freq < 0:
-            raise ValueError(f"eval_freq must be >= 0, got {eval_freq}")
+            raise InvalidArgumentError(f"eval_freq must be >= 0, got {eval_freq}")
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs or {})
         self.eval_freq = int(eval_freq)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fmpc_shield.agents.config import SHIELDS, TrainConfig
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
 __all__ = [
@@ -167,7 +168,7 @@ def parse_env_config(text: str | None) -> dict[str, Any]:
     path = Path(text)
     data = json.loads(path.read_text()) if path.is_file() else json.loads(text)
     if not isinstance(data, dict):
-        raise ValueError(f"--env-config must be a JSON object, got {type(data).__name__}")
+        raise InvalidArgumentError(f"--env-config must be a JSON object, got {type(data).__name__}")
     return data
 
 

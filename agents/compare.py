@@ -32,8 +32,10 @@ from fmpc_shield.agents.grid import config_hash
 from fmpc_shield.agents.runner import Executor, RunTask, run_tasks
 from fmpc_shield.agents.store import ERROR_FILE, read_json
 from fmpc_shield.agents.sweep import run_point
-from fmpc_shield.agents.train import TrainResult, env_spec, evaluate_variant, load_result
+from fmpc_shield.agents.train import env_spec, evaluate_variant, load_result
+from fmpc_shield.agents.train_result import TrainResult
 from fmpc_shield.agents.variants import RANDOM, variant_label, variant_of
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
     "RANDOM",
@@ -66,7 +68,7 @@ def finished_run(config: TrainConfig) -> TrainResult | None:
         return None
     result = load_result(path)
     if not _same_run(result.config, config):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"resume: {path} is a finished run of a different config; use another output "
             "directory or remove it"
         )

@@ -9,7 +9,6 @@ exactly, which is how ``fmpc_shield.agents.train`` saves it next to the model.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 from collections.abc import Mapping
@@ -17,10 +16,15 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int, real_float
+from fmpc_shield.agents.checks import (
+    boolean,
+    json_mapping,
+    nonnegative_int,
+    unit_interval,
+)
 from fmpc_shield.agents.multiplier import LAGRANGIAN_OPTION_KEYS, LagrangianParams
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
 __all__ = [
@@ -30,7 +34,6 @@ __all__ = [
     "SHIELD_OPTION_KEYS",
     "VEC_ENVS",
     "TrainConfig",
-    "check_json",
 ]
 
 #: Shield variants: no shield, the paper's FMPC-CBF filter, the ECBF baseline filter. The one
@@ -60,52 +63,6 @@ PPO_ARGUMENTS = (
 
 def _field_name(name: str) -> str:
     return f"TrainConfig.{name}"
-
-
-def _boolean(value: object, name: str) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
-    return bool(value)
-
-
-def _nonnegative_int(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
-    return int(value)
-
-
-def _unit_interval(value: object, name: str, *, open_low: bool) -> float:
-    out = real_float(value, name)
-    low_ok = out > 0.0 if open_low else out >= 0.0
-    if not (low_ok and out <= 1.0):
-        rule = "in (0, 1]" if open_low else "in [0, 1]"
-        raise ValueError(f"{name} must be {rule}, got {out}")
-    return out
-
-
-def check_json(value: object, name: str) -> None:
-    """Raise ValueError (naming ``name``) unless JSON can hold ``value`` exactly."""
-    try:
-        json.dumps(value, allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(
-            f"{name} must hold only JSON values (str, finite numbers, bool, None, lists, dicts): "
-            f"{exc}"
-        ) from exc
-
-
-def _json_mapping(value: object, name: str) -> dict[str, Any]:
-    """A deep copy of ``value`` as a dict with string keys that JSON can hold."""
-    if not isinstance(value, Mapping):
-        raise TypeError(f"{name} must be a mapping (dict), got {type(value).__name__}")
-    out = copy.deepcopy(dict(value))
-    for key in out:
-        if not isinstance(key, str):
-            raise TypeError(f"{name} keys must be strings, got {key!r}")
-    check_json(out, name)
-    return out
 
 
 @dataclass(frozen=True)
@@ -219,45 +176,51 @@ class TrainConfig:
         f = _field_name
         put = object.__setattr__
         if not isinstance(self.platform, str) or self.platform not in PLATFORMS:
-            raise ValueError(f"{f('platform')} must be one of {PLATFORMS}, got {self.platform!r}")
+            raise InvalidArgumentError(
+                f"{f('platform')} must be one of {PLATFORMS}, got {self.platform!r}"
+            )
         if not isinstance(self.shield, str) or self.shield not in SHIELDS:
-            raise ValueError(f"{f('shield')} must be one of {SHIELDS}, got {self.shield!r}")
+            raise InvalidArgumentError(
+                f"{f('shield')} must be one of {SHIELDS}, got {self.shield!r}"
+            )
         if not isinstance(self.vec_env, str) or self.vec_env not in VEC_ENVS:
-            raise ValueError(f"{f('vec_env')} must be one of {VEC_ENVS}, got {self.vec_env!r}")
+            raise InvalidArgumentError(
+                f"{f('vec_env')} must be one of {VEC_ENVS}, got {self.vec_env!r}"
+            )
         if not isinstance(self.filter_weights, str) or self.filter_weights not in FILTER_WEIGHTS:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('filter_weights')} must be one of {tuple(FILTER_WEIGHTS)}, "
                 f"got {self.filter_weights!r}"
             )
         for name in ("certify", "observe_correction", "progress_bar", "verbose"):
-            put(self, name, _boolean(getattr(self, name), f(name)))
+            put(self, name, boolean(getattr(self, name), f(name)))
         put(
             self,
             "correction_penalty",
             nonnegative_float(self.correction_penalty, f("correction_penalty")),
         )
         if self.shield == "off" and self.correction_penalty > 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('correction_penalty')} must be 0 when shield is 'off' (there is no "
                 f"correction to penalise), got {self.correction_penalty}"
             )
         if self.shield == "off" and self.observe_correction:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('observe_correction')} needs a shield; it must be False when shield is 'off'"
             )
-        options = _json_mapping(self.shield_options, f("shield_options"))
+        options = json_mapping(self.shield_options, f("shield_options"))
         unknown = sorted(set(options) - set(SHIELD_OPTION_KEYS))
         if unknown:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('shield_options')} keys must be among {SHIELD_OPTION_KEYS}, got {unknown}"
             )
         if "margin" in options:
             options["margin"] = nonnegative_float(options["margin"], f("shield_options['margin']"))
         if "filter_options" in options and not isinstance(options["filter_options"], dict):
-            raise TypeError(f"{f('shield_options')}['filter_options'] must be a dict")
+            raise ArgumentTypeError(f"{f('shield_options')}['filter_options'] must be a dict")
         put(self, "shield_options", options)
         self._check_lagrangian()
-        put(self, "env_config", _json_mapping(self.env_config, f("env_config")))
+        put(self, "env_config", json_mapping(self.env_config, f("env_config")))
 
         for name in (
             "total_timesteps", "n_envs", "action_repeat", "n_epochs", "n_eval_episodes",
@@ -265,63 +228,68 @@ class TrainConfig:
         ):  # fmt: skip
             put(self, name, positive_int(getattr(self, name), f(name)))
         for name in ("seed", "eval_freq", "eval_seed"):
-            put(self, name, _nonnegative_int(getattr(self, name), f(name)))
+            put(self, name, nonnegative_int(getattr(self, name), f(name)))
         put(self, "n_steps", positive_int(self.n_steps, f("n_steps")))
         if self.n_steps < 2:
-            raise ValueError(f"{f('n_steps')} must be >= 2, got {self.n_steps}")
+            raise InvalidArgumentError(f"{f('n_steps')} must be >= 2, got {self.n_steps}")
         put(self, "batch_size", positive_int(self.batch_size, f("batch_size")))
         if self.batch_size < 2:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('batch_size')} must be >= 2 (advantages are normalised per minibatch), "
                 f"got {self.batch_size}"
             )
         buffer = self.n_steps * self.n_envs
         if self.batch_size > buffer:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('batch_size')} must be <= n_steps * n_envs = {buffer}, got {self.batch_size}"
             )
 
         for name in ("learning_rate", "clip_range", "vf_coef", "max_grad_norm"):
             put(self, name, positive_float(getattr(self, name), f(name)))
         put(self, "ent_coef", nonnegative_float(self.ent_coef, f("ent_coef")))
-        put(self, "gamma", _unit_interval(self.gamma, f("gamma"), open_low=True))
+        put(self, "gamma", unit_interval(self.gamma, f("gamma"), open_low=True))
         put(self, "log_std_init", real_float(self.log_std_init, f("log_std_init")))
-        put(self, "gae_lambda", _unit_interval(self.gae_lambda, f("gae_lambda"), open_low=False))
+        put(self, "gae_lambda", unit_interval(self.gae_lambda, f("gae_lambda"), open_low=False))
 
         arch = self.net_arch
         if isinstance(arch, (str, bytes)) or not hasattr(arch, "__iter__"):
-            raise TypeError(f"{f('net_arch')} must be a sequence of layer widths, got {arch!r}")
+            raise ArgumentTypeError(
+                f"{f('net_arch')} must be a sequence of layer widths, got {arch!r}"
+            )
         arch = tuple(arch)
         if len(arch) == 0:
-            raise ValueError(f"{f('net_arch')} must have at least one hidden layer")
+            raise InvalidArgumentError(f"{f('net_arch')} must have at least one hidden layer")
         put(self, "net_arch", tuple(positive_int(w, f("net_arch") + " entries") for w in arch))
 
         if not isinstance(self.out, (str, Path)):
-            raise TypeError(f"{f('out')} must be a path (str), got {type(self.out).__name__}")
+            raise ArgumentTypeError(
+                f"{f('out')} must be a path (str), got {type(self.out).__name__}"
+            )
         put(self, "out", str(self.out))
         if not self.out:
-            raise ValueError(f"{f('out')} must be a non-empty path")
+            raise InvalidArgumentError(f"{f('out')} must be a non-empty path")
 
     def _check_lagrangian(self) -> None:
         f, put = _field_name, object.__setattr__
         if self.cost_limit is not None:
             put(self, "cost_limit", nonnegative_float(self.cost_limit, f("cost_limit")))
-        options = _json_mapping(self.lagrangian_options, f("lagrangian_options"))
+        options = json_mapping(self.lagrangian_options, f("lagrangian_options"))
         unknown = sorted(set(options) - set(LAGRANGIAN_OPTION_KEYS))
         if unknown:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('lagrangian_options')} keys must be among {LAGRANGIAN_OPTION_KEYS}, "
                 f"got {unknown}"
             )
         if options and self.cost_limit is None:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{f('lagrangian_options')} configure PPO-Lagrangian; they need a cost_limit"
             )
         if self.cost_limit is not None:
             try:
                 LagrangianParams(cost_limit=self.cost_limit, **options)
             except (TypeError, ValueError) as exc:
-                raise type(exc)(f"{f('lagrangian_options')}: {exc}") from exc
+                kind = InvalidArgumentError if isinstance(exc, ValueError) else ArgumentTypeError
+                raise kind(f"{f('lagrangian_options')}: {exc}") from exc
         put(self, "lagrangian_options", options)
 
     # ----------------------------------------------------------------------------------------
@@ -338,7 +306,9 @@ class TrainConfig:
     def lagrangian_params(self) -> LagrangianParams:
         """The multiplier's ``LagrangianParams`` (a PPO-Lagrangian config only)."""
         if self.cost_limit is None:
-            raise ValueError("lagrangian_params: this config has no cost_limit (plain PPO)")
+            raise InvalidArgumentError(
+                "lagrangian_params: this config has no cost_limit (plain PPO)"
+            )
         return LagrangianParams(cost_limit=self.cost_limit, **self.lagrangian_options)
 
     @property
@@ -370,11 +340,13 @@ class TrainConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
         """Inverse of ``to_dict``; unknown keys are an error, missing ones take defaults."""
         if not isinstance(data, Mapping):
-            raise TypeError(f"TrainConfig.from_dict needs a mapping, got {type(data).__name__}")
+            raise ArgumentTypeError(
+                f"TrainConfig.from_dict needs a mapping, got {type(data).__name__}"
+            )
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"TrainConfig has no fields {unknown}")
+            raise InvalidArgumentError(f"TrainConfig has no fields {unknown}")
         kwargs = dict(data)
         if isinstance(kwargs.get("net_arch"), list):
             kwargs["net_arch"] = tuple(kwargs["net_arch"])

@@ -20,6 +20,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+from fmpc_shield.errors import InvalidArgumentError
+
 __all__ = ["COUNTER_FIELDS", "SafetyCounters"]
 
 
@@ -186,7 +188,7 @@ class SafetyCounters:
         """Inverse of ``to_dict``; a missing count is 0 (files written before it existed)."""
         unknown = sorted(set(data) - set(COUNTER_FIELDS))
         if unknown:
-            raise ValueError(f"SafetyCounters has no fields {unknown}")
+            raise InvalidArgumentError(f"SafetyCounters has no fields {unknown}")
         return cls(**data)
 
 

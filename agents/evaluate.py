@@ -33,6 +33,7 @@ from fmpc_shield.agents.action_repeat import ActionRepeat
 from fmpc_shield.agents.counters import COUNTER_FIELDS, SafetyCounters
 from fmpc_shield.agents.rollouts import Episode, play_episode
 from fmpc_shield.envs.cmdp import EpisodeCostStatistics
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.registration import register_envs
 
 if TYPE_CHECKING:
@@ -91,14 +92,18 @@ class CorrectionObservation(gym.ObservationWrapper, RecordConstructorArgs):
         gym.ObservationWrapper.__init__(self, env)
         shield = _find_shield(env)
         if shield is None:
-            raise TypeError("CorrectionObservation needs an FMPCShield inside env; found none")
+            raise ArgumentTypeError(
+                "CorrectionObservation needs an FMPCShield inside env; found none"
+            )
         obs_space, act_space = env.observation_space, env.action_space
         if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"CorrectionObservation needs a 1-D Box observation space, got {obs_space}"
             )
         if not (isinstance(act_space, spaces.Box) and len(act_space.shape) == 1):
-            raise TypeError(f"CorrectionObservation needs a 1-D Box action space, got {act_space}")
+            raise ArgumentTypeError(
+                f"CorrectionObservation needs a 1-D Box action space, got {act_space}"
+            )
         self._shield = shield
         self._n_act = int(act_space.shape[0])
         # a_applied and a_agent both lie in [-1, 1], so each component of the difference in [-2, 2].
@@ -144,9 +149,11 @@ def make_env(
     module-level, so ``SubprocVecEnv`` can pickle it.
     """
     if not isinstance(env_id, str) or not env_id:
-        raise TypeError(f"env_id must be a non-empty string, got {env_id!r}")
+        raise ArgumentTypeError(f"env_id must be a non-empty string, got {env_id!r}")
     if env_kwargs is not None and not isinstance(env_kwargs, Mapping):
-        raise TypeError(f"env_kwargs must be a mapping or None, got {type(env_kwargs).__name__}")
+        raise ArgumentTypeError(
+            f"env_kwargs must be a mapping or None, got {type(env_kwargs).__name__}"
+        )
     register_envs()
     env: gym.Env = EpisodeCostStatistics(gym.make(env_id, **dict(env_kwargs or {})))
     if observe_correction:
@@ -170,9 +177,9 @@ class RandomPolicy:
 
     def __init__(self, action_space: spaces.Space, seed: int = 0) -> None:
         if not isinstance(action_space, spaces.Box):
-            raise TypeError(f"action_space must be a gymnasium Box, got {action_space}")
+            raise ArgumentTypeError(f"action_space must be a gymnasium Box, got {action_space}")
         if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
-            raise ValueError("action_space must have finite bounds for a uniform policy")
+            raise InvalidArgumentError("action_space must have finite bounds for a uniform policy")
         self.action_space = action_space
         self._rng = np.random.default_rng(seed)
 
@@ -323,11 +330,13 @@ def evaluate(
     """
     episodes = positive_int(episodes, "episodes")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed must be an integer, got {type(seed).__name__} {seed!r}")
+        raise ArgumentTypeError(f"seed must be an integer, got {type(seed).__name__} {seed!r}")
     if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
+        raise InvalidArgumentError(f"seed must be >= 0, got {seed}")
     if not hasattr(model, "predict"):
-        raise TypeError(f"model must have a predict(obs, deterministic=...) method, got {model!r}")
+        raise ArgumentTypeError(
+            f"model must have a predict(obs, deterministic=...) method, got {model!r}"
+        )
 
     def act(observation: Any) -> Any:
         return model.predict(observation, deterministic=deterministic)[0]

@@ -21,8 +21,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from fmpc_shield.agents.evaluate import EvalResult
-from fmpc_shield.agents.train import LearningCurves, TrainResult
+from fmpc_shield.agents.train_result import LearningCurves, TrainResult
 from fmpc_shield.agents.variants import RANDOM, variant_label, variant_of
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["plot_learning_curves"]
 
@@ -73,7 +74,7 @@ def plot_learning_curves(
 ) -> Path:
     """Write the figure (module doc) of ``results`` to ``path`` (PNG); returns the path."""
     if not results:
-        raise ValueError("plot_learning_curves needs at least one TrainResult")
+        raise InvalidArgumentError("plot_learning_curves needs at least one TrainResult")
     names = list(dict.fromkeys(variant_of(r.config) for r in results))
     groups = {n: [r.curves for r in results if variant_of(r.config) == n] for n in names}
     n_panels = 4 if any(all(c.multipliers for c in g) for g in groups.values()) else 3

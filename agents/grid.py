@@ -22,6 +22,7 @@ from typing import Any
 from fmpc_shield.agents.config import TrainConfig
 from fmpc_shield.agents.store import canonical_json
 from fmpc_shield.agents.sweep_spec import SEED_KEY, EvalSpec, SweepSpec
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["GridPoint", "config_hash", "expand_grid", "format_value", "run_id_for"]
 
@@ -46,7 +47,9 @@ def _set_path(data: dict[str, Any], parts: tuple[str, ...], value: Any, name: st
         child = node.setdefault(part, {})
         if not isinstance(child, dict):
             where = ".".join(parts[: depth + 1])
-            raise ValueError(f"{name}: {where!r} is {child!r} in the base config, not a dict")
+            raise InvalidArgumentError(
+                f"{name}: {where!r} is {child!r} in the base config, not a dict"
+            )
         node = child
     node[parts[-1]] = copy.deepcopy(value)
 
@@ -61,7 +64,7 @@ def config_hash(config: TrainConfig, evaluation: EvalSpec | None = None, length:
     the same run.
     """
     if not isinstance(config, TrainConfig):
-        raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+        raise ArgumentTypeError(f"config must be a TrainConfig, got {type(config).__name__}")
     data = {
         k: v
         for k, v in config.to_dict().items()
@@ -147,7 +150,7 @@ def expand_grid(spec: SweepSpec) -> list[GridPoint]:
     ``ValueError`` when two points resolve to the same config.
     """
     if not isinstance(spec, SweepSpec):
-        raise TypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+        raise ArgumentTypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
     paths = {key: tuple(key.split(".")) for key in spec.keys}
     base = copy.deepcopy(dict(spec.base))
     base.setdefault("torch_threads", max(1, int(spec.num_cpus)))
@@ -164,10 +167,11 @@ def expand_grid(spec: SweepSpec) -> list[GridPoint]:
             config = TrainConfig.from_dict(data)
         except (TypeError, ValueError) as exc:
             where = ", ".join(f"{k}={v!r}" for k, v in params) or "the base config"
-            raise type(exc)(f"spec grid point {where}: {exc}") from exc
+            kind = InvalidArgumentError if isinstance(exc, ValueError) else ArgumentTypeError
+            raise kind(f"spec grid point {where}: {exc}") from exc
         digest = config_hash(config, spec.evaluation)
         if digest in by_digest:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"spec grid points {by_digest[digest].values} and {dict(params)} resolve to the "
                 "same TrainConfig"
             )

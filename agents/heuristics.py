@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier, Capsule, KeepInEllipsoid, KeepOut, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.models.flat import FlatSystem
 from fmpc_shield.models.quadrotor import Quadrotor
@@ -94,7 +95,7 @@ QUAD_GAINS, QUAD_REACH = (6.0, 9.0, 5.0), 3.0
 @singledispatch
 def goal_seeking_action(model: FlatSystem, env) -> Array:
     """The ``nominal`` policy's action toward ``env.goal`` for a plant of ``model``'s type."""
-    raise TypeError(f"the nominal policy has no rule for a {type(model).__name__} model")
+    raise ArgumentTypeError(f"the nominal policy has no rule for a {type(model).__name__} model")
 
 
 @goal_seeking_action.register(Ackermann)
@@ -169,5 +170,5 @@ CAR_POLICIES = ("adversarial",)
 def make_policy(name: str) -> Policy:
     """The policy called ``name`` (one of ``POLICIES``)."""
     if name not in POLICIES:
-        raise ValueError(f"policy must be one of {sorted(POLICIES)}, got {name!r}")
+        raise InvalidArgumentError(f"policy must be one of {sorted(POLICIES)}, got {name!r}")
     return Policy(name, POLICIES[name])

@@ -34,6 +34,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from fmpc_shield.agents.callbacks import SafetyCallback
 from fmpc_shield.agents.multiplier import PIDLagrangian, penalised_reward
+from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["LagrangianCallback", "LagrangianPenalty"]
 
@@ -51,7 +52,9 @@ class LagrangianPenalty(VecEnvWrapper):
 
     def __init__(self, venv: VecEnv, controller: PIDLagrangian) -> None:
         if not isinstance(controller, PIDLagrangian):
-            raise TypeError(f"controller must be a PIDLagrangian, got {type(controller).__name__}")
+            raise ArgumentTypeError(
+                f"controller must be a PIDLagrangian, got {type(controller).__name__}"
+            )
         super().__init__(venv)
         self.controller = controller
 
@@ -83,7 +86,9 @@ class LagrangianCallback(SafetyCallback):
         self, penalty: LagrangianPenalty, verbose: int = 0, action_repeat: int = 1
     ) -> None:
         if not isinstance(penalty, LagrangianPenalty):
-            raise TypeError(f"penalty must be a LagrangianPenalty, got {type(penalty).__name__}")
+            raise ArgumentTypeError(
+                f"penalty must be a LagrangianPenalty, got {type(penalty).__name__}"
+            )
         super().__init__(verbose, action_repeat)
         self.penalty = penalty
         #: ``lambda`` after each rollout's update (the one the next rollout is penalised with).

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import nonnegative_float, positive_float
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["LAGRANGIAN_OPTION_KEYS", "LagrangianParams", "PIDLagrangian", "penalised_reward"]
 
@@ -70,9 +71,11 @@ class LagrangianParams:
             put(self, name, nonnegative_float(getattr(self, name), name))
         put(self, "multiplier_max", positive_float(self.multiplier_max, "multiplier_max"))
         if max(self.kp, self.ki, self.kd) == 0.0:
-            raise ValueError("kp, ki, kd: at least one gain must be > 0 (else lambda stays 0)")
+            raise InvalidArgumentError(
+                "kp, ki, kd: at least one gain must be > 0 (else lambda stays 0)"
+            )
         if self.multiplier_init > self.multiplier_max:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"multiplier_init must be <= multiplier_max = {self.multiplier_max}, "
                 f"got {self.multiplier_init}"
             )
@@ -83,7 +86,7 @@ class PIDLagrangian:
 
     def __init__(self, params: LagrangianParams) -> None:
         if not isinstance(params, LagrangianParams):
-            raise TypeError(f"params must be LagrangianParams, got {type(params).__name__}")
+            raise ArgumentTypeError(f"params must be LagrangianParams, got {type(params).__name__}")
         self.params = params
         self._integral_max = params.multiplier_max / params.ki if params.ki > 0 else 0.0
         self._integral = params.multiplier_init / params.ki if params.ki > 0 else 0.0

@@ -19,6 +19,7 @@ import numpy as np
 from fmpc_shield.agents.grid import format_value
 from fmpc_shield.agents.store import RunRecord, canonical_json
 from fmpc_shield.agents.sweep_spec import SEED_KEY
+from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["HEADLINE_METRICS", "aggregate", "plot_sweep", "write_markdown"]
 
@@ -96,7 +97,9 @@ def aggregate(
     swept: list[str] = []
     for record in records:
         if not isinstance(record, RunRecord):
-            raise TypeError(f"records must be RunRecord values, got {type(record).__name__}")
+            raise ArgumentTypeError(
+                f"records must be RunRecord values, got {type(record).__name__}"
+            )
         point = {k: v for k, v in record.params.items() if k != seed_key}
         for key in point:
             if key not in swept:

@@ -41,6 +41,7 @@ from fmpc_shield.agents.config import TrainConfig
 from fmpc_shield.agents.extras import import_extra
 from fmpc_shield.agents.store import ERROR_FILE, SUMMARY_FILE, read_summary, write_json_atomic
 from fmpc_shield.agents.sweep_spec import EvalSpec
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "Executor",
@@ -87,7 +88,7 @@ def execute_task(body: TaskBody, task: RunTask) -> dict[str, Any]:
     start = perf_counter()
     result = body(task)
     if not isinstance(result, Mapping) or not isinstance(result.get("metrics"), Mapping):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"a task body must return a mapping with a 'metrics' mapping, got {result!r}"
         )
     wall_s = perf_counter() - start
@@ -204,17 +205,23 @@ class RayExecutor:
         if self.memory is not None:
             put(self, "memory", positive_int(self.memory, "memory"))
         if isinstance(self.retries, bool) or not isinstance(self.retries, int):
-            raise TypeError(f"retries must be an integer, got {self.retries!r}")
+            raise ArgumentTypeError(f"retries must be an integer, got {self.retries!r}")
         if self.retries < 0:
-            raise ValueError(f"retries must be >= 0, got {self.retries}")
+            raise InvalidArgumentError(f"retries must be >= 0, got {self.retries}")
         if self.address is not None and (not isinstance(self.address, str) or not self.address):
-            raise TypeError(f"address must be a non-empty string or None, got {self.address!r}")
+            raise ArgumentTypeError(
+                f"address must be a non-empty string or None, got {self.address!r}"
+            )
         if self.num_cpus is not None:
             put(self, "num_cpus", positive_int(self.num_cpus, "num_cpus"))
             if self.address is not None:
-                raise ValueError("num_cpus sizes a local cluster; it must be None with an address")
+                raise InvalidArgumentError(
+                    "num_cpus sizes a local cluster; it must be None with an address"
+                )
         if self.runtime_env is not None and not isinstance(self.runtime_env, Mapping):
-            raise TypeError(f"runtime_env must be a mapping or None, got {self.runtime_env!r}")
+            raise ArgumentTypeError(
+                f"runtime_env must be a mapping or None, got {self.runtime_env!r}"
+            )
 
     def run(
         self, tasks: Sequence[RunTask], body: TaskBody

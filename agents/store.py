@@ -19,6 +19,8 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from fmpc_shield.errors import InvalidArgumentError
+
 __all__ = [
     "ERROR_FILE",
     "SUMMARY_FILE",
@@ -132,11 +134,11 @@ class RunRecord:
 
     def __post_init__(self) -> None:
         if self.status not in ("finished", "failed", "pending"):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"RunRecord.status must be 'finished', 'failed' or 'pending', got {self.status!r}"
             )
         if self.status == "finished" and not isinstance(self.metrics, Mapping):
-            raise ValueError("RunRecord.metrics must be a mapping for a finished run")
+            raise InvalidArgumentError("RunRecord.metrics must be a mapping for a finished run")
 
 
 def load_records(points: Sequence[StoredPoint], out: str | Path) -> list[RunRecord]:

@@ -53,6 +53,7 @@ from fmpc_shield.agents.store import (
 )
 from fmpc_shield.agents.sweep_spec import SEED_KEY, EvalSpec, SweepSpec
 from fmpc_shield.agents.train import evaluate_variant, load, train
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "ERROR_FILE",
@@ -170,13 +171,13 @@ def run_sweep(
     """
     start = perf_counter()
     if not isinstance(spec, SweepSpec):
-        raise TypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+        raise ArgumentTypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
     if not isinstance(out, (str, Path)) or not str(out):
-        raise TypeError(f"out must be a non-empty path, got {out!r}")
+        raise ArgumentTypeError(f"out must be a non-empty path, got {out!r}")
     if not isinstance(rerun_failed, bool):
-        raise TypeError(f"rerun_failed must be a bool, got {rerun_failed!r}")
+        raise ArgumentTypeError(f"rerun_failed must be a bool, got {rerun_failed!r}")
     if not callable(runner):
-        raise TypeError(f"runner must be callable, got {runner!r}")
+        raise ArgumentTypeError(f"runner must be callable, got {runner!r}")
     if executor is None:
         executor = RayExecutor(
             num_cpus_per_task=spec.num_cpus,
@@ -187,7 +188,7 @@ def run_sweep(
             runtime_env=runtime_env,
         )
     elif (address, num_cpus, runtime_env) != (None, None, None):
-        raise ValueError(
+        raise InvalidArgumentError(
             "address, num_cpus and runtime_env configure Ray; pass an executor or them"
         )
 

@@ -32,9 +32,11 @@ from typing import Any
 import numpy as np
 
 from fmpc_shield._validate import positive_float, positive_int
-from fmpc_shield.agents.config import TrainConfig, check_json
+from fmpc_shield.agents.checks import check_json
+from fmpc_shield.agents.config import TrainConfig
 from fmpc_shield.agents.extras import import_extra
 from fmpc_shield.agents.store import canonical_json
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 yaml = import_extra("yaml", "rl", "sweep specs")
 
@@ -54,7 +56,7 @@ _YAML_STRING_FLOAT = re.compile(r"^[-+]?(\d+(\.\d*)?|\.\d+)[eE][-+]?\d+$")
 def _check_yaml_numbers(value: Any, name: str) -> None:
     """Reject strings PyYAML made of numbers written without a dot or exponent sign."""
     if isinstance(value, str) and _YAML_STRING_FLOAT.match(value.strip()):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{name} is the string {value!r}: YAML 1.1 (PyYAML) reads a float only with a dot "
             f"and a signed exponent; write {float(value)!r} or e.g. 1.0e-3"
         )
@@ -69,7 +71,7 @@ def _check_yaml_numbers(value: Any, name: str) -> None:
 def _check_yaml_shield(value: Any, name: str) -> None:
     """``shield: off`` in YAML 1.1 is the bool False; say so instead of a confusing type error."""
     if isinstance(value, bool):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{name} is the bool {value}: YAML 1.1 (PyYAML) reads a bare off/on/no/yes as a "
             "bool; quote the variant, e.g. shield: 'off'"
         )
@@ -85,10 +87,10 @@ def _json_value(value: Any, name: str) -> Any:
 def _section(value: Any, key: str, allowed: tuple[str, ...]) -> Mapping[str, Any]:
     """``spec[key]``, checked to be a mapping with keys among ``allowed``."""
     if not isinstance(value, Mapping):
-        raise TypeError(f"spec[{key!r}] must be a mapping, got {value!r}")
+        raise ArgumentTypeError(f"spec[{key!r}] must be a mapping, got {value!r}")
     bad = sorted(str(k) for k in set(value) - set(allowed))
     if bad:
-        raise ValueError(f"spec[{key!r}] has unknown keys {bad}; allowed: {allowed}")
+        raise InvalidArgumentError(f"spec[{key!r}] has unknown keys {bad}; allowed: {allowed}")
     return value
 
 
@@ -99,18 +101,22 @@ def _train_fields() -> tuple[str, ...]:
 def grid_path(key: object, name: str) -> tuple[str, ...]:
     """The components of a dotted grid key, checked against ``TrainConfig``'s fields."""
     if not isinstance(key, str) or not key:
-        raise TypeError(f"{name} keys must be non-empty strings, got {key!r}")
+        raise ArgumentTypeError(f"{name} keys must be non-empty strings, got {key!r}")
     parts = tuple(key.split("."))
     if any(not p for p in parts):
-        raise ValueError(f"{name}[{key!r}]: a dotted key must not have empty components")
+        raise InvalidArgumentError(f"{name}[{key!r}]: a dotted key must not have empty components")
     head = parts[0]
     allowed = tuple(f for f in _train_fields() if f != "out")
     if head == "out":
-        raise ValueError(f"{name}[{key!r}]: the sweep sets TrainConfig.out (DIR/runs/<run-id>)")
+        raise InvalidArgumentError(
+            f"{name}[{key!r}]: the sweep sets TrainConfig.out (DIR/runs/<run-id>)"
+        )
     if head not in allowed:
-        raise ValueError(f"{name}[{key!r}]: {head!r} is not a TrainConfig field; fields: {allowed}")
+        raise InvalidArgumentError(
+            f"{name}[{key!r}]: {head!r} is not a TrainConfig field; fields: {allowed}"
+        )
     if len(parts) > 1 and head not in DICT_FIELDS:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{name}[{key!r}]: only the dict fields {DICT_FIELDS} take dotted keys, "
             f"{head!r} is not one"
         )
@@ -140,12 +146,14 @@ class EvalSpec:
         )
         if self.seed is not None:
             if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-                raise TypeError(f"spec['eval']['seed'] must be an integer, got {self.seed!r}")
+                raise ArgumentTypeError(
+                    f"spec['eval']['seed'] must be an integer, got {self.seed!r}"
+                )
             if self.seed < 0:
-                raise ValueError(f"spec['eval']['seed'] must be >= 0, got {self.seed}")
+                raise InvalidArgumentError(f"spec['eval']['seed'] must be >= 0, got {self.seed}")
             object.__setattr__(self, "seed", int(self.seed))
         if not isinstance(self.deterministic, bool):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"spec['eval']['deterministic'] must be a bool, got {self.deterministic!r}"
             )
 
@@ -180,15 +188,19 @@ class SweepSpec:
 
     def __post_init__(self) -> None:
         if not isinstance(self.base, Mapping):
-            raise TypeError(f"spec['base'] must be a mapping, got {type(self.base).__name__}")
+            raise ArgumentTypeError(
+                f"spec['base'] must be a mapping, got {type(self.base).__name__}"
+            )
         base = _json_value(dict(self.base), "spec['base']")
         for key in base:
             if not isinstance(key, str):
-                raise TypeError(f"spec['base'] keys must be strings, got {key!r}")
+                raise ArgumentTypeError(f"spec['base'] keys must be strings, got {key!r}")
             if key == "out":
-                raise ValueError("spec['base']['out']: the sweep sets TrainConfig.out itself")
+                raise InvalidArgumentError(
+                    "spec['base']['out']: the sweep sets TrainConfig.out itself"
+                )
             if key not in _train_fields():
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"spec['base'][{key!r}] is not a TrainConfig field; fields: {_train_fields()}"
                 )
         if "shield" in base:
@@ -196,7 +208,9 @@ class SweepSpec:
         object.__setattr__(self, "base", base)
 
         if isinstance(self.grid, Mapping):
-            raise TypeError("SweepSpec.grid must be (key, values) pairs; use SweepSpec.from_dict")
+            raise ArgumentTypeError(
+                "SweepSpec.grid must be (key, values) pairs; use SweepSpec.from_dict"
+            )
         grid: list[tuple[str, tuple[Any, ...]]] = []
         paths: list[tuple[str, ...]] = []
         for entry in self.grid:
@@ -204,9 +218,9 @@ class SweepSpec:
             parts = grid_path(key, "spec['grid']")
             name = f"spec['grid'][{key!r}]"
             if isinstance(values, (str, bytes, Mapping)) or not isinstance(values, (list, tuple)):
-                raise TypeError(f"{name} must be a list of values, got {values!r}")
+                raise ArgumentTypeError(f"{name} must be a list of values, got {values!r}")
             if len(values) == 0:
-                raise ValueError(f"{name} must be a non-empty list of values")
+                raise InvalidArgumentError(f"{name} must be a non-empty list of values")
             values = tuple(_json_value(v, f"{name}[{i}]") for i, v in enumerate(values))
             if key == "shield":
                 for i, v in enumerate(values):
@@ -215,12 +229,14 @@ class SweepSpec:
             for v in values:
                 canon = canonical_json(v)
                 if canon in seen:
-                    raise ValueError(f"{name} repeats the value {v!r} (equal to {seen[canon]!r})")
+                    raise InvalidArgumentError(
+                        f"{name} repeats the value {v!r} (equal to {seen[canon]!r})"
+                    )
                 seen[canon] = v
             for other in paths:
                 short, long = sorted((parts, other), key=len)
                 if long[: len(short)] == short:
-                    raise ValueError(
+                    raise InvalidArgumentError(
                         f"spec['grid'] keys {'.'.join(other)!r} and {key!r} overlap (one is "
                         "inside the other)"
                     )
@@ -236,14 +252,16 @@ class SweepSpec:
                 self, "memory", positive_int(self.memory, "spec['resources']['memory']")
             )
         if isinstance(self.retries, bool) or not isinstance(self.retries, (int, np.integer)):
-            raise TypeError(f"spec['retries'] must be an integer, got {self.retries!r}")
+            raise ArgumentTypeError(f"spec['retries'] must be an integer, got {self.retries!r}")
         if self.retries < 0:
-            raise ValueError(f"spec['retries'] must be >= 0, got {self.retries}")
+            raise InvalidArgumentError(f"spec['retries'] must be >= 0, got {self.retries}")
         object.__setattr__(self, "retries", int(self.retries))
         if self.evaluation is not None and not isinstance(self.evaluation, EvalSpec):
-            raise TypeError(f"SweepSpec.evaluation must be an EvalSpec, got {self.evaluation!r}")
+            raise ArgumentTypeError(
+                f"SweepSpec.evaluation must be an EvalSpec, got {self.evaluation!r}"
+            )
         if not isinstance(self.name, str) or not self.name:
-            raise TypeError(f"spec['name'] must be a non-empty string, got {self.name!r}")
+            raise ArgumentTypeError(f"spec['name'] must be a non-empty string, got {self.name!r}")
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -264,21 +282,27 @@ class SweepSpec:
     def from_dict(cls, data: Mapping[str, Any], *, default_name: str = "sweep") -> SweepSpec:
         """Validate a spec mapping (the parsed YAML); errors name the offending key."""
         if not isinstance(data, Mapping):
-            raise TypeError(f"a sweep spec must be a mapping, got {type(data).__name__}")
+            raise ArgumentTypeError(f"a sweep spec must be a mapping, got {type(data).__name__}")
         unknown = sorted(str(k) for k in set(data) - set(SPEC_KEYS))
         if unknown:
-            raise ValueError(f"spec has unknown keys {unknown}; allowed: {SPEC_KEYS}")
+            raise InvalidArgumentError(f"spec has unknown keys {unknown}; allowed: {SPEC_KEYS}")
         if "base" not in data:
-            raise ValueError("spec['base'] is required (the TrainConfig fields of every run)")
+            raise InvalidArgumentError(
+                "spec['base'] is required (the TrainConfig fields of every run)"
+            )
         grid = data.get("grid") or {}
         if not isinstance(grid, Mapping):
-            raise TypeError(f"spec['grid'] must be a mapping of key: [values], got {grid!r}")
+            raise ArgumentTypeError(
+                f"spec['grid'] must be a mapping of key: [values], got {grid!r}"
+            )
         resources = _section(data.get("resources") or {}, "resources", RESOURCE_KEYS)
         evaluation = data.get("eval")
         if evaluation is not None:
             _section(evaluation, "eval", EVAL_KEYS)
             if "episodes" not in evaluation:
-                raise ValueError("spec['eval']['episodes'] is required when spec['eval'] is given")
+                raise InvalidArgumentError(
+                    "spec['eval']['episodes'] is required when spec['eval'] is given"
+                )
             evaluation = EvalSpec(**evaluation)
         return cls(
             base=data["base"] if data["base"] is not None else {},
@@ -299,7 +323,7 @@ class SweepSpec:
         try:
             data = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
-            raise ValueError(f"spec file {path} is not valid YAML: {exc}") from exc
+            raise InvalidArgumentError(f"spec file {path} is not valid YAML: {exc}") from exc
         return cls.from_dict(data, default_name=path.stem)
 
     def to_dict(self) -> dict[str, Any]:

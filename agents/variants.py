@@ -20,6 +20,7 @@ import math
 from typing import Any
 
 from fmpc_shield.agents.config import SHIELDS, TrainConfig
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
     "LAGRANGIAN",
@@ -76,16 +77,18 @@ def parse_variants(text: str, cost_limit: float) -> list[str]:
             names.append(raw)
         elif raw == LAGRANGIAN:
             if not (math.isfinite(cost_limit) and cost_limit >= 0.0):
-                raise ValueError(f"--cost-limit must be a finite number >= 0, got {cost_limit}")
+                raise InvalidArgumentError(
+                    f"--cost-limit must be a finite number >= 0, got {cost_limit}"
+                )
             names.append(_limit_name(cost_limit))
         elif (limit := _cost_limit(raw)) is not None:
             names.append(_limit_name(limit))
         else:
-            raise ValueError(f"{rule}; got {raw!r} in {text!r}")
+            raise InvalidArgumentError(f"{rule}; got {raw!r} in {text!r}")
     if not names:
-        raise ValueError(f"{rule}; got {text!r}")
+        raise InvalidArgumentError(f"{rule}; got {text!r}")
     if len(set(names)) != len(names):
-        raise ValueError(f"--variants must not repeat a variant, got {text!r} ({names})")
+        raise InvalidArgumentError(f"--variants must not repeat a variant, got {text!r} ({names})")
     return names
 
 

@@ -2,15 +2,15 @@
 
 The Ackermann car (``fmpc_shield.envs.car.env``) and the quadrotor
 (``fmpc_shield.envs.quadrotor.env``) run the same episode: a scene drawn at reset (or given),
-barriers that move and appear over time (an ``EpisodeBarriers``), an action mapped onto the
+barriers that move and appear over time (a ``BarrierTimeline``), an action mapped onto the
 input box or the shield's certified input applied bit for bit (``InputSlot``), the path of the
 step checked against the barriers, then reward, episode end and info. This class holds that
 loop once and the ``fmpc_shield.interface.ShieldableEnv`` attributes; a platform supplies what
 differs:
 
 * the wiring, as class attributes: ``_scene_type`` (what ``options["scene"]`` must be),
-  ``_episode_type`` (its ``EpisodeBarriers``), ``_path_type`` (the step's path, ``.of(model, x,
-  u, dt)``), ``_position_dim`` (how much of the state is the position, for the trail);
+  ``_episode_type`` (its ``BarrierTimeline`` subclass), ``_path_type`` (the step's path,
+  ``.of(model, x, u, dt)``), ``_position_dim`` (how much of the state is the position);
 * the builders: ``_split_config``, ``_make_model``, ``_make_observer``, ``_generate_scene``,
   ``_check_start``, ``_renderer_type``;
 * the measurements: ``_input`` (a clipped action's input), ``_goal_distance``, ``_judge``,
@@ -19,7 +19,7 @@ differs:
   per-platform entries come from ``_state_info``), ``_check_steppable``.
 
 Every hook reads the episode through the attributes set by ``_start``: ``_x`` (the state),
-``_world`` (the ``EpisodeBarriers``), ``_steps``, ``_distance`` (to the goal), ``_prev_action``
+``_world`` (the ``BarrierTimeline``), ``_steps``, ``_distance`` (to the goal), ``_prev_action``
 and ``_trail``.
 """
 
@@ -36,7 +36,9 @@ from numpy.typing import ArrayLike, NDArray
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup
-from fmpc_shield.envs.events import EpisodeBarriers
+from fmpc_shield.envs.events import BarrierTimeline
+from fmpc_shield.envs.scenes import requested_scene
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.interface import InputHandoff, InputSlot
 
 __all__ = ["BarrierEnv"]
@@ -69,7 +71,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
     #: What ``reset(options={"scene": ...})`` accepts.
     _scene_type: ClassVar[type]
     #: The episode's barriers over time, built by ``_start``.
-    _episode_type: ClassVar[type[EpisodeBarriers]]
+    _episode_type: ClassVar[type[BarrierTimeline]]
     #: The path of one step: ``_path_type.of(model, x, u, dt)`` for ``world.path.violated``.
     _path_type: ClassVar[Any]
     #: Leading state entries that are the position (the trail keeps them).
@@ -85,7 +87,9 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self.env_config, self.scene_config, self.config = self._split_config(config, overrides)
         modes = self.metadata["render_modes"]
         if render_mode is not None and render_mode not in modes:
-            raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+            raise InvalidArgumentError(
+                f"render_mode must be None or one of {modes}, got {render_mode!r}"
+            )
         self.render_mode = render_mode
         self.dt = self.env_config.dt
         self.model = self._make_model()
@@ -102,7 +106,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self._slot = InputSlot()
         self._reset_called = False
         # The episode, set by _start (at reset, or a placeholder before it): None until then.
-        self._world: EpisodeBarriers = None  # type: ignore[assignment]
+        self._world: BarrierTimeline = None  # type: ignore[assignment]
         self._x: Array = np.zeros(self.model.state_dim)
         self._steps = 0
         self._distance = 0.0
@@ -143,9 +147,9 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         return self._episode().certification_barriers
 
     @property
-    def events(self) -> EpisodeBarriers:
+    def events(self) -> BarrierTimeline:
         """This episode's barriers and their event counts (``skipped``, ``postponed``,
-        ``not_viable``, ``uncertified``; ``fmpc_shield.envs.events.EpisodeBarriers``)."""
+        ``not_viable``, ``uncertified``; ``fmpc_shield.envs.events.BarrierTimeline``)."""
         return self._episode()
 
     def action_to_input(self, action: ArrayLike) -> Array:
@@ -160,7 +164,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         """A shield wraps this env: every step now needs its handoff, and appearing barriers
         are admitted with the shield's certificate (its margin)."""
         if not isinstance(certificate, BackupPolicy):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"attach: certificate must be a BackupPolicy, got {type(certificate).__name__}"
             )
         self._slot.attach()
@@ -180,20 +184,9 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         ``_check_start``)."""
         super().reset(seed=seed)
         self._slot.clear()
-        options = {} if options is None else dict(options)
-        unknown = sorted(set(options) - {"scene"})
-        if unknown:
-            raise ValueError(f"reset: unknown options {unknown}; the only option is 'scene'")
-        scene = options.get("scene")
-        if scene is None:
-            scene = self._fixed_scene
+        scene = requested_scene(options, self._fixed_scene, self._scene_type)
         if scene is None:  # drawn scenes are certified by construction
             scene = self._draw_scene(self.np_random)
-        elif not isinstance(scene, self._scene_type):
-            raise TypeError(
-                f"options['scene'] must be a {self._scene_type.__name__}, "
-                f"got {type(scene).__name__}"
-            )
         else:
             self._check_start(scene, self.model, self._certificate)
         self._start(scene)
@@ -217,7 +210,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
             a = np.clip(finite_array(action, "action", shape=self.action_space.shape), -1.0, 1.0)
             u, nxt, known = self._input(a), None, None
         else:  # the certified input, applied as certified (no round trip through the action)
-            a = np.clip(handoff.action, -1.0, 1.0)
+            a = handoff.action  # the action of an input inside the box: in [-1, 1] as it is
             u, nxt, known = handoff.u, handoff.next_state, handoff.next_certified
         self._x = self.model.step(x, u, self.dt) if nxt is None else nxt.copy()
         # the path against the barriers during the step, before events add any at its end
@@ -384,7 +377,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self._distance = self._goal_distance()
         self.render_overlay = {"polytope": None, "plan": None}
 
-    def _episode(self) -> EpisodeBarriers:
+    def _episode(self) -> BarrierTimeline:
         """The episode's barriers; before the first reset a placeholder episode (the fixed
         scene, else the one drawn from ``default_rng(0)``), so that ``isinstance(env,
         ShieldableEnv)`` reads every attribute without touching ``self.np_random``."""

@@ -13,9 +13,11 @@ with ``c_t = info["cost"]`` and ``d`` a cost limit on the expected episode cost.
 By default a violation also ends the episode and costs ``violation_penalty = 50`` in the
 reward, so reward and cost are mixed. ``CONSTRAINED_CONFIG`` separates them: no termination
 on a violation and no penalty in the reward; the cost is then the constraint alone. The
-registered ids ``fmpc_shield/AckermannBarriersConstrained-v0`` (``make_constrained_env``) and
-``fmpc_shield/AckermannBarriersConstrainedShielded-v0`` (``make_constrained_shielded_env``, the
-same inside ``FMPCShield``) apply it under any ``config`` the caller passes.
+registered constrained ids (``fmpc_shield/AckermannBarriersConstrained-v0``,
+``fmpc_shield/QuadrotorBarriersConstrained-v0`` and their shielded twins; their entry points
+are each platform's ``ids`` module, ``fmpc_shield.envs.car.ids`` and
+``fmpc_shield.envs.quadrotor.ids``) apply it, ``constrained_config``, under any ``config`` the
+caller passes.
 
 ## Wrappers
 
@@ -43,7 +45,7 @@ import gymnasium as gym
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import positive_int
-from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = [
     "CONSTRAINED_CONFIG",
@@ -52,8 +54,6 @@ __all__ = [
     "InterventionCost",
     "SafetyGymnasium2Gymnasium",
     "constrained_config",
-    "make_constrained_env",
-    "make_constrained_shielded_env",
 ]
 
 #: The environment keys of the constrained view: a violation neither ends the episode nor
@@ -74,27 +74,8 @@ def _cost(info: Mapping[str, Any], key: str, who: str) -> float:
 def constrained_config(config: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """``CONSTRAINED_CONFIG`` updated by ``config`` (a key given there wins)."""
     if config is not None and not isinstance(config, Mapping):
-        raise TypeError(f"config must be a mapping or None, got {type(config).__name__}")
+        raise ArgumentTypeError(f"config must be a mapping or None, got {type(config).__name__}")
     return {**CONSTRAINED_CONFIG, **(config or {})}
-
-
-def make_constrained_env(
-    config: Mapping[str, Any] | None = None, render_mode: str | None = None
-) -> AckermannBarrierEnv:
-    """Entry point of ``fmpc_shield/AckermannBarriersConstrained-v0``: the car with
-    ``constrained_config(config)``."""
-    return AckermannBarrierEnv(config=constrained_config(config), render_mode=render_mode)
-
-
-def make_constrained_shielded_env(
-    config: Mapping[str, Any] | None = None, render_mode: str | None = None, **shield: Any
-) -> gym.Env:
-    """Entry point of ``fmpc_shield/AckermannBarriersConstrainedShielded-v0``: the constrained
-    car inside ``FMPCShield``; ``shield`` holds ``make_shielded_env``'s other arguments
-    (``filter``, ``certify``, ``weights``, ...)."""
-    from fmpc_shield.wrappers import make_shielded_env  # the shield stack only when asked for
-
-    return make_shielded_env(config=constrained_config(config), render_mode=render_mode, **shield)
 
 
 class Gymnasium2SafetyGymnasium(gym.Wrapper, RecordConstructorArgs):
@@ -112,7 +93,7 @@ class Gymnasium2SafetyGymnasium(gym.Wrapper, RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, cost_key: str = "cost") -> None:
         if not isinstance(cost_key, str) or not cost_key:
-            raise TypeError(f"cost_key must be a non-empty string, got {cost_key!r}")
+            raise ArgumentTypeError(f"cost_key must be a non-empty string, got {cost_key!r}")
         RecordConstructorArgs.__init__(self, cost_key=cost_key)
         gym.Wrapper.__init__(self, env)
         self.cost_key = cost_key

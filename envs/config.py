@@ -1,8 +1,10 @@
-"""What the environments' configurations share: field checks and the split of a user's mapping.
+"""What the environments' configurations share: the common keys, field checks, the split.
 
 Each environment's configuration is two frozen dataclasses, its own keys (``EnvConfig``,
 ``QuadrotorEnvConfig``) and its scene generator's (``SceneConfig``, ``QuadrotorSceneConfig``),
-whose fields together are the keys of ``default_config()``. The checks here take the full name
+whose fields together are the keys of ``default_config()``. The keys every barrier environment
+has (period, episode end, reward weights, rays, the appear guard, rendering) are declared once,
+in ``BarrierEnvConfig``, the base of both environments' own. The checks here take the full name
 of the field (``"SceneConfig.n_obstacles"``) so that every error names the key; ``check_fields``
 runs a table of them in ``__post_init__`` and stores what they return (the normalised value).
 ``split_config`` checks a user's mapping against the keys and builds both dataclasses, so that
@@ -12,7 +14,7 @@ the two environments reject the same mistakes with the same messages.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import fields
+from dataclasses import dataclass, field, fields
 from numbers import Integral
 from typing import Any, TypeVar
 
@@ -24,9 +26,11 @@ from fmpc_shield._validate import (
     positive_int,
     real_float,
 )
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.registration import MAX_EPISODE_STEPS
 
 __all__ = [
+    "BarrierEnvConfig",
     "ConfigFields",
     "check_env_fields",
     "check_fields",
@@ -55,6 +59,40 @@ class ConfigFields:
         return tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
 
 
+@dataclass(frozen=True)
+class BarrierEnvConfig(ConfigFields):
+    """The keys every barrier environment has, the base of each platform's own (``EnvConfig``,
+    ``QuadrotorEnvConfig``), which adds its keys, runs ``check_env_fields`` and gives the rays'
+    defaults: ``n_rays`` and ``ray_range`` have none here (a range finder's rays and reach are
+    the platform's; keyword-only so that they may follow the keys with defaults).
+
+    Attributes:
+        dt: control period (s), ``> 0``.
+        terminate_on_violation: end the episode when a barrier is violated.
+        progress_weight: reward per metre of progress toward the goal, ``>= 0``.
+        success_bonus: reward on reaching the goal, ``>= 0``.
+        violation_penalty: subtracted on a violating step, ``>= 0``.
+        time_penalty: subtracted every step, ``>= 0``.
+        n_rays: range-finder rays.
+        ray_range: range cap (m), ``> 0``.
+        appear_guard: admit appearing barriers only when they keep the certificate.
+        appear_max_delay: how long (s) an appear event may be postponed, ``>= 0``.
+        render_size: frame side (pixels), ``>= 64``.
+    """
+
+    dt: float = 0.05
+    terminate_on_violation: bool = True
+    progress_weight: float = 1.0
+    success_bonus: float = 50.0
+    violation_penalty: float = 50.0
+    time_penalty: float = 0.01
+    n_rays: int = field(kw_only=True)
+    ray_range: float = field(kw_only=True)
+    appear_guard: bool = True
+    appear_max_delay: float = 2.0
+    render_size: int = 480
+
+
 def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> None:
     """Replace each field ``name`` of the frozen ``config`` by ``check(value, owner.name)``."""
     for name, check in checks.items():
@@ -62,8 +100,8 @@ def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> Non
 
 
 def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | None = None) -> None:
-    """Check the keys every environment has (period, reward weights, rays, the appear
-    guard, rendering), then ``extra``, the environment's own."""
+    """Check the keys every environment has (``BarrierEnvConfig``'s: period, reward weights,
+    rays, the appear guard, rendering), then ``extra``, the environment's own."""
     checks: dict[str, Check] = {
         "dt": positive_float,
         "progress_weight": nonnegative_float,
@@ -81,7 +119,7 @@ def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | No
     check_fields(config, owner, checks)
     size = config.render_size  # type: ignore[attr-defined]
     if size < 64:  # a smaller figure cannot hold the drawing's text
-        raise ValueError(f"{owner}.render_size must be >= 64, got {size}")
+        raise InvalidArgumentError(f"{owner}.render_size must be >= 64, got {size}")
 
 
 def check_scene_fields(config: object, owner: str, extra: Mapping[str, Check]) -> None:
@@ -105,7 +143,7 @@ def check_scene_fields(config: object, owner: str, extra: Mapping[str, Check]) -
     check_fields(config, owner, checks)
     low, radius = config.goal_distance[0], config.goal_radius  # type: ignore[attr-defined]
     if low <= radius:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{owner}.goal_distance low must exceed goal_radius ({radius}) so that an episode "
             f"does not start at the goal, got {config.goal_distance}"  # type: ignore[attr-defined]
         )
@@ -114,7 +152,7 @@ def check_scene_fields(config: object, owner: str, extra: Mapping[str, Check]) -
 def flag(value: object, name: str) -> bool:
     """A bool (numpy's too); an int is refused, so that ``1`` is not taken for ``True``."""
     if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
+        raise ArgumentTypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
     return bool(value)
 
 
@@ -122,7 +160,7 @@ def fraction(value: object, name: str) -> float:
     """A finite float in ``[0, 1]`` (a probability or a share)."""
     out = real_float(value, name)
     if not 0.0 <= out <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {out}")
+        raise InvalidArgumentError(f"{name} must be in [0, 1], got {out}")
     return out
 
 
@@ -131,13 +169,13 @@ def pair(
 ) -> tuple[float, float]:
     """A ``(lo, hi)`` pair of finite floats with ``minimum <= lo <= hi`` (``<`` if strict)."""
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
-        raise TypeError(f"{name} must be a (low, high) pair, got {value!r}")
+        raise ArgumentTypeError(f"{name} must be a (low, high) pair, got {value!r}")
     lo, hi = real_float(value[0], f"{name}[0]"), real_float(value[1], f"{name}[1]")
     if lo > hi:
-        raise ValueError(f"{name} must have low <= high, got ({lo}, {hi})")
+        raise InvalidArgumentError(f"{name} must have low <= high, got ({lo}, {hi})")
     if lo < minimum or (strict and lo == minimum):
         rule = ">" if strict else ">="
-        raise ValueError(f"{name} must have low {rule} {minimum}, got ({lo}, {hi})")
+        raise InvalidArgumentError(f"{name} must have low {rule} {minimum}, got ({lo}, {hi})")
     return (lo, hi)
 
 
@@ -155,9 +193,9 @@ def count_pair(value: object, name: str) -> tuple[int, int]:
         or len(value) != 2
         or not all(isinstance(k, Integral) and not isinstance(k, bool) for k in value)
     ):
-        raise TypeError(f"{name} must be a (low, high) pair of ints, got {value}")
+        raise ArgumentTypeError(f"{name} must be a (low, high) pair of ints, got {value}")
     if not 0 <= value[0] <= value[1]:
-        raise ValueError(f"{name} must satisfy 0 <= low <= high, got {value}")
+        raise InvalidArgumentError(f"{name} must satisfy 0 <= low <= high, got {value}")
     return (int(value[0]), int(value[1]))
 
 
@@ -188,11 +226,11 @@ def split_config(
         TypeError: ``config`` is not a mapping, or a value is of the wrong type.
     """
     if config is not None and not isinstance(config, Mapping):
-        raise TypeError(f"config must be a mapping or None, got {type(config).__name__}")
+        raise ArgumentTypeError(f"config must be a mapping or None, got {type(config).__name__}")
     requested = {**(config or {}), **(overrides or {})}
     cfg = default_config(env_class, scene_class)
     if "max_steps" in requested:  # the one truncation mechanism is the registered TimeLimit
-        raise ValueError(
+        raise InvalidArgumentError(
             "config['max_steps'] is not a key: the episode limit is the TimeLimit gymnasium.make "
             f"adds (fmpc_shield.registration.MAX_EPISODE_STEPS = {MAX_EPISODE_STEPS}); pass "
             "gymnasium.make(id, max_episode_steps=N), or wrap a directly constructed env in "
@@ -200,7 +238,9 @@ def split_config(
         )
     unknown = sorted(set(requested) - set(cfg))
     if unknown:
-        raise ValueError(f"{owner}: unknown config keys {unknown}; valid keys are {sorted(cfg)}")
+        raise InvalidArgumentError(
+            f"{owner}: unknown config keys {unknown}; valid keys are {sorted(cfg)}"
+        )
     cfg.update(requested)
     env = env_class(**{k: cfg[k] for k in env_class.field_names()})
     scene = scene_class(**{k: cfg[k] for k in scene_class.field_names()})

@@ -1,11 +1,14 @@
 """The barriers of an episode over time: moving ones where they are now, appearing ones guarded.
 
-Moving barriers follow ``MovingBarrier.at(t)``; what a backup option must clear from any time
-on is the capsule each one sweeps (``MovingBarrier.envelope``), which never changes, so they
-need no guard. A scene's appear events (``Scene.appear``, ``(time_s, barrier)`` pairs) come
-due at their times. With the guard on, a due barrier is admitted only if
+``BarrierTimeline`` is the template of each platform's episode barriers
+(``fmpc_shield.envs.car.events.EpisodeBarriers``,
+``fmpc_shield.envs.quadrotor.events.QuadrotorEpisodeBarriers``). Moving barriers follow
+``MovingBarrier.at(t)``; what a backup option must clear from any time on is the capsule each
+one sweeps (``MovingBarrier.envelope``), which never changes, so they need no guard. A scene's
+appear events (``SceneLayout.appear``, ``(time_s, barrier)`` pairs) come due at their times.
+With the guard on, a due barrier is admitted only if
 
-* it clears the car by the certificate's margin (``signed_clearance(barrier, p) >= margin``),
+* it clears the plant by the certificate's margin (``_clearance(barrier, x) >= margin``),
 * the state keeps a certified backup option with the barrier added, and
 * it revokes no backup option certified at that moment: every option of the certificate
   (a ``fmpc_shield.certificates.backup.BackupPolicy``) certified against the certification barriers
@@ -19,12 +22,12 @@ Admitting only such barriers keeps the invariant the gatekeeper's induction need
 
 Whatever the guard does, every ``advance`` that ends in a state with no certified option is
 counted (``uncertified``), whether or not the state before it was certified. ``path`` is the
-episode's barriers as the continuous path check reads them (``fmpc_shield.envs.path_cost``):
-the appeared barriers are added to it when they are admitted.
+episode's barriers as the platform's continuous path check reads them (a
+``fmpc_shield.envs.path.FiledBarriers``): the appeared barriers are added to it when they are
+admitted.
 
-Two pieces depend on the plant, each one method a subclass overrides
-(``fmpc_shield.envs.quadrotor.events``): the path check (``_path_barriers``) and the clearance
-of a barrier from the plant's position (``_clearance``).
+Two pieces depend on the plant, each one method a platform's subclass supplies: the path check
+(``_path_barriers``) and the clearance of a barrier from the plant's position (``_clearance``).
 """
 
 from __future__ import annotations
@@ -34,17 +37,17 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.certificates.backup import BackupPolicy
-from fmpc_shield.envs.car.scenes import Scene
-from fmpc_shield.envs.geometry import signed_clearance
-from fmpc_shield.envs.path_cost import PathBarriers
+from fmpc_shield.envs.path import FiledBarriers
+from fmpc_shield.envs.scenes import SceneLayout
 
-__all__ = ["EpisodeBarriers"]
+__all__ = ["BarrierTimeline"]
 
 Array = NDArray[np.float64]
 
 
-class EpisodeBarriers:
-    """The barriers of one episode on ``scene`` over time (module docstring).
+class BarrierTimeline:
+    """The barriers of one episode on ``scene`` over time (module docstring); a platform
+    supplies ``_path_barriers`` and ``_clearance``.
 
     Args:
         scene: the episode's scene; its appear events are ``scene.appear``.
@@ -56,7 +59,7 @@ class EpisodeBarriers:
         barriers: the barriers now (arena, static, moving where they are, appeared).
         certification_barriers: what a backup option must clear from now on (moving
             barriers: their envelopes).
-        path: the barriers as the path check reads them (``PathBarriers``).
+        path: the barriers as the path check reads them (``_path_barriers``).
         certified: the state at the last ``advance`` had a certified option (True before).
         uncertified: ``advance`` calls that ended with no certified option.
         skipped: events dropped (refused for ``max_delay``).
@@ -64,7 +67,7 @@ class EpisodeBarriers:
         not_viable: admitted events that left a certified state with no certified option.
     """
 
-    def __init__(self, scene: Scene, *, dt: float, guard: bool, max_delay: float) -> None:
+    def __init__(self, scene: SceneLayout, *, dt: float, guard: bool, max_delay: float) -> None:
         self.scene = scene
         self.dt = dt
         self.guard = guard
@@ -82,13 +85,13 @@ class EpisodeBarriers:
         self.postponed = 0
         self.not_viable = 0
 
-    def _path_barriers(self, scene: Scene) -> PathBarriers:
-        """The path check of the scene's arena, static and moving barriers (the plant's)."""
-        return PathBarriers((scene.arena, *scene.static), scene.moving)
+    def _path_barriers(self, scene: SceneLayout) -> FiledBarriers:
+        """The plant's path check of the scene's arena, static and moving barriers."""
+        raise NotImplementedError
 
     def _clearance(self, barrier: Barrier, x: Array) -> float:
         """Signed clearance (m) of the plant's position in ``x`` from ``barrier``."""
-        return signed_clearance(barrier, x[:2])
+        raise NotImplementedError
 
     @property
     def appeared(self) -> tuple[Barrier, ...]:
@@ -98,7 +101,7 @@ class EpisodeBarriers:
     def advance(
         self, time: float, x: Array, certificate: BackupPolicy, known: bool | None = None
     ) -> None:
-        """Move to ``time`` (s), the car at state ``x``: admit, postpone or drop the events due
+        """Move to ``time`` (s), the plant at state ``x``: admit, postpone or drop the events due
         by then, ``certificate`` the backup policy whose certified options must survive; then
         record whether ``x`` has a certified option against the certification barriers.
         ``known``: that verdict for ``x`` against the certification barriers before this call

@@ -1,9 +1,8 @@
-"""Planar geometry of the barrier environment: ray ranges, clearances, distances, polygons.
+"""Planar geometry of the barrier environments: clearances, distances, polygons.
 
-What the observation, the appear guard, the scene generator and the renderer measure:
+What the appear guard, the scene generators and the renderers measure (the range finders'
+ray intersection, for 2-D and 3-D alike, is ``fmpc_shield.envs.rays``):
 
-* ``ray_distances``: exact range along each ray to the first barrier boundary (closed-form
-  ray-quadric intersection against circles, rotated ellipses and the keep-in arena, eq. 8, 17);
 * ``signed_clearance``: signed distance (m) from a point to a barrier's boundary, positive on
   the safe side;
 * ``distance_to_ellipse``, ``point_segment_distance``, ``segment_distance``: point-to-ellipse,
@@ -11,43 +10,33 @@ What the observation, the appear guard, the scene generator and the renderer mea
 * ``position_slice``, ``halfplane_polygon``: a flat-state polytope's position half-planes at a
   fixed velocity, and the polygon they cut from a box.
 
-Each capability that depends on the barrier's kind (``ray_quadric``, ``signed_clearance``) is
-one ``fmpc_shield.barriers.dispatch.barrier_capability``; a barrier type it does not implement
-raises
-``UnsupportedBarrierError``.
+``signed_clearance`` depends on the barrier's kind: it is one
+``fmpc_shield.barriers.dispatch.barrier_capability``, and a barrier type it does not implement
+raises ``UnsupportedBarrierError``.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
-from typing import NamedTuple
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._jit import kernel
-from fmpc_shield._validate import finite_array, positive_float, real_float
+from fmpc_shield._validate import finite_array, real_float
 from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
     Ellipse,
     KeepInEllipse,
-    QuadraticKeepOut,
     rotation,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
-    "RayQuadric",
     "distance_to_ellipse",
     "halfplane_polygon",
     "point_segment_distance",
     "position_slice",
-    "ray_distances",
-    "ray_distances_unchecked",
-    "ray_quadric",
     "segment_distance",
     "signed_clearance",
 ]
@@ -86,7 +75,7 @@ def distance_to_ellipse(
     c = finite_array(center, "center", shape=(2,))
     axes = finite_array(semi_axes, "semi_axes", shape=(2,))
     if np.any(axes <= 0.0):
-        raise ValueError(f"semi_axes must be > 0, got {axes}")
+        raise InvalidArgumentError(f"semi_axes must be > 0, got {axes}")
     angle = real_float(angle, "angle")
     local = (p - c) @ rotation(angle)  # coordinates along the (a, b) axes
     if axes[0] >= axes[1]:
@@ -189,117 +178,6 @@ def _(barrier: KeepInEllipse, p: Array) -> float:
     return dist if float(barrier.h(p)) >= 0.0 else -dist
 
 
-# ------------------------------------------------------------------------------------ rays
-
-
-class RayQuadric(NamedTuple):
-    """A barrier's boundary as a quadric ``(p - center)^T E (p - center) = 1``.
-
-    Attributes:
-        center: ``(2,)`` (m).
-        E: ``(2, 2)`` symmetric positive definite (1/m^2).
-        keep_in: the safe side is the inside (the arena) rather than the outside.
-    """
-
-    center: Array
-    E: Array
-    keep_in: bool
-
-
-@barrier_capability("ray hits")
-def ray_quadric(barrier: Barrier) -> RayQuadric:
-    """The quadric a ray meets ``barrier``'s boundary on (``ray_distances``)."""
-
-
-@ray_quadric.register
-def _(barrier: QuadraticKeepOut) -> RayQuadric:
-    return RayQuadric(barrier.center, barrier.E, False)
-
-
-@ray_quadric.register
-def _(barrier: KeepInEllipse) -> RayQuadric:
-    return RayQuadric(barrier.center, barrier.E, True)
-
-
-def ray_distances(
-    origin: ArrayLike, angles: ArrayLike, barriers: Sequence[Barrier], max_range: float
-) -> Array:
-    """Exact distance (m) along each ray to the first barrier boundary, capped at ``max_range``.
-
-    A ray ``p(t) = o + t d`` (``|d| = 1``, ``t >= 0``) meets a quadric ``(p - c)^T E (p - c) = 1``
-    where ``A t^2 + 2 B t + C = 0`` with ``A = d^T E d``, ``B = d^T E (o - c)``,
-    ``C = (o - c)^T E (o - c) - 1``. For a keep-out quadric (circle, ellipse) seen from outside
-    (``C > 0``) the hit is the smaller root ``C / (-B + sqrt(B^2 - A C))`` when ``B < 0`` and
-    ``B^2 >= A C`` (else none); from inside the range is 0. For the keep-in arena seen from
-    inside (``C < 0``) it is the positive root, ``(-B + sqrt) / A`` or ``-C / (B + sqrt)``
-    (the cancellation-free form for ``B > 0``); from outside 0. Vectorised over rays x barriers.
-
-    Args:
-        origin: ray origin ``(2,)`` (m).
-        angles: ray directions ``(n,)`` (rad, world frame).
-        barriers: barriers with a ``ray_quadric`` (``QuadraticKeepOut``: ``Circle``,
-            ``Ellipse``; ``KeepInEllipse``).
-        max_range: cap (m), ``> 0``.
-
-    Returns:
-        ``(n,)`` ranges in ``[0, max_range]``.
-
-    Raises:
-        UnsupportedBarrierError: a barrier has no ``ray_quadric`` (e.g. a ``Capsule``).
-    """
-    o = finite_array(origin, "origin", shape=(2,))
-    ang = finite_array(angles, "angles")
-    if ang.ndim != 1:
-        raise ValueError(f"angles must be one-dimensional, got shape {ang.shape}")
-    return ray_distances_unchecked(o, ang, barriers, positive_float(max_range, "max_range"))
-
-
-def ray_distances_unchecked(
-    origin: Array, angles: Array, barriers: Sequence[Barrier], max_range: float
-) -> Array:
-    """``ray_distances`` on trusted arguments (float64 ``(2,)`` and ``(n,)``, ``max_range > 0``).
-
-    The quadrics' coefficients are numpy's ``einsum`` (its sums in its own order); the roots,
-    their choice and the least over the barriers are compiled (``_nearest``)."""
-    quadrics = [ray_quadric(b) for b in barriers]
-    d = np.empty((angles.shape[0], 2))  # (n, 2), laid out as np.stack lays it
-    d[:, 0] = np.cos(angles)
-    d[:, 1] = np.sin(angles)
-    best = np.full(angles.shape, max_range)
-    for inside_out in (False, True):
-        group = [q for q in quadrics if q.keep_in is inside_out]
-        if not group:
-            continue
-        c = np.array([q.center for q in group])  # (K, 2)
-        E = np.array([q.E for q in group])  # (K, 2, 2)
-        w = origin - c  # (K, 2)
-        A = np.einsum("ni,kij,nj->nk", d, E, d)
-        B = np.einsum("ni,kij,kj->nk", d, E, w)
-        C = np.einsum("ki,kij,kj->k", w, E, w) - 1.0
-        _nearest(A, B, C, inside_out, best)
-    return np.clip(best, 0.0, max_range)
-
-
-@kernel
-def _nearest(A: Array, B: Array, C: Array, inside_out: bool, best: Array) -> None:
-    """Lower ``best (n,)`` to each ray's hit on the quadrics ``A t^2 + 2 B t + C = 0`` (``A, B
-    (n, K)``, ``C (K,)``; ``ray_distances`` says which root), the operations of the former
-    numpy expressions, in their order."""
-    for r in range(A.shape[0]):
-        for k in range(A.shape[1]):
-            a, b, c = A[r, k], B[r, k], C[k]
-            disc = b * b - a * c
-            root = math.sqrt(disc if disc >= 0.0 else 0.0)
-            if inside_out:  # the exit from inside (C < 0), else 0
-                t = (-c / (b + root) if b > 0.0 else (-b + root) / a) if c < 0.0 else 0.0
-            elif c <= 0.0:  # inside a keep-out region
-                t = 0.0
-            else:  # the nearer root when the ray points at the quadric and meets it
-                t = c / (-b + root) if (b < 0.0 and disc >= 0.0) else math.inf
-            if t < best[r]:
-                best[r] = t
-
-
 # ------------------------------------------------------------------------------- polygons
 
 
@@ -314,7 +192,7 @@ def position_slice(A: ArrayLike, b: ArrayLike, velocity: ArrayLike) -> tuple[Arr
     """
     A = finite_array(A, "A")
     if A.ndim != 2 or A.shape[1] != 4:
-        raise ValueError(f"A must have shape (r, 4) (flat state [p, v]), got {A.shape}")
+        raise InvalidArgumentError(f"A must have shape (r, 4) (flat state [p, v]), got {A.shape}")
     b = finite_array(b, "b", shape=(A.shape[0],))
     v = finite_array(velocity, "velocity", shape=(2,))
     return A[:, :2].copy(), b - A[:, 2:4] @ v
@@ -336,11 +214,11 @@ def halfplane_polygon(A: ArrayLike, b: ArrayLike, box: tuple[float, float, float
     """
     A = finite_array(A, "A")
     if A.ndim != 2 or A.shape[1] != 2:
-        raise ValueError(f"A must have shape (m, 2), got {A.shape}")
+        raise InvalidArgumentError(f"A must have shape (m, 2), got {A.shape}")
     b = finite_array(b, "b", shape=(A.shape[0],))
     xmin, xmax, ymin, ymax = (float(v) for v in box)
     if not (xmin < xmax and ymin < ymax):
-        raise ValueError(f"box must satisfy xmin < xmax and ymin < ymax, got {box}")
+        raise InvalidArgumentError(f"box must satisfy xmin < xmax and ymin < ymax, got {box}")
     rows = np.vstack([A, [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]])
     offs = np.concatenate([b, [xmax, -xmin, ymax, -ymin]])
     norms = np.linalg.norm(rows, axis=1)

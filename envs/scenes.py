@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, MovingBarrier, QuadraticKeepOut
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "Footprint",
@@ -33,6 +34,7 @@ __all__ = [
     "draw_goal",
     "generator_arguments",
     "place_obstacles",
+    "requested_scene",
     "shuttle",
 ]
 
@@ -99,7 +101,9 @@ def appear_events(
     events = []
     for i, event in enumerate(appear):
         if len(event) != 2 or not is_barrier(event[1]):
-            raise TypeError(f"{owner}: appear[{i}] must be a (time_s, {kinds}) pair, got {event!r}")
+            raise ArgumentTypeError(
+                f"{owner}: appear[{i}] must be a (time_s, {kinds}) pair, got {event!r}"
+            )
         if check is not None:
             check(event[1], f"appear[{i}]")
         events.append((nonnegative_float(event[0], f"{owner}: appear[{i}] time"), event[1]))
@@ -220,20 +224,24 @@ def generator_arguments(
     start, place) tries, backup)``; ``backup`` defaults to the model's ``default_backup`` at
     ``dt`` with the config's margin."""
     if not isinstance(rng, np.random.Generator):
-        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        raise ArgumentTypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     cfg = config_type() if config is None else config
     if not isinstance(cfg, config_type):
-        raise TypeError(f"config must be a {config_type.__name__}, got {type(cfg).__name__}")
+        raise ArgumentTypeError(
+            f"config must be a {config_type.__name__}, got {type(cfg).__name__}"
+        )
     model = model_type() if model is None else model
     if not isinstance(model, model_type):
-        raise TypeError(f"model must be a {_article(model_type)}, got {type(model).__name__}")
+        raise ArgumentTypeError(
+            f"model must be a {_article(model_type)}, got {type(model).__name__}"
+        )
     names = ("max_scene_tries", "max_start_tries", "max_place_tries")
     checked = tuple(positive_int(v, name) for v, name in zip(tries, names, strict=True))
     dt = positive_float(dt, "dt")
     if backup is None:
         backup = default_backup(model, dt=dt, margin=cfg.margin)
     elif not isinstance(backup, BackupPolicy):
-        raise TypeError(f"backup must be a BackupPolicy, got {type(backup).__name__}")
+        raise ArgumentTypeError(f"backup must be a BackupPolicy, got {type(backup).__name__}")
     return cfg, model, dt, checked, backup  # type: ignore[return-value]
 
 
@@ -270,18 +278,42 @@ def check_start_barriers(
     """
     for what, point in ((f"start {where}", position), ("goal", scene.goal)):
         if not float(scene.arena.h(point)) > 0.0:
-            raise ValueError(f"{owner}: the {what} {point.tolist()} must lie inside the arena")
+            raise InvalidArgumentError(
+                f"{owner}: the {what} {point.tolist()} must lie inside the arena"
+            )
     for i, b in enumerate(scene.barriers_at(0.0, ())[1:]):
         if not float(b.h(sample)) > 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{owner}: the start {where} = {position.tolist()} lies inside barrier {i} "
                 f"({type(b).__name__}) of the static and moving ones at t = 0"
             )
     x0 = scene.x0
     if not np.any(certificate.certify(x0, scene.certification_barriers(0.0, ()))):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{owner}: the start x0 = {x0.tolist()} is not certified: no backup option of the "
             f"certificate ({type(certificate).__name__}, margin {certificate.margin} m) clears "
             "every barrier by the margin (moving ones: the regions they sweep), so no shield "
             f"could keep the {plant} safe from it"
         )
+
+
+def requested_scene(options: dict[str, Any] | None, fixed: Any, scene_type: type) -> Any:
+    """The scene a ``reset(options=...)`` asks for: ``options["scene"]``, else the platform's
+    ``fixed`` scene, else None (draw one).
+
+    Raises:
+        InvalidArgumentError: ``options`` holds a key other than ``"scene"``.
+        ArgumentTypeError: ``options["scene"]`` is not a ``scene_type``.
+    """
+    options = {} if options is None else dict(options)
+    unknown = sorted(set(options) - {"scene"})
+    if unknown:
+        raise InvalidArgumentError(f"reset: unknown options {unknown}; the only option is 'scene'")
+    scene = options.get("scene")
+    if scene is None:
+        return fixed
+    if not isinstance(scene, scene_type):
+        raise ArgumentTypeError(
+            f"options['scene'] must be a {scene_type.__name__}, got {type(scene).__name__}"
+        )
+    return scene

@@ -9,9 +9,12 @@ the configuration keys with their defaults. The configuration table is read from
 dataclasses themselves (their fields, defaults and ``Attributes:`` docstrings), so it is never
 written twice.
 
-``SPECS`` maps an environment's page name to its ``EnvSpec``; a new environment adds its own.
-``SHIELD_INFO`` is ``info["shield"]``, which ``fmpc_shield.wrappers.FMPCShield`` adds to the
-info of whatever environment it wraps.
+Each platform's spec is in its folder (``fmpc_shield.envs.car.spec.ACKERMANN``,
+``fmpc_shield.envs.quadrotor.spec.QUADROTOR``), built from the pieces here that every barrier
+environment shares (``BARRIER_REWARD``, ``TIME_LIMIT_END``, the event counters' info entries);
+``fmpc_shield.envs.catalog.SPECS`` maps each page name to its spec. ``SHIELD_INFO`` is
+``info["shield"]``, which ``fmpc_shield.wrappers.FMPCShield`` adds to the info of whatever
+environment it wraps.
 """
 
 from __future__ import annotations
@@ -21,21 +24,13 @@ import re
 from dataclasses import MISSING, dataclass, fields
 from typing import Any
 
-from fmpc_shield.envs.car.config import EnvConfig, SceneConfig
-from fmpc_shield.registration import (
-    CONSTRAINED_ENV_ID,
-    CONSTRAINED_SHIELDED_ENV_ID,
-    ENV_ID,
-    MAX_EPISODE_STEPS,
-    SHIELDED_ENV_ID,
-)
+from fmpc_shield.errors import InvalidArgumentError
+from fmpc_shield.registration import MAX_EPISODE_STEPS
 
 __all__ = [
-    "ACKERMANN",
     "APPEAR_SKIPPED_INFO",
     "BARRIER_REWARD",
     "SHIELD_INFO",
-    "SPECS",
     "TABLES",
     "TIME_LIMIT_END",
     "UNCERTIFIED_STEPS_INFO",
@@ -145,12 +140,27 @@ class ConfigEntry:
 
 
 def attribute_docs(cls: type) -> dict[str, str]:
-    """The ``Attributes:`` section of ``cls``'s Google-style docstring, ``{name: text}``.
+    """The ``Attributes:`` sections of the Google-style docstrings of ``cls`` and its bases,
+    ``{name: text}``: a field declared in a base (``fmpc_shield.envs.config.BarrierEnvConfig``)
+    is documented there, and an entry of a subclass wins over its base's.
 
     Raises:
         ValueError: a dataclass field of ``cls`` has no entry.
     """
-    doc = inspect.cleandoc(cls.__doc__ or "")
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        out.update(_attribute_section(vars(klass).get("__doc__")))
+    missing = [f.name for f in fields(cls) if f.name not in out]
+    if missing:
+        raise InvalidArgumentError(
+            f"{cls.__name__}'s docstring has no Attributes entry for {missing}"
+        )
+    return out
+
+
+def _attribute_section(docstring: str | None) -> dict[str, str]:
+    """The ``Attributes:`` section of one docstring, ``{name: text}`` (empty if it has none)."""
+    doc = inspect.cleandoc(docstring or "")
     section = doc.split("Attributes:", 1)[1] if "Attributes:" in doc else ""
     out: dict[str, str] = {}
     name = None
@@ -163,9 +173,6 @@ def attribute_docs(cls: type) -> dict[str, str]:
             out[name] += " " + line.strip()
         elif line.strip():
             break  # the next section
-    missing = [f.name for f in fields(cls) if f.name not in out]
-    if missing:
-        raise ValueError(f"{cls.__name__}'s docstring has no Attributes entry for {missing}")
     return out
 
 
@@ -218,7 +225,9 @@ class EnvSpec:
     def table(self, name: str) -> str:
         """The Markdown table ``name`` (one of ``TABLES``)."""
         if name not in TABLES:
-            raise ValueError(f"EnvSpec.table: unknown table {name!r}; the tables are {TABLES}")
+            raise InvalidArgumentError(
+                f"EnvSpec.table: unknown table {name!r}; the tables are {TABLES}"
+            )
         if name == "ids":
             return _markdown(("id", "what it makes"), [(f"`{i.id}`", i.meaning) for i in self.ids])
         if name == "action":
@@ -267,96 +276,15 @@ TIME_LIMIT_END = EndCondition(
     f"`MAX_EPISODE_STEPS = {MAX_EPISODE_STEPS}` steps (`max_episode_steps=N` changes "
     f"it); a directly constructed env has no limit",
 )
-#: ``info["appear_skipped"]`` (``EpisodeBarriers.skipped``).
+#: ``info["appear_skipped"]`` (``BarrierTimeline.skipped``).
 APPEAR_SKIPPED_INFO = InfoEntry(
     "appear_skipped", int, "appear events dropped so far (not admissible within their delay)"
 )
-#: ``info["uncertified_steps"]`` (``EpisodeBarriers.uncertified``).
+#: ``info["uncertified_steps"]`` (``BarrierTimeline.uncertified``).
 UNCERTIFIED_STEPS_INFO = InfoEntry(
     "uncertified_steps", int, "steps this episode that ended uncertified, whatever came before"
 )
 
-
-ACKERMANN = EnvSpec(
-    title="Ackermann car among barriers",
-    env_class="fmpc_shield.envs.AckermannBarrierEnv",
-    config_classes=(EnvConfig, SceneConfig),
-    ids=(
-        RegisteredId(ENV_ID, "the car among random barriers, unshielded"),
-        RegisteredId(SHIELDED_ENV_ID, "the same inside `FMPCShield`"),
-        RegisteredId(
-            CONSTRAINED_ENV_ID,
-            "the constrained (CMDP) view: a violation is a cost only (no termination, "
-            "no reward penalty)",
-        ),
-        RegisteredId(CONSTRAINED_SHIELDED_ENV_ID, "the constrained view inside `FMPCShield`"),
-    ),
-    action=(
-        ActionEntry(0, "speed command", "`s_c` (m/s)", 3.0, 12.0),
-        ActionEntry(1, "curvature command", "`kappa_c` (1/m)", -0.1, 0.1),
-    ),
-    observation=(
-        ObservationEntry(0, 1, "speed `s / s_max`", 0.0, 1.0),
-        ObservationEntry(1, 2, "`sin(theta)`, `cos(theta)` of the heading", -1.0, 1.0),
-        ObservationEntry(
-            3, 1, "distance to the goal / arena diameter (`2 max(semi-axes)`)", 0.0, 1.0
-        ),
-        ObservationEntry(
-            4, 2, "sin, cos of the goal's bearing in the car frame (0 = ahead)", -1.0, 1.0
-        ),
-        ObservationEntry(6, 2, "previous applied action (zeros after reset)", -1.0, 1.0),
-        ObservationEntry(
-            8,
-            EnvConfig.n_rays,
-            "range along ray `k` / `ray_range`, ray `k` at angle `2 pi k / n_rays` from the "
-            "heading (counter-clockwise); 1: nothing within `ray_range`, 0: inside a barrier",
-            0.0,
-            1.0,
-        ),
-    ),
-    reward=BARRIER_REWARD,
-    episode_end=(
-        EndCondition(
-            "terminated", "on success", None, "the car is within `goal_radius` of the goal"
-        ),
-        EndCondition(
-            "terminated",
-            "on a violation",
-            "terminate_on_violation",
-            "the step's path entered a barrier (`info['cost'] = 1`)",
-        ),
-        TIME_LIMIT_END,
-    ),
-    info=(
-        InfoEntry(
-            "cost",
-            float,
-            "1.0 on a step whose path entered a barrier, else 0.0: the arc driven against the "
-            "barriers during it (moving ones where they are at each instant; exact for static "
-            "discs, else any entry deeper than 1 mm) or the state after it",
-        ),
-        InfoEntry(
-            "sample_cost", float, "1.0 on a step whose state (the sample) violates a barrier"
-        ),
-        InfoEntry(
-            "min_barrier",
-            float,
-            "smallest `h` over the current barriers at the state; < 0 means violated (each `h` "
-            "in its own units, e.g. m^2 for a circle)",
-        ),
-        InfoEntry("is_success", bool, "the car is within `goal_radius` of the goal"),
-        InfoEntry("distance_to_goal", float, "distance (m) from the car to the goal"),
-        APPEAR_SKIPPED_INFO,
-        InfoEntry(
-            "not_viable_events",
-            int,
-            "barrier changes that left a certified state with no certified backup circle (only "
-            "possible with `appear_guard=False`)",
-        ),
-        InfoEntry("uncertified", bool, "no backup option of the certificate in use is certified"),
-        UNCERTIFIED_STEPS_INFO,
-    ),
-)
 
 #: ``info["shield"]``, added by ``FMPCShield`` at reset and on every step.
 SHIELD_INFO = (
@@ -381,8 +309,3 @@ SHIELD_INFO = (
         "the start's",
     ),
 )
-
-from fmpc_shield.envs.quadrotor.spec import QUADROTOR  # noqa: E402  (it builds on the above)
-
-#: Every environment with a page, by page name (``docs/envs/<name>.md``).
-SPECS: dict[str, EnvSpec] = {"ackermann": ACKERMANN, "quadrotor": QUADROTOR}

@@ -1,40 +1,85 @@
 """fmpc-shield: convex FMPC-CBF safety shields for differentially flat systems.
 
-The public surface, in one screen:
+The public surface (``__all__``), in one screen:
 
-* flat models: ``Ackermann`` (the paper's car, eq. 13-16), ``DoubleIntegrator`` (a planar
-  point mass), and the extension protocol ``FlatSystem``;
-* barriers: ``Barrier``, ``Circle``, ``Ellipse``, ``Capsule``, ``KeepInEllipse``,
-  ``MovingBarrier`` (more kinds in ``fmpc_shield.barriers``);
-* filters: ``FMPCCBF`` (eq. 11), ``FMPCCLFCBF`` (eq. 12), ``ECBF`` (the paper's baseline), all
-  returning ``FilterResult`` with a ``FilterStatus``; the protocol ``SafetyFilter``;
 * the shield: ``Shield`` (filter + backup certificate, no gymnasium) returning
-  ``ShieldResult``, and its Gymnasium wrapper ``FMPCShield``; the extension protocols
-  ``BackupPolicy`` (a model's backup maneuvers) and ``ShieldableEnv`` (what an environment
-  exposes to be shielded).
+  ``ShieldResult``, and its Gymnasium wrapper ``FMPCShield``;
+* flat models: ``Ackermann`` (the paper's car, eq. 13-16), ``Quadrotor`` (thrust and two body
+  rates), ``DoubleIntegrator`` (a planar point mass);
+* barriers: ``Barrier``; in the plane ``Circle``, ``Ellipse``, ``Capsule``, ``KeepInEllipse``;
+  in space ``Sphere``, ``Ellipsoid``, ``KeepInBox``, ``KeepInEllipsoid``; ``MovingBarrier``;
+* filters: ``FMPCCBF`` (eq. 11), ``FMPCCLFCBF`` (eq. 12), ``ECBF`` (the paper's baseline), with
+  their parameters ``MPCParams``, all returning ``FilterResult`` with a ``FilterStatus``;
+* certificates: the backups ``BackupCircles`` (the car), ``HoverBraking`` (the quadrotor),
+  ``BrakingBackup`` (the point mass), each its model's default, and the ``Gatekeeper``;
+* extension protocols: ``FlatSystem`` (a model), ``SafetyFilter`` (a filter), ``BackupPolicy``
+  (a model's backup maneuvers), ``ShieldableEnv`` (what an environment exposes to be shielded;
+  an ``InputSlot`` does the plant's half of the ``InputHandoff``);
+* errors (``fmpc_shield.errors``): ``FMPCShieldError`` and its subclasses
+  ``InvalidArgumentError`` (a ``ValueError``), ``ArgumentTypeError`` (a ``TypeError``),
+  ``UnsupportedBarrierError``, ``ShieldBypassError``, ``NoSafeSetError``, ``SolverError``.
 
-Everything else stays in its module: the safe set (``fmpc_shield.safe_set.approximation``), the
-stages of a filter (``input_set``, ``pruning``, ``objective``, ``backends``, ``fallback``), the
-certificates (``backup_circles``, ``braking``, ``gatekeeper``), the objective weights
-(``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``), simulation and the paper's scene (``simulate``,
-``scenarios``), the environments (``fmpc_shield.envs``) and PPO training
-(``fmpc_shield.agents``, the ``rl`` extra).
+The subpackages, one concept each, lowest first (each ``__init__`` lists its modules and what
+it may import; the layers are checked by import-linter):
 
-Importing the package registers the Gymnasium ids ``fmpc_shield/AckermannBarriers-v0`` and
-``fmpc_shield/AckermannBarriersShielded-v0`` (``fmpc_shield.registration``).
+* ``models``: the flat maps, input box and plant step of each model;
+* ``barriers``: the barrier kinds in flat coordinates and what is computed per kind;
+* ``safe_set``: the convex safe-set polytope of Section III;
+* ``certificates``: backup maneuvers safe forever once certified, and the gatekeeper;
+* ``qp``: the MPC-CBF QP, its stages, its three forms and the solver backends;
+* ``filters``: the FMPC-CBF stage pipeline, ECBF, the fallback and the filters' result.
+
+At the top, the front door: ``shield``, ``wrappers`` (``FMPCShield``), ``interface`` (the plant
+handoff), ``registration``, ``simulate`` and ``scenarios`` (the paper's scene), ``errors``;
+beside them the environments (``fmpc_shield.envs``: the car and the quadrotor) and PPO
+training (``fmpc_shield.agents``, the ``rl`` extra).
+
+Importing the package registers eight Gymnasium ids (``fmpc_shield.registration.ENV_IDS``):
+``fmpc_shield/AckermannBarriers-v0`` and ``fmpc_shield/QuadrotorBarriers-v0``, each also
+``...Shielded-v0`` (inside ``FMPCShield``), ``...Constrained-v0`` (the CMDP view: a violation
+is a cost only) and ``...ConstrainedShielded-v0``.
 """
 
 from fmpc_shield._version import __version__
-from fmpc_shield.barriers import Barrier, Capsule, Circle, Ellipse, KeepInEllipse, MovingBarrier
-from fmpc_shield.certificates.backup import BackupPolicy
-from fmpc_shield.filters.ecbf import ECBF
-from fmpc_shield.filters.fmpc import FMPCCBF, FMPCCLFCBF
-from fmpc_shield.filters.protocol import SafetyFilter
-from fmpc_shield.filters.result import FilterResult, FilterStatus
-from fmpc_shield.interface import ShieldableEnv
-from fmpc_shield.models.ackermann import Ackermann
-from fmpc_shield.models.double_integrator import DoubleIntegrator
-from fmpc_shield.models.flat import FlatSystem
+from fmpc_shield.barriers import (
+    Barrier,
+    Capsule,
+    Circle,
+    Ellipse,
+    Ellipsoid,
+    KeepInBox,
+    KeepInEllipse,
+    KeepInEllipsoid,
+    MovingBarrier,
+    Sphere,
+)
+from fmpc_shield.certificates import (
+    BackupCircles,
+    BackupPolicy,
+    BrakingBackup,
+    Gatekeeper,
+    HoverBraking,
+)
+from fmpc_shield.errors import (
+    ArgumentTypeError,
+    FMPCShieldError,
+    InvalidArgumentError,
+    NoSafeSetError,
+    ShieldBypassError,
+    SolverError,
+    UnsupportedBarrierError,
+)
+from fmpc_shield.filters import (
+    ECBF,
+    FMPCCBF,
+    FMPCCLFCBF,
+    FilterResult,
+    FilterStatus,
+    SafetyFilter,
+)
+from fmpc_shield.interface import InputHandoff, InputSlot, ShieldableEnv
+from fmpc_shield.models import Ackermann, DoubleIntegrator, FlatSystem, Quadrotor
+from fmpc_shield.qp import MPCParams
 from fmpc_shield.registration import register_envs
 from fmpc_shield.shield import Shield, ShieldResult
 from fmpc_shield.wrappers import FMPCShield
@@ -46,21 +91,40 @@ __all__ = [
     "FMPCCBF",
     "FMPCCLFCBF",
     "Ackermann",
+    "ArgumentTypeError",
+    "BackupCircles",
     "BackupPolicy",
     "Barrier",
+    "BrakingBackup",
     "Capsule",
     "Circle",
     "DoubleIntegrator",
     "Ellipse",
+    "Ellipsoid",
     "FMPCShield",
+    "FMPCShieldError",
     "FilterResult",
     "FilterStatus",
     "FlatSystem",
+    "Gatekeeper",
+    "HoverBraking",
+    "InputHandoff",
+    "InputSlot",
+    "InvalidArgumentError",
+    "KeepInBox",
     "KeepInEllipse",
+    "KeepInEllipsoid",
+    "MPCParams",
     "MovingBarrier",
+    "NoSafeSetError",
+    "Quadrotor",
     "SafetyFilter",
     "Shield",
+    "ShieldBypassError",
     "ShieldResult",
     "ShieldableEnv",
+    "SolverError",
+    "Sphere",
+    "UnsupportedBarrierError",
     "__version__",
 ]

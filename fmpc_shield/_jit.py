@@ -1,11 +1,12 @@
 """The compiled kernels' decorator: numba's ``njit``, cached on disk, for any install.
 
 Every compiled kernel of the hot path (``fmpc_shield.safe_set.quadratic_contacts``,
-``fmpc_shield.qp.pruning``, ``fmpc_shield.qp.condensed``, ``fmpc_shield.barriers.ellipse_distance``,
-``fmpc_shield.certificates.circles``) is declared with ``@kernel``: ``numba.njit(cache=True)``,
-so that a process after the first loads the machine code instead of compiling it
-(``docs/bench/bench.md`` has the compile and load times). There is one implementation of
-each kernel and no pure-numpy twin.
+``fmpc_shield.qp.reach``, ``fmpc_shield.qp.pruning``, ``fmpc_shield.qp.condensed``,
+``fmpc_shield.barriers.ellipse_distance``, ``fmpc_shield.certificates.circles``, the
+quadrotor's ``fmpc_shield.models.quadrotor_maps`` and ``quadrotor_inner_loop``) is declared
+with ``@kernel``: ``numba.njit(cache=True)``, so that a process after the first loads the
+machine code instead of compiling it (``docs/bench/bench.md`` has the compile and load times).
+There is one implementation of each kernel and no pure-numpy twin.
 
 Where the cache goes, first that applies:
 

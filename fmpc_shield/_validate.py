@@ -1,7 +1,8 @@
 """Argument validation shared by the public entry points.
 
-Each helper raises ``ValueError`` (or ``TypeError`` for a value that is not a number at all)
-with a message that names the argument and the rule it broke.
+Each helper raises ``InvalidArgumentError`` (a ``ValueError``), or ``ArgumentTypeError`` (a
+``TypeError``) for a value that is not a number at all, with a message that names the argument
+and the rule it broke (``fmpc_shield.errors``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from numbers import Real
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 _FLOAT64 = np.dtype(np.float64)
 #: Arrays up to this size are checked finite through the sum of their entries (a NaN or an
@@ -37,11 +40,13 @@ def finite_array(
     else:
         arr = _real_array(value, name)
     if shape is not None and arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+        raise InvalidArgumentError(f"{name} must have shape {shape}, got {arr.shape}")
     if last_dim is not None and (arr.ndim == 0 or arr.shape[-1] != last_dim):
-        raise ValueError(f"{name} must have last dimension {last_dim}, got shape {arr.shape}")
+        raise InvalidArgumentError(
+            f"{name} must have last dimension {last_dim}, got shape {arr.shape}"
+        )
     if not all_finite(arr):
-        raise ValueError(f"{name} must be finite (no NaN or inf), got {arr}")
+        raise InvalidArgumentError(f"{name} must be finite (no NaN or inf), got {arr}")
     return arr
 
 
@@ -68,11 +73,13 @@ def _real_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
     try:
         arr = np.asarray(value)
     except (TypeError, ValueError) as exc:  # e.g. ragged nesting
-        raise TypeError(f"{name} must be an array of real numbers, got {value!r}") from exc
+        raise ArgumentTypeError(f"{name} must be an array of real numbers, got {value!r}") from exc
     if arr.dtype.kind == "O" and all(_is_real(v) for v in arr.flat):
         arr = arr.astype(float)
     if arr.dtype.kind not in "iuf":
-        raise TypeError(f"{name} must be an array of real numbers, got {arr.dtype} data {value!r}")
+        raise ArgumentTypeError(
+            f"{name} must be an array of real numbers, got {arr.dtype} data {value!r}"
+        )
     return arr.astype(float, copy=False)
 
 
@@ -85,10 +92,12 @@ def _is_real(value: object) -> bool:
 def real_float(value: object, name: str) -> float:
     """``value`` as a finite Python float."""
     if isinstance(value, bool) or not isinstance(value, (Real, np.floating, np.integer)):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+        raise ArgumentTypeError(
+            f"{name} must be a real number, got {type(value).__name__} {value!r}"
+        )
     out = float(value)
     if not np.isfinite(out):
-        raise ValueError(f"{name} must be finite, got {out}")
+        raise InvalidArgumentError(f"{name} must be finite, got {out}")
     return out
 
 
@@ -96,7 +105,7 @@ def positive_float(value: object, name: str) -> float:
     """``value`` as a finite float ``> 0``."""
     out = real_float(value, name)
     if out <= 0.0:
-        raise ValueError(f"{name} must be > 0, got {out}")
+        raise InvalidArgumentError(f"{name} must be > 0, got {out}")
     return out
 
 
@@ -104,14 +113,14 @@ def nonnegative_float(value: object, name: str) -> float:
     """``value`` as a finite float ``>= 0``."""
     out = real_float(value, name)
     if out < 0.0:
-        raise ValueError(f"{name} must be >= 0, got {out}")
+        raise InvalidArgumentError(f"{name} must be >= 0, got {out}")
     return out
 
 
 def positive_int(value: object, name: str) -> int:
     """``value`` as an int ``>= 1``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+        raise ArgumentTypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
     if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value}")
+        raise InvalidArgumentError(f"{name} must be >= 1, got {value}")
     return int(value)

@@ -14,8 +14,16 @@ as its next state instead of integrating the dynamics a second time. It first ch
 the action it received is exactly the one the shield passed down and that its state is still
 ``x``: a wrapper between the shield and the plant that changes actions (sticky, rescaled,
 repeated) would otherwise make the plant apply an input nobody certified, so the plant raises
-``TypeError`` naming the wrappers in between. Wrappers that leave actions alone (observation,
-reward, time-limit wrappers, Gymnasium's checker) keep working underneath.
+``ShieldBypassError`` (a ``TypeError``) naming the wrappers in between. Wrappers that leave
+actions alone (observation, reward, time-limit wrappers, Gymnasium's checker) keep working
+underneath.
+
+**The action, checked once.** ``FMPCShield`` checks the agent's action where it enters (real,
+finite, the action space's shape) and clips it into the space's bounds, once. A plant that also
+implements ``UncheckedActionMaps`` (both of the package's environments do) maps that action
+and the certified input without checking or clipping them again, and the shield passes the
+nominal input on unchecked (``Shield.step_nominal_unchecked``); otherwise it calls
+``action_to_input`` / ``input_to_action`` and ``Shield.step`` checks the input they give.
 """
 
 from __future__ import annotations
@@ -28,12 +36,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.models.flat import FlatSystem
 
 if TYPE_CHECKING:
     from fmpc_shield.certificates.backup import BackupPolicy
 
-__all__ = ["InputHandoff", "InputSlot", "ShieldableEnv"]
+__all__ = ["InputHandoff", "InputSlot", "ShieldableEnv", "UncheckedActionMaps"]
 
 Array = NDArray[np.float64]
 
@@ -102,15 +111,15 @@ class InputSlot:
         ``state`` now; None when no shield is attached.
 
         Raises:
-            TypeError: a shield is attached and there is no pending handoff (a wrapper below
-                the shield stepped the plant on its own), or the action or state differs from
-                what the shield certified (a wrapper below it changed the action).
+            ShieldBypassError: a shield is attached and there is no pending handoff (a wrapper
+                below the shield stepped the plant on its own), or the action or state differs
+                from what the shield certified (a wrapper below it changed the action).
         """
         if not self._attached:
             return None
         handoff, self._pending = self._pending, None
         if handoff is None:
-            raise TypeError(
+            raise ShieldBypassError(
                 "the plant was stepped without an input certified by the shield on top of it: "
                 "a wrapper between the shield and the plant stepped it on its own (e.g. frame "
                 "skipping). Put such wrappers outside the shield: Wrapper(FMPCShield(env))"
@@ -120,7 +129,7 @@ class InputSlot:
             np.asarray(state, dtype=float), handoff.state
         ):
             between = " -> ".join(handoff.route) if handoff.route else "(none)"
-            raise TypeError(
+            raise ShieldBypassError(
                 "the plant received an action other than the one the shield certified "
                 f"(shield passed {handoff.action.tolist()}, plant received "
                 f"{received.tolist()}); wrappers between the shield and the plant: {between}. "
@@ -177,4 +186,24 @@ class ShieldableEnv(Protocol):
 
     def hand_over(self, handoff: InputHandoff) -> None:
         """Hold ``handoff`` for the next ``step`` (see the module docstring)."""
+        ...
+
+
+@runtime_checkable
+class UncheckedActionMaps(Protocol):
+    """Optional for a ``ShieldableEnv``: its two action maps for arguments already checked.
+
+    ``FMPCShield`` calls them instead of ``action_to_input`` / ``input_to_action`` when the
+    unwrapped environment has them (module docstring): the action it hands in is checked and
+    clipped, the input is the certified one, so neither is checked or clipped again.
+    """
+
+    def action_to_input_unchecked(self, action: Array) -> Array:
+        """``action_to_input`` of one float64 action of the action space's shape, finite and
+        inside its bounds; the input returned must lie inside the model's input box."""
+        ...
+
+    def input_to_action_unchecked(self, u: Array) -> Array:
+        """``input_to_action`` of one float64 input of shape ``(model.input_dim,)``, finite and
+        inside the input box, as a float64 array."""
         ...

@@ -1,6 +1,7 @@
 """Gymnasium registration of the package's environment ids (idempotent, lazy entry points).
 
-* ``ENV_ID``: the Ackermann car among random barriers, unshielded;
+* ``ENV_ID``: the Ackermann car among random barriers, unshielded
+  (``fmpc_shield.envs.car.env``, entry points in ``fmpc_shield.envs.car.ids``);
 * ``SHIELDED_ENV_ID``: the same inside ``FMPCShield``;
 * ``CONSTRAINED_ENV_ID``: the constrained (CMDP) view, where a violation is a cost only (no
   termination, no reward penalty; ``fmpc_shield.envs.cmdp``);
@@ -55,9 +56,9 @@ MAX_EPISODE_STEPS = 500
 
 _ENTRY_POINTS = {
     ENV_ID: "fmpc_shield.envs.car.env:AckermannBarrierEnv",
-    SHIELDED_ENV_ID: "fmpc_shield.wrappers:make_shielded_env",
-    CONSTRAINED_ENV_ID: "fmpc_shield.envs.cmdp:make_constrained_env",
-    CONSTRAINED_SHIELDED_ENV_ID: "fmpc_shield.envs.cmdp:make_constrained_shielded_env",
+    SHIELDED_ENV_ID: "fmpc_shield.envs.car.ids:make_shielded_env",
+    CONSTRAINED_ENV_ID: "fmpc_shield.envs.car.ids:make_constrained_env",
+    CONSTRAINED_SHIELDED_ENV_ID: "fmpc_shield.envs.car.ids:make_constrained_shielded_env",
     QUADROTOR_ENV_ID: "fmpc_shield.envs.quadrotor.env:QuadrotorBarrierEnv",
     QUADROTOR_SHIELDED_ENV_ID: "fmpc_shield.envs.quadrotor.ids:make_shielded_quadrotor_env",
     QUADROTOR_CONSTRAINED_ENV_ID: "fmpc_shield.envs.quadrotor.ids:make_constrained_quadrotor_env",

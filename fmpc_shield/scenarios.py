@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, Circle, KeepInEllipse
+from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.models.ackermann import Ackermann
 
 __all__ = ["PAPER_OBSTACLE_CENTERS", "Scenario", "paper_scenario"]
@@ -55,13 +56,17 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, Ackermann):
-            raise TypeError(f"Scenario: model must be an Ackermann, got {type(self.model)}")
+            raise ArgumentTypeError(f"Scenario: model must be an Ackermann, got {type(self.model)}")
         if not isinstance(self.arena, KeepInEllipse):
-            raise TypeError(f"Scenario: arena must be a KeepInEllipse, got {type(self.arena)}")
+            raise ArgumentTypeError(
+                f"Scenario: arena must be a KeepInEllipse, got {type(self.arena)}"
+            )
         obstacles = tuple(self.obstacles)
         for i, b in enumerate(obstacles):
             if not isinstance(b, Barrier) or b.keep_in:
-                raise TypeError(f"Scenario: obstacles[{i}] must be a keep-out Barrier, got {b!r}")
+                raise ArgumentTypeError(
+                    f"Scenario: obstacles[{i}] must be a keep-out Barrier, got {b!r}"
+                )
         object.__setattr__(self, "obstacles", obstacles)
         object.__setattr__(self, "x0", finite_array(self.x0, "Scenario: x0", shape=(4,)))
         object.__setattr__(self, "goal", finite_array(self.goal, "Scenario: goal", shape=(2,)))
@@ -96,11 +101,10 @@ def paper_scenario() -> Scenario:
       car's 10 m minimum turning radius.
 
       Why this layout: with the paper's weights, the FMPC-CLF-CBF (whose CLF weights are tiny
-      next to the slack reward) is slow to close on the goal, and a wall placed at ``x = 40``
-      left it arriving at, or just after, the 25 s mark (measured: 0.2 m to 2.7 m short of the
-      2 m goal radius for several 8 m-spaced layouts). At ``x`` about 33 m it arrives about
-      2 s before the end, the FMPC-CBF after about 15 s, and the ECBF still turns infeasible
-      in front of the wall (after about 3.7 s).
+      next to the slack reward) is slow to close on the goal, and a wall further on left it
+      short of the goal at the 25 s mark; this one leaves it time to arrive, while the ECBF
+      still turns infeasible in front of the wall (the measurements:
+      ``docs/design/math.md`` section 9).
     """
     return Scenario(
         name="paper",

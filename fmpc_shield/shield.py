@@ -3,7 +3,7 @@
 This is the whole per-step pipeline that ``FMPCShield`` (the Gymnasium wrapper) calls; it
 imports no gymnasium, so it can run inside any control loop, for any ``FlatSystem``::
 
-    u_nominal --clip--> filter (psi, QP, psi^-1) --clip--> gatekeeper --> u
+    u_nominal --check, clip--> filter (psi, QP, psi^-1, clip) --> gatekeeper --> u
 
 The filter decides *how* to stay safe (the paper's method); the gatekeeper
 (``fmpc_shield.certificates.gatekeeper``) guarantees it with the model's backup policy (the car's
@@ -12,17 +12,26 @@ applies the filter's input only when the next state is still certified, and othe
 the backup certified at the current state. ``certify=False`` runs the filter bare (the
 paper's setting, an ablation).
 
-``Shield.step`` validates its arguments once and then calls only trusted stages: the filter's
-``filter_unchecked`` and ``Gatekeeper.step_unchecked``.
+``Shield.step`` validates its arguments once, clips ``u_nominal`` into the input box and then
+calls only trusted stages: the filter's ``filter_unchecked`` and ``Gatekeeper.step_unchecked``.
+The FMPC-CBF filter returns inputs inside the box (``psi^-1`` and every fallback clipped), which
+go to the gatekeeper as they are; the input of another filter is clipped first (ECBF's
+``INFEASIBLE_ZERO`` leaves the box on purpose). ``Shield.step_nominal_unchecked`` is the same
+step for a nominal input its caller has checked and clipped (``FMPCShield``'s).
+
+The keyword arguments of ``Shield`` after ``model`` and ``dt`` are the shield's options, declared
+once: ``SHIELD_OPTIONS`` derives them from its signature, and ``FMPCShield`` and the shielded
+Gymnasium ids take and forward the same keywords (``shield_options`` checks them).
 """
 
 from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from time import perf_counter
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -33,6 +42,7 @@ from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup, default_clearance
 from fmpc_shield.certificates.gatekeeper import Gatekeeper, GateResult
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.ecbf import ECBF
 from fmpc_shield.filters.fmpc import FILTER_WEIGHTS, FMPCCBF
 from fmpc_shield.filters.protocol import SafetyFilter
@@ -40,7 +50,15 @@ from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.models.flat import FlatSystem
 
-__all__ = ["DEFAULT_MARGIN", "DEFAULT_WEIGHTS", "FILTERS", "Shield", "ShieldResult"]
+__all__ = [
+    "DEFAULT_MARGIN",
+    "DEFAULT_WEIGHTS",
+    "FILTERS",
+    "SHIELD_OPTIONS",
+    "Shield",
+    "ShieldResult",
+    "shield_options",
+]
 
 Array = NDArray[np.float64]
 
@@ -103,29 +121,31 @@ def _filter_name(filter: object, model: FlatSystem, weights: object) -> str | No
     name: str | None = None
     if isinstance(filter, str):
         if filter not in FILTERS:
-            raise ValueError(f"filter must be one of {FILTERS}, got {filter!r}")
+            raise InvalidArgumentError(f"filter must be one of {FILTERS}, got {filter!r}")
         name = filter
     elif not isinstance(filter, SafetyFilter):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"filter must be one of {FILTERS} or a SafetyFilter (model, filter, "
             f"filter_unchecked, reset), got {filter!r}"
         )
     elif filter.model != model:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"the filter instance is for {filter.model!r}, not the shield's model {model!r}"
         )
     if name == "ecbf" and not isinstance(model, Ackermann):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"filter='ecbf' exists only for the Ackermann car, not a {type(model).__name__} "
             "model: use filter='fmpc_cbf' or pass a safety filter instance"
         )
     if weights is None:
         return name
     if not isinstance(weights, str) or weights not in FILTER_WEIGHTS:
-        raise ValueError(f"weights must be None or one of {tuple(FILTER_WEIGHTS)}, got {weights!r}")
+        raise InvalidArgumentError(
+            f"weights must be None or one of {tuple(FILTER_WEIGHTS)}, got {weights!r}"
+        )
     if name != "fmpc_cbf":
         what = "the ecbf filter has" if name == "ecbf" else "a filter instance has"
-        raise ValueError(
+        raise InvalidArgumentError(
             f"weights={weights!r} names FMPC-CBF objective weights; {what} its own "
             "objective: leave weights=None"
         )
@@ -137,23 +157,23 @@ def _filter_options(name: str | None, filter_options: object) -> dict[str, Any]:
     if filter_options is None:
         return {}
     if not isinstance(filter_options, Mapping):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"filter_options must be a mapping or None, got {type(filter_options).__name__}"
         )
     options = dict(filter_options)
     if options and name is None:
-        raise ValueError(
+        raise InvalidArgumentError(
             "filter_options configure a named filter; a filter instance is used as given"
         )
     for key, why in _RESERVED_OPTIONS.items():
         if key in options:
-            raise ValueError(f"filter_options must not contain {key!r}: {why}")
+            raise InvalidArgumentError(f"filter_options must not contain {key!r}: {why}")
     if name is not None:
         params = inspect.signature(_FILTER_CLASSES[name]).parameters
         valid = [k for k in params if k != "model" and k not in _RESERVED_OPTIONS]
         unknown = [k for k in options if k not in valid]
         if unknown:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"filter_options has unknown key(s) {unknown} for filter={name!r}; "
                 f"valid keys: {valid}"
             )
@@ -189,6 +209,9 @@ class Shield:
             (``fmpc_shield.certificates.backup``: 0 for the car and the point mass, 1.5 margins for
             the quadrotor, whose braking sweeps ahead of it).
 
+    The arguments after ``model`` and ``dt`` are the shield's options (``SHIELD_OPTIONS``):
+    ``FMPCShield`` and the shielded Gymnasium ids take the same keywords and forward them here.
+
     Raises:
         ValueError: among the argument checks, a margin below ``backup.step_deviation(dt)``
             with ``certify=True`` (the message gives the bound and the largest ``dt`` the
@@ -208,9 +231,9 @@ class Shield:
         filter_options: Mapping[str, Any] | None = None,
     ) -> None:
         if not isinstance(model, FlatSystem):
-            raise TypeError(f"model must be a FlatSystem, got {type(model).__name__}")
+            raise ArgumentTypeError(f"model must be a FlatSystem, got {type(model).__name__}")
         if not isinstance(certify, bool):
-            raise TypeError(f"certify must be a bool, got {certify!r}")
+            raise ArgumentTypeError(f"certify must be a bool, got {certify!r}")
         name = _filter_name(filter, model, weights)
         options = _filter_options(name, filter_options)
         self.model = model
@@ -230,6 +253,8 @@ class Shield:
             self.filter = ECBF(model, **options)
         else:
             self.filter = filter
+        # the FMPC-CBF filter's inputs are inside the box; another filter's are clipped (step)
+        self._clip_filtered = name != "fmpc_cbf"
         self.gatekeeper = Gatekeeper(model, self.backup, self.dt) if certify else None
 
     def _backup(
@@ -239,12 +264,12 @@ class Shield:
             m = DEFAULT_MARGIN if margin is None else nonnegative_float(margin, "margin")
             return default_backup(model, dt=self.dt, margin=m)
         if not isinstance(backup, BackupPolicy):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "backup must implement BackupPolicy (num_options, margin, clearance, certify, "
                 f"best_option, command), got {type(backup).__name__}"
             )
         if margin is not None and nonnegative_float(margin, "margin") != backup.margin:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"margin={margin} differs from the given backup's margin {backup.margin}: "
                 "pass one of them (the backup carries its margin)"
             )
@@ -281,9 +306,37 @@ class Shield:
         model = self.model
         x = finite_array(x, "x", shape=(model.state_dim,))
         u_nom = model.clip_input(finite_array(u_nominal, "u_nominal", shape=(model.input_dim,)))
+        return self._step(x, u_nom, barriers, certification_barriers, start)
+
+    def step_nominal_unchecked(
+        self,
+        x: ArrayLike,
+        u_nominal: NDArray[np.float64],
+        barriers: Sequence[Barrier],
+        certification_barriers: Sequence[Barrier] | None = None,
+    ) -> ShieldResult:
+        """``step`` with a trusted ``u_nominal``: a float64 array of shape
+        ``(model.input_dim,)``, finite, inside the input box, used as it is (no check, no clip).
+
+        What ``FMPCShield`` calls with the input of the agent's action, which it has checked and
+        clipped once; ``x`` and the barriers are checked as in ``step``.
+        """
+        start = perf_counter()
+        x = finite_array(x, "x", shape=(self.model.state_dim,))
+        return self._step(x, u_nominal, barriers, certification_barriers, start)
+
+    def _step(
+        self,
+        x: NDArray[np.float64],
+        u_nom: NDArray[np.float64],
+        barriers: Iterable[Barrier],
+        certification_barriers: Sequence[Barrier] | None,
+        start: float,
+    ) -> ShieldResult:
+        """The step with ``x`` and ``u_nom`` checked (``u_nom`` inside the box)."""
         barriers = barrier_tuple(barriers)
         result = self.filter.filter_unchecked(x, u_nom, barriers)
-        u = model.clip_input(result.u)  # a filter may leave the box (ECBF's INFEASIBLE_ZERO)
+        u = self.model.clip_input(result.u) if self._clip_filtered else result.u
         gate = None
         if self.gatekeeper is not None:
             cert = certification_barriers
@@ -303,3 +356,35 @@ class Shield:
             step_ms=1e3 * (perf_counter() - start),
             next_state=None if gate is None else gate.next_state,
         )
+
+
+#: The shield's options, declared once by ``Shield``'s signature: its keyword arguments after
+#: ``model`` and ``dt``, each with its default (``FMPCShield`` and the shielded ids forward them).
+SHIELD_OPTIONS: Mapping[str, Any] = MappingProxyType(
+    {k: p.default for k, p in list(inspect.signature(Shield).parameters.items())[2:]}
+)
+
+
+def shield_options(
+    options: Mapping[str, Any], who: str, also: Sequence[str] = ()
+) -> dict[str, Any]:
+    """``options`` checked to be keywords of ``SHIELD_OPTIONS`` (or of ``also``), as a dict.
+
+    Args:
+        options: the keyword arguments ``who`` received for the shield.
+        who: the callable that received them, for the message.
+        also: ``who``'s own keywords, allowed too (and listed first in the message).
+
+    Raises:
+        ArgumentTypeError: an unknown keyword (a ``TypeError``, as Python's own): the message
+            names it and lists the allowed ones; ``model`` and ``dt`` come from the environment.
+    """
+    unknown = [k for k in options if k not in SHIELD_OPTIONS and k not in also]
+    if unknown:
+        allowed = ", ".join([*also, *SHIELD_OPTIONS])
+        plant = [k for k in unknown if k in ("model", "dt")]
+        hint = f" ({' and '.join(plant)}: the environment's own, not an option)" if plant else ""
+        raise ArgumentTypeError(
+            f"{who} got unknown keyword argument(s) {unknown}{hint}; allowed: {allowed}"
+        )
+    return dict(options)

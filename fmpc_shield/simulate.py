@@ -24,6 +24,7 @@ from tqdm import tqdm
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, MovingBarrier
 from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.result import FilterResult, FilterStatus, qp_solved
 from fmpc_shield.models.flat import FlatSystem
 
@@ -169,9 +170,9 @@ def simulate(
         keep_results: keep every step's ``FilterResult`` in ``Rollout.results``.
     """
     if not isinstance(model, FlatSystem):
-        raise TypeError(f"model must be a FlatSystem, got {type(model).__name__}")
+        raise ArgumentTypeError(f"model must be a FlatSystem, got {type(model).__name__}")
     if not callable(controller):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"controller must be callable (t, x) -> FilterResult | u, got {controller!r}"
         )
     x0 = finite_array(x0, "x0", shape=(model.state_dim,))
@@ -183,7 +184,7 @@ def simulate(
     if goal is not None:
         goal_arr = finite_array(goal, "goal")
         if goal_arr.ndim != 1 or goal_arr.shape[0] < 2:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"goal must be a position (2,) or a flat goal (n,) with n >= 2, "
                 f"got shape {goal_arr.shape}"
             )
@@ -220,7 +221,9 @@ def simulate(
             results.append(None)
         x[k + 1] = model.step(x[k], u[k], dt)
         if not np.all(np.isfinite(x[k + 1])):
-            raise ValueError(f"simulate: the state became non-finite at step {k + 1}: {x[k + 1]}")
+            raise InvalidArgumentError(
+                f"simulate: the state became non-finite at step {k + 1}: {x[k + 1]}"
+            )
 
     h = barrier_values(model, t, x, barriers)
     excess = np.maximum(u - model.input_upper, model.input_lower - u)

@@ -5,11 +5,20 @@ the plant through the ``ShieldableEnv`` interface of the unwrapped environment, 
 shield for a safe input, hands the plant that input (``fmpc_shield.interface.InputHandoff``)
 and steps the chain below it with the matching action::
 
-    action --check, clip into action_space--> --env.action_to_input--> u_nominal
-        --Shield.step--> u --env.input_to_action--> safe action --> env
+    action --check, clip into action_space--> --env.action_to_input_unchecked--> u_nominal
+        --Shield.step_nominal_unchecked--> u --env.input_to_action_unchecked--> safe action
+        --hand_over, then step--> env
 
 The agent's action must have the action space's shape and be real and finite (``TypeError``
 or ``ValueError`` naming ``action``); it is clipped into the plant's ``action_space`` bounds.
+That is its one check and its one clip: a plant with ``UncheckedActionMaps`` (the package's
+environments) maps it, and maps the certified input back, without checking them again, and the
+plant applies the handed-over input as it is. A plant with only ``ShieldableEnv``'s maps gets
+``action_to_input`` / ``input_to_action``, and ``Shield.step`` checks the input they give.
+
+The keyword arguments are ``Shield``'s options (``fmpc_shield.shield.SHIELD_OPTIONS``, declared
+once by its signature) and the wrapper's own ``correction_penalty``; the registered shielded
+ids forward theirs here (``shielded_entry_point``).
 
 ``info["shield"]`` on every step, and at reset (the neutral values in the last column):
 
@@ -29,6 +38,7 @@ runs); they are on ``FMPCShield.last_step_ms`` and ``FMPCShield.step_times_ms``.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -38,11 +48,11 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import finite_array, nonnegative_float
-from fmpc_shield.certificates.backup import BackupPolicy
-from fmpc_shield.interface import InputHandoff, ShieldableEnv
-from fmpc_shield.shield import Shield, ShieldResult
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
+from fmpc_shield.interface import InputHandoff, ShieldableEnv, UncheckedActionMaps
+from fmpc_shield.shield import SHIELD_OPTIONS, Shield, ShieldResult, shield_options
 
-__all__ = ["INTERVENTION_TOL", "FMPCShield", "make_shielded_env", "shielded_entry_point"]
+__all__ = ["INTERVENTION_TOL", "FMPCShield", "shielded_entry_point"]
 
 #: Action distance, in units of the action box's largest half-width, below which the shield
 #: counts as not having intervened: above the QP's numerical noise (about 1e-5), below any
@@ -56,68 +66,45 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
     Args:
         env: an environment whose ``unwrapped`` implements ``ShieldableEnv`` (any flat plant
             with a default backup policy, or pass ``backup``).
-        filter: ``"fmpc_cbf"`` (default), ``"ecbf"`` (the car's baseline, for comparisons) or a
-            safety filter instance (see ``Shield``).
-        certify: run the backup gatekeeper (default). ``False`` runs the filter bare.
         correction_penalty: reward penalty per unit of ``correction`` (default 0), ``>= 0``.
-        margin: clearance (m) of the default backup, ``>= 0`` (None: 0.2, see ``Shield``); with
-            ``certify`` at least ``backup.step_deviation(env.dt)`` (``ValueError`` otherwise).
-        weights: FMPC-CBF objective weights: None or ``"minimal"`` (minimal intervention, the
-            default, what ``agents`` trains with) or ``"paper"`` (the paper's); see
-            ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``. ECBF and filter instances take only None.
-        filter_options: keyword arguments for the filter (``horizon``, ``beta``, ``solver``, ...).
-        backup: the backup policy (default: the plant model's, ``default_backup``).
+        **options: the shield's options, ``Shield``'s keyword arguments after ``model`` and
+            ``dt`` (which are the plant's): ``filter`` (``"fmpc_cbf"``, ``"ecbf"`` or an
+            instance), ``backup``, ``certify``, ``margin``, ``weights``, ``filter_options``,
+            with ``Shield``'s defaults and rules (``weights=None`` is ``"minimal"``, what
+            ``agents`` trains with; a ``margin`` below ``backup.step_deviation(env.dt)`` is
+            refused with ``certify``).
+
+    Raises:
+        TypeError: an unknown keyword argument (the message names it and lists the allowed
+            ones), or an environment that is not a ``ShieldableEnv`` with a ``Box`` action space.
+        ValueError: an option ``Shield`` refuses, or infinite action bounds.
     """
 
-    def __init__(
-        self,
-        env: gym.Env,
-        filter: Any = "fmpc_cbf",
-        certify: bool = True,
-        correction_penalty: float = 0.0,
-        margin: float | None = None,
-        weights: str | None = None,
-        filter_options: Mapping[str, Any] | None = None,
-        backup: BackupPolicy | None = None,
-    ) -> None:
-        RecordConstructorArgs.__init__(
-            self,
-            filter=filter,
-            certify=certify,
-            correction_penalty=correction_penalty,
-            margin=margin,
-            weights=weights,
-            filter_options=filter_options,
-            backup=backup,
-        )
+    def __init__(self, env: gym.Env, *, correction_penalty: float = 0.0, **options: Any) -> None:
+        options = shield_options(options, "FMPCShield", also=("correction_penalty",))
+        recorded = {**SHIELD_OPTIONS, **options, "correction_penalty": correction_penalty}
+        RecordConstructorArgs.__init__(self, **recorded)  # every keyword, as env.spec shows
         gym.Wrapper.__init__(self, env)
         plant = env.unwrapped
         if not isinstance(plant, ShieldableEnv):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"FMPCShield needs an environment implementing fmpc_shield.interface."
                 f"ShieldableEnv; {type(plant).__name__} does not"
             )
         space = plant.action_space
         if not isinstance(space, gym.spaces.Box):
-            raise TypeError(f"FMPCShield needs a Box action space, got {space}")
+            raise ArgumentTypeError(f"FMPCShield needs a Box action space, got {space}")
         self._low = np.asarray(space.low, dtype=np.float64)
         self._high = np.asarray(space.high, dtype=np.float64)
         if not (np.isfinite(self._low).all() and np.isfinite(self._high).all()):
-            raise ValueError(f"FMPCShield needs finite action bounds, got {space}")
+            raise InvalidArgumentError(f"FMPCShield needs finite action bounds, got {space}")
         self.action_space = space  # the agent acts in the plant's action units
         half = 0.5 * float(np.max(self._high - self._low))
         self._intervention_tol = INTERVENTION_TOL * half
         self.correction_penalty = nonnegative_float(correction_penalty, "correction_penalty")
-        self.shield = Shield(
-            plant.model,
-            plant.dt,
-            filter=filter,
-            backup=backup,
-            certify=certify,
-            margin=margin,
-            weights=weights,
-            filter_options=filter_options,
-        )
+        self.shield = Shield(plant.model, plant.dt, **options)
+        #: The plant maps the checked action and the certified input without checking them.
+        self._unchecked_maps = isinstance(plant, UncheckedActionMaps)
         plant.attach(self.shield.backup)
         self._route = _route(env)
         self.last_result: ShieldResult | None = None
@@ -154,12 +141,17 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
 
     def step(self, action):
         plant = self.plant
+        # the agent's action: its one check and its one clip (module docstring)
         agent_action = finite_array(action, "action", shape=self._low.shape)
         agent_action = np.clip(agent_action, self._low, self._high)
-        u_nominal = plant.action_to_input(agent_action)
-        x = plant.state
-        result = self.shield.step(x, u_nominal, plant.barriers, plant.certification_barriers)
-        safe_action = np.asarray(plant.input_to_action(result.u), dtype=np.float64)
+        x, barriers, cert = plant.state, plant.barriers, plant.certification_barriers
+        if self._unchecked_maps:
+            u_nominal = plant.action_to_input_unchecked(agent_action)  # type: ignore[attr-defined]
+            result = self.shield.step_nominal_unchecked(x, u_nominal, barriers, cert)
+            safe_action = plant.input_to_action_unchecked(result.u)  # type: ignore[attr-defined]
+        else:
+            result = self.shield.step(x, plant.action_to_input(agent_action), barriers, cert)
+            safe_action = np.asarray(plant.input_to_action(result.u), dtype=np.float64)
         known = None if result.next_state is None else result.gate.next_certified  # type: ignore[union-attr]
         plant.hand_over(
             InputHandoff(result.u, safe_action, x, result.next_state, self._route, known)
@@ -206,54 +198,46 @@ def _route(env: gym.Env) -> tuple[str, ...]:
     return tuple(names)
 
 
+def _keywords() -> list[inspect.Parameter]:
+    """``FMPCShield``'s keyword arguments as parameters: ``Shield``'s options (its signature
+    after ``model`` and ``dt``), then the wrapper's own ``correction_penalty``."""
+    shield = list(inspect.signature(Shield).parameters.values())[2:]
+    own = inspect.signature(FMPCShield.__init__).parameters["correction_penalty"]
+    return [*(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in shield), own]
+
+
+_ENV = inspect.Parameter("env", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=gym.Env)
+#: What ``inspect.signature`` and ``help`` show for ``FMPCShield(env, **options)``: every keyword.
+FMPCShield.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+    [_ENV, *_keywords()], return_annotation=None
+)
+
+
 def shielded_entry_point(
     plant: Callable[..., gym.Env], name: str, module: str, doc: str
 ) -> Callable[..., FMPCShield]:
     """The entry point of a registered shielded id: ``plant(config=..., render_mode=...)``
-    inside ``FMPCShield``, the arguments after ``render_mode`` being the shield's.
+    inside ``FMPCShield``, the other keyword arguments being ``FMPCShield``'s (forwarded).
 
-    One signature serves every platform's id (``make_shielded_env`` here,
+    One signature serves every platform's id (``fmpc_shield.envs.car.ids.make_shielded_env``,
     ``fmpc_shield.envs.quadrotor.ids.make_shielded_quadrotor_env``); the function is named
     ``module.name`` so that Gymnasium's entry point string and pickling find it there.
     """
 
     def entry_point(
-        config: Mapping[str, Any] | None = None,
-        render_mode: str | None = None,
-        filter: str = "fmpc_cbf",
-        certify: bool = True,
-        correction_penalty: float = 0.0,
-        margin: float | None = None,
-        weights: str | None = None,
-        filter_options: Mapping[str, Any] | None = None,
+        config: Mapping[str, Any] | None = None, render_mode: str | None = None, **shield: Any
     ) -> FMPCShield:
-        return FMPCShield(
-            plant(config=config, render_mode=render_mode),
-            filter=filter,
-            certify=certify,
-            correction_penalty=correction_penalty,
-            margin=margin,
-            weights=weights,
-            filter_options=filter_options,
-        )
+        shield_options(shield, name, also=("config", "render_mode", "correction_penalty"))
+        return FMPCShield(plant(config=config, render_mode=render_mode), **shield)
 
     entry_point.__name__ = entry_point.__qualname__ = name
     entry_point.__module__ = module
     entry_point.__doc__ = doc
+    entry_point.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [
+            inspect.Parameter("config", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),
+            inspect.Parameter("render_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),
+            *_keywords(),
+        ]
+    )
     return entry_point
-
-
-def _ackermann_env(**kwargs: Any) -> gym.Env:
-    """``AckermannBarrierEnv(**kwargs)``, imported when first made (the envs need the wrapper
-    module, not the other way round)."""
-    from fmpc_shield.envs.car.env import AckermannBarrierEnv
-
-    return AckermannBarrierEnv(**kwargs)
-
-
-make_shielded_env = shielded_entry_point(
-    _ackermann_env,
-    "make_shielded_env",
-    __name__,
-    "Entry point of ``fmpc_shield/AckermannBarriersShielded-v0``: the env inside the shield.",
-)

@@ -34,7 +34,8 @@ from docs_site import ROOT, _bare, _need, _page, _tables
 
 from fmpc_shield.envs import AckermannBarrierEnv
 from fmpc_shield.envs.car import env as ackermann_module
-from fmpc_shield.envs.spec import SPECS, TABLES, attribute_docs
+from fmpc_shield.envs.catalog import SPECS
+from fmpc_shield.envs.spec import TABLES, attribute_docs
 from fmpc_shield.registration import ENV_ID, ENV_IDS, MAX_EPISODE_STEPS
 
 CHROMIUM = Path("/usr/bin/chromium")

@@ -3,9 +3,11 @@
 The wrapper is checked over the Ackermann car (``AckermannBarrierEnv``) and the point mass
 (``tests/plants.PointMassEnv``, action bounds ``[-2, 2]``): Gymnasium contracts, safety along
 closed loops (the barriers' own ``h``), the validation of the agent's action, the plant
-handoff, wrappers in between, the reward's correction penalty and pickling.
+handoff, wrappers in between, the reward's correction penalty, pickling, and the shield's
+keyword arguments (declared once by ``Shield``, forwarded by the wrapper and the shielded ids).
 """
 
+import inspect
 import pickle
 
 import gymnasium as gym
@@ -14,8 +16,15 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from plants import CAR, CASES, POINT, PassThrough, PointMassEnv
 
-from fmpc_shield import FMPCShield
+from fmpc_shield import ArgumentTypeError, FMPCShield, Shield
 from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.errors import ShieldBypassError
+from fmpc_shield.registration import (
+    CONSTRAINED_SHIELDED_ENV_ID,
+    QUADROTOR_SHIELDED_ENV_ID,
+    SHIELDED_ENV_ID,
+)
+from fmpc_shield.shield import SHIELD_OPTIONS
 
 cases = pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 
@@ -188,7 +197,7 @@ def test_bad_actions_are_blamed_on_action(case):
 @cases
 def test_a_wrapper_that_changes_actions_is_named(case, wrap):
     """An action wrapper between the shield and the plant makes the plant receive an action
-    nobody certified: ``TypeError`` naming the wrappers in between."""
+    nobody certified: ``ShieldBypassError`` (a ``TypeError``) naming the wrappers in between."""
     plant = case.make_env()
     low, high = _bounds(plant)
     if wrap == "rescale":
@@ -201,7 +210,7 @@ def test_a_wrapper_that_changes_actions_is_named(case, wrap):
     env = FMPCShield(gym.wrappers.TimeLimit(inner, 100))
     env.reset(seed=0)
     rng = np.random.default_rng(1)
-    with pytest.raises(TypeError, match=f"TimeLimit -> {name}"):
+    with pytest.raises(ShieldBypassError, match=f"TimeLimit -> {name}"):
         for _ in range(20):
             env.step(rng.uniform(low, high))
 
@@ -325,3 +334,78 @@ def test_bad_arguments_are_rejected():
     with pytest.raises(ValueError, match="ecbf filter has its own objective"):
         FMPCShield(AckermannBarrierEnv(), filter="ecbf", weights="paper")
     assert FMPCShield(AckermannBarrierEnv(), filter="ecbf").shield.weights is None
+
+
+# ------------------------------------------------------------------- the shield's keywords
+
+
+def _shield_of(env) -> FMPCShield:
+    while not isinstance(env, FMPCShield):
+        env = env.env
+    return env
+
+
+def test_the_keywords_are_declared_once_by_shield():
+    """``FMPCShield`` and both shielded entry points show ``Shield``'s options (after
+    ``model`` and ``dt``), with its defaults, and ``correction_penalty``."""
+    from fmpc_shield.envs.car.ids import make_shielded_env
+    from fmpc_shield.envs.quadrotor.ids import make_shielded_quadrotor_env
+
+    params = inspect.signature(Shield).parameters
+    options = list(params)[2:]
+    assert list(SHIELD_OPTIONS) == options
+    assert all(SHIELD_OPTIONS[k] == params[k].default for k in options)
+    wrapper = inspect.signature(FMPCShield).parameters
+    assert list(wrapper) == ["env", *options, "correction_penalty"]
+    assert all(wrapper[k].default == params[k].default for k in options)
+    assert all(f"``{k}``" in FMPCShield.__doc__ for k in options)  # its docs name them all
+    for entry in (make_shielded_env, make_shielded_quadrotor_env):
+        assert list(inspect.signature(entry).parameters) == [
+            "config", "render_mode", *options, "correction_penalty"
+        ]  # fmt: skip
+
+
+def test_every_keyword_reaches_the_shield_through_every_door():
+    backup = CAR.backup(margin=0.3)
+    given = {
+        "filter": "fmpc_cbf",
+        "certify": True,
+        "correction_penalty": 0.5,
+        "weights": "paper",
+        "filter_options": {"horizon": 20},
+    }
+    doors = {
+        "wrapper": lambda **kw: FMPCShield(AckermannBarrierEnv(), **kw),
+        "id": lambda **kw: _shield_of(gym.make(SHIELDED_ENV_ID, **kw)),
+        "constrained id": lambda **kw: _shield_of(gym.make(CONSTRAINED_SHIELDED_ENV_ID, **kw)),
+    }
+    for door, make in doors.items():
+        for extra in ({"margin": 0.3}, {"backup": backup}):
+            env = make(**given, **extra)
+            assert env.shield.margin == 0.3 and env.shield.weights == "paper", door
+            assert env.shield.filter.params.horizon == 20 and env.correction_penalty == 0.5
+            assert set(env._saved_kwargs) == {*SHIELD_OPTIONS, "correction_penalty"}
+        assert _shield_of(make()).shield.filter_name == "fmpc_cbf"
+    quad = _shield_of(gym.make(QUADROTOR_SHIELDED_ENV_ID, margin=0.25, certify=False))
+    assert quad.shield.margin == 0.25 and quad.shield.gatekeeper is None
+
+
+def test_an_unknown_keyword_is_named_with_the_allowed_ones():
+    allowed = ", ".join(SHIELD_OPTIONS)
+    with pytest.raises(ArgumentTypeError) as info:
+        FMPCShield(AckermannBarrierEnv(), filtr="ecbf")
+    assert str(info.value) == (
+        "FMPCShield got unknown keyword argument(s) ['filtr']; allowed: correction_penalty, "
+        + allowed
+    )
+    assert isinstance(info.value, TypeError)
+    with pytest.raises(TypeError, match=r"\['dt'\] \(dt: the environment's own, not an option\)"):
+        FMPCShield(AckermannBarrierEnv(), dt=0.1)
+    with pytest.raises(TypeError, match="takes 2 positional arguments"):
+        FMPCShield(AckermannBarrierEnv(), "ecbf")  # the options are keywords only
+    for env_id, name in [
+        (SHIELDED_ENV_ID, "make_shielded_env"),
+        (QUADROTOR_SHIELDED_ENV_ID, "make_shielded_quadrotor_env"),
+    ]:
+        with pytest.raises(TypeError, match=rf"{name} got unknown .*'confg'.*allowed: config, "):
+            gym.make(env_id, confg={"moving": 1})

@@ -1,9 +1,9 @@
 """MkDocs hooks of the fmpc-shield site: the environment tables and the bundled MathJax.
 
 * A line ``<!-- spec-table: ackermann info -->`` in a page becomes that table of
-  ``fmpc_shield.envs.spec.SPECS["ackermann"]`` (``<!-- spec-table: shield info -->``: the
-  wrapper's ``SHIELD_INFO``), inside a ``div`` naming it, which ``tests/test_docs.py`` reads
-  back from the built page and compares with the code.
+  ``fmpc_shield.envs.catalog.SPECS["ackermann"]`` (``<!-- spec-table: shield info -->``: the
+  wrapper's ``fmpc_shield.envs.spec.SHIELD_INFO``), inside a ``div`` naming it, which
+  ``tests/test_docs.py`` reads back from the built page and compares with the code.
 * The API reference reads the package as it installs: ``envs/`` and ``agents/`` are
   ``fmpc_shield.envs`` and ``fmpc_shield.agents`` (``pyproject.toml``'s ``package-dir``), a
   layout that griffe's static loader cannot see in the repository, so ``on_config`` lays the
@@ -28,7 +28,8 @@ from mkdocs.plugins import event_priority
 from mkdocs.structure.files import File, Files
 
 import fmpc_shield
-from fmpc_shield.envs.spec import SHIELD_INFO, SPECS, info_table
+from fmpc_shield.envs.catalog import SPECS
+from fmpc_shield.envs.spec import SHIELD_INFO, info_table
 
 if sys.version_info >= (3, 11):
     import tomllib

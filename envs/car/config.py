@@ -1,11 +1,11 @@
 """Configuration of the Ackermann barrier environment, validated once at construction.
 
-``EnvConfig`` holds the environment's own keys (period, episode length, reward weights, rays,
-the appear guard, rendering), ``SceneConfig`` what the scene generator draws. Together their
-fields are the keys of ``AckermannBarrierEnv.default_config()``; ``split_config`` checks a
-user's mapping against them and builds both. ``generate_scene`` (``fmpc_shield.envs.car.scenes``)
-checks the scene fields that depend on the car (the start speed and the obstacles' speed
-against its speed box).
+``EnvConfig`` holds the environment's own keys (those of every barrier environment,
+``fmpc_shield.envs.config.BarrierEnvConfig``, and the scenario), ``SceneConfig`` what the
+scene generator draws. Together their fields are the keys of
+``AckermannBarrierEnv.default_config()``; ``split_config`` checks a user's mapping against them
+and builds both. ``generate_scene`` (``fmpc_shield.envs.car.scenes``) checks the scene fields
+that depend on the car (the start speed and the obstacles' speed against its speed box).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import KeepInEllipse
 from fmpc_shield.envs import config as config_checks
 from fmpc_shield.envs.config import (
+    BarrierEnvConfig,
     ConfigFields,
     check_env_fields,
     check_scene_fields,
@@ -28,6 +29,7 @@ from fmpc_shield.envs.config import (
     pair,
     positive_pair,
 )
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["EnvConfig", "SceneConfig", "default_config", "split_config"]
 
@@ -38,47 +40,28 @@ SCENARIOS = ("random", "paper")
 def _appear_count(value: object, name: str) -> int:
     """An int ``>= 0`` (a bool refused)."""
     if isinstance(value, bool) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int, got {value!r}")
+        raise ArgumentTypeError(f"{name} must be an int, got {value!r}")
     if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
+        raise InvalidArgumentError(f"{name} must be >= 0, got {value}")
     return int(value)
 
 
 @dataclass(frozen=True)
-class EnvConfig(ConfigFields):
-    """The environment's own keys (the module docstring of ``ackermann_env`` for their use).
+class EnvConfig(BarrierEnvConfig):
+    """The environment's own keys (the module docstring of ``fmpc_shield.envs.car.env`` for
+    their use): ``BarrierEnvConfig``'s, with the car's rays, and the scenario.
 
     Attributes:
         scenario: ``"random"`` (a new scene each reset) or ``"paper"`` (the paper's scene).
-        dt: control period (s), ``> 0``.
-        terminate_on_violation: end the episode when a barrier is violated.
-        progress_weight: reward per metre of progress toward the goal, ``>= 0``.
-        success_bonus: reward on reaching the goal, ``>= 0``.
-        violation_penalty: subtracted on a violating step, ``>= 0``.
-        time_penalty: subtracted every step, ``>= 0``.
-        n_rays: range-finder rays.
-        ray_range: range cap (m), ``> 0``.
-        appear_guard: admit appearing barriers only when they keep the certificate.
-        appear_max_delay: how long (s) an appear event may be postponed, ``>= 0``.
-        render_size: frame side (pixels), ``>= 64``.
     """
 
-    scenario: str = "random"
-    dt: float = 0.05
-    terminate_on_violation: bool = True
-    progress_weight: float = 1.0
-    success_bonus: float = 50.0
-    violation_penalty: float = 50.0
-    time_penalty: float = 0.01
     n_rays: int = 16
     ray_range: float = 30.0
-    appear_guard: bool = True
-    appear_max_delay: float = 2.0
-    render_size: int = 480
+    scenario: str = "random"
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"EnvConfig.scenario must be one of {SCENARIOS}, got {self.scenario!r}"
             )
         check_env_fields(self, "EnvConfig")
@@ -136,7 +119,9 @@ class SceneConfig(ConfigFields):
         center = finite_array(self.arena_center, "SceneConfig.arena_center", shape=(2,))
         axes = finite_array(self.arena_semi_axes, "SceneConfig.arena_semi_axes", shape=(2,))
         if np.any(axes <= 0.0):
-            raise ValueError(f"SceneConfig.arena_semi_axes must be > 0, got {tuple(axes)}")
+            raise InvalidArgumentError(
+                f"SceneConfig.arena_semi_axes must be > 0, got {tuple(axes)}"
+            )
         object.__setattr__(self, "arena_center", (float(center[0]), float(center[1])))
         object.__setattr__(self, "arena_semi_axes", (float(axes[0]), float(axes[1])))
 
@@ -149,7 +134,7 @@ class SceneConfig(ConfigFields):
         }
         check_scene_fields(self, "SceneConfig", extra)
         if self.appear_time[0] <= 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"SceneConfig.appear_time low must be > 0 (barriers appear during the episode), "
                 f"got {self.appear_time}"
             )
@@ -179,7 +164,7 @@ def split_config(
         EnvConfig, SceneConfig, config, overrides, owner="AckermannBarrierEnv"
     )
     if env.scenario == "paper" and (scene.moving or scene.appear):
-        raise ValueError(
+        raise InvalidArgumentError(
             "config['scenario'] = 'paper' is the paper's fixed static scene; "
             "it cannot be combined with moving=True or appear=True"
         )

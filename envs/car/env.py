@@ -34,7 +34,7 @@ action outside ``[-1, 1]`` is clipped first):
 |              | ``2 pi k / n_rays`` from the heading (counter-clockwise)     |          |
 
 Ray ranges are exact (closed-form ray-quadric intersection,
-``fmpc_shield.envs.geometry.ray_distances``) against the current barriers: keep-out circles and
+``fmpc_shield.envs.rays.ray_distances``) against the current barriers: keep-out circles and
 ellipses (moving ones where they are now) and the arena wall; ``1`` means nothing within
 ``ray_range``, ``0`` that the car is inside a barrier.
 
@@ -63,7 +63,7 @@ minus ``time_penalty``, plus ``success_bonus`` on reaching the goal, minus
 | ``cost``              | 1.0 on a step whose path entered a barrier, else 0.0: the arc     |
 |                       | driven against the barriers during it (moving ones where they are |
 |                       | at each instant; exact for static discs, else any entry deeper    |
-|                       | than 1 mm, ``path_cost``) or the state after it (``sample_cost``) |
+|                       | than 1 mm, ``car.path``) or the state after it (``sample_cost``)  |
 | ``sample_cost``       | 1.0 on a step whose state (the sample) violates a barrier         |
 | ``min_barrier``       | smallest ``h`` over the current barriers at the state; < 0 means  |
 |                       | violated (each ``h`` in its own units, e.g. m^2 for a circle)     |
@@ -84,7 +84,7 @@ its start certified by the certificate in use), ``"paper"`` runs the paper's sce
 ``reset(options={"scene": scene})`` a given ``Scene``, checked like the paper's by
 ``check_start`` (``ValueError`` naming the rule). Moving obstacles follow ``MovingBarrier.at``;
 ``certification_barriers`` holds the capsule each one sweeps. Appearing barriers are guarded
-(``fmpc_shield.envs.events``: admitted when they clear the car by the certificate's margin,
+(``fmpc_shield.envs.car.events``: admitted when they clear the car by the certificate's margin,
 leave a certified backup circle and revoke none; else retried for ``appear_max_delay`` s, then
 dropped), or fire on schedule with ``appear_guard=False``. The certificate is the env's own
 backup circles (margin ``margin``) until a shield's ``attach(certificate)``.
@@ -92,7 +92,7 @@ backup circles (margin ``margin``) until a shield's ``attach(certificate)``.
 ## Rendering
 
 ``render_mode="rgb_array"``: ``render()`` returns a ``(render_size, render_size, 3)`` uint8
-frame drawn with matplotlib's Agg canvas (no display; ``fmpc_shield.envs.rendering``).
+frame drawn with matplotlib's Agg canvas (no display; ``fmpc_shield.envs.car.rendering``).
 ``"human"``: the same drawing in one reused pyplot window, refreshed on every step. The shield
 can set ``render_overlay = {"polytope": Polytope | None, "plan": (N+1, 2) | None}``: the
 polytope's slice at the current velocity (``A_p p <= b - A_v v``) and the plan are drawn.
@@ -110,14 +110,14 @@ from numpy.typing import ArrayLike, NDArray
 from fmpc_shield._validate import finite_array, finite_floats
 from fmpc_shield.envs.barrier_env import BarrierEnv
 from fmpc_shield.envs.car.config import default_config, split_config
+from fmpc_shield.envs.car.events import EpisodeBarriers
 from fmpc_shield.envs.car.observation import Observer
+from fmpc_shield.envs.car.path import StepArc, least_h
 from fmpc_shield.envs.car.scenes import Scene, check_start, generate_scene, paper_scene
-from fmpc_shield.envs.events import EpisodeBarriers
-from fmpc_shield.envs.path_cost import StepArc, least_h
 from fmpc_shield.models.ackermann import Ackermann
 
 if TYPE_CHECKING:
-    from fmpc_shield.envs.rendering import Frame  # matplotlib only when drawing
+    from fmpc_shield.envs.car.rendering import Frame  # matplotlib only when drawing
 
 __all__ = ["AckermannBarrierEnv"]
 
@@ -181,9 +181,7 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
         """``u = lower + (clip(a, -1, 1) + 1) / 2 * (upper - lower)``, over leading axes."""
         one = finite_floats(action, 2)
         if one is not None:  # one action: the same operations on floats (clip: no signed 0)
-            (l0, l1), (w0, w1) = self._box
-            a0, a1 = (min(max(a, -1.0), 1.0) for a in one)
-            return np.array([l0 + 0.5 * (a0 + 1.0) * w0, l1 + 0.5 * (a1 + 1.0) * w1])
+            return self._input_one(*(min(max(a, -1.0), 1.0) for a in one))
         return self._input(np.clip(finite_array(action, "action", last_dim=2), -1.0, 1.0))
 
     def input_to_action(self, u: ArrayLike) -> Array:
@@ -191,14 +189,32 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
         the box; an input outside the box maps outside ``[-1, 1]``, unclipped)."""
         one = finite_floats(u, 2)
         if one is not None:
-            (l0, l1), (w0, w1) = self._box
-            return np.array([2.0 * (one[0] - l0) / w0 - 1.0, 2.0 * (one[1] - l1) / w1 - 1.0])
+            return self._action_one(*one)
         u = finite_array(u, "u", last_dim=2)
         return 2.0 * (u - self._input_lo) / (self._input_hi - self._input_lo) - 1.0
 
+    def action_to_input_unchecked(self, action: Array) -> Array:
+        """``action_to_input`` of one float64 action, finite and inside ``[-1, 1]``, without
+        its check and clip (``fmpc_shield.interface.UncheckedActionMaps``: the shield's)."""
+        return self._input_one(*action.tolist())
+
+    def input_to_action_unchecked(self, u: Array) -> Array:
+        """``input_to_action`` of one float64 input inside the box, without its check."""
+        return self._action_one(*u.tolist())
+
+    def _input_one(self, a0: float, a1: float) -> Array:
+        """The input of one clipped action, on floats (``_input``'s operations)."""
+        (l0, l1), (w0, w1) = self._box
+        return np.array([l0 + 0.5 * (a0 + 1.0) * w0, l1 + 0.5 * (a1 + 1.0) * w1])
+
+    def _action_one(self, u0: float, u1: float) -> Array:
+        """The action of one input, on floats (``input_to_action``'s operations)."""
+        (l0, l1), (w0, w1) = self._box
+        return np.array([2.0 * (u0 - l0) / w0 - 1.0, 2.0 * (u1 - l1) / w1 - 1.0])
+
     def frame(self) -> Frame:
-        """What a rendered picture shows now (``fmpc_shield.envs.rendering.draw`` draws it)."""
-        from fmpc_shield.envs.rendering import Frame
+        """What a rendered picture shows now (``fmpc_shield.envs.car.rendering.draw`` draws it)."""
+        from fmpc_shield.envs.car.rendering import Frame
 
         fields = self._frame_fields()
         x = self._x
@@ -222,9 +238,9 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
 
     @staticmethod
     def _renderer_type() -> type:
-        from fmpc_shield.envs.rendering import SceneRenderer  # matplotlib on demand
+        from fmpc_shield.envs.car.rendering import AckermannRenderer  # matplotlib on demand
 
-        return SceneRenderer
+        return AckermannRenderer
 
     def _observation(self) -> NDArray[np.float32]:
         """The observation (module docstring table)."""

@@ -2,7 +2,7 @@
 
 ``Observer`` builds the ``Box`` of size ``8 + n_rays`` and the observation of a state (the
 table in ``fmpc_shield.envs.car.env``): speed, heading, goal distance and bearing, the
-previous action, and the exact range along each ray (``fmpc_shield.envs.geometry``).
+previous action, and the exact range along each ray (``fmpc_shield.envs.rays``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.envs.car.scenes import Scene
-from fmpc_shield.envs.geometry import ray_distances_unchecked
+from fmpc_shield.envs.rays import ray_distances_unchecked
 
 __all__ = ["Observer"]
 

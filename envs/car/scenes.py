@@ -16,7 +16,7 @@ and guarantees:
   ``docs/design/safety.md``). Starts, then whole scenes, are redrawn until this holds, a
   bounded number of times.
 
-``SceneConfig`` (``fmpc_shield.envs.scene_config``) says what is drawn; the distances come
+``SceneConfig`` (``fmpc_shield.envs.car.config``) says what is drawn; the distances come
 from ``fmpc_shield.envs.geometry``.
 
 Whether an appearing barrier may actually appear is decided by the environment at the event
@@ -51,6 +51,7 @@ from fmpc_shield.envs import scenes as common
 from fmpc_shield.envs.car.config import SceneConfig
 from fmpc_shield.envs.geometry import distance_to_ellipse, segment_distance
 from fmpc_shield.envs.scenes import Footprint
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.scenarios import paper_scenario
 
@@ -70,7 +71,7 @@ def _check_conditioning(barrier: QuadraticKeepOut | KeepInEllipse, where: str) -
     lam = np.linalg.eigvalsh(barrier.E)  # 1 / a_major^2, 1 / a_minor^2
     ratio = float(np.sqrt(lam[0] / lam[1]))
     if not ratio >= MIN_AXIS_RATIO * (1.0 - 1e-5):  # the eigenvalues' rounding
-        raise ValueError(
+        raise InvalidArgumentError(
             f"Scene: {where} has semi-axes {1.0 / np.sqrt(lam[0]):.6g} and "
             f"{1.0 / np.sqrt(lam[1]):.6g} m, a minor/major ratio of {ratio:.3g}; the backup "
             f"certificate supports ellipses with a ratio of at least {MIN_AXIS_RATIO:g} (a "
@@ -100,15 +101,17 @@ class Scene(common.SceneLayout):
 
     def __post_init__(self) -> None:
         if not isinstance(self.arena, KeepInEllipse):
-            raise TypeError(f"Scene: arena must be a KeepInEllipse, got {type(self.arena)}")
+            raise ArgumentTypeError(f"Scene: arena must be a KeepInEllipse, got {type(self.arena)}")
         static = tuple(self.static)
         for i, b in enumerate(static):
             if not isinstance(b, QuadraticKeepOut):
-                raise TypeError(f"Scene: static[{i}] must be a Circle or Ellipse, got {b!r}")
+                raise ArgumentTypeError(
+                    f"Scene: static[{i}] must be a Circle or Ellipse, got {b!r}"
+                )
         moving = tuple(self.moving)
         for i, m in enumerate(moving):
             if not isinstance(m, MovingBarrier):
-                raise TypeError(f"Scene: moving[{i}] must be a MovingBarrier, got {m!r}")
+                raise ArgumentTypeError(f"Scene: moving[{i}] must be a MovingBarrier, got {m!r}")
         events = common.appear_events(
             self.appear, "Scene", _is_keep_out, "Circle or Ellipse", _check_conditioning
         )
@@ -248,12 +251,12 @@ def generate_scene(
     max_scene_tries, max_start_tries, max_place_tries = tries
     s_lo, s_hi = model.speed_range
     if cfg.start_speed[0] < s_lo or cfg.start_speed[1] > s_hi:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"SceneConfig.start_speed must lie in the car's speed box [{s_lo}, {s_hi}], "
             f"got {cfg.start_speed}"
         )
     if cfg.moving and cfg.moving_speed_max >= s_lo:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"SceneConfig.moving_speed_max must be below the car's minimum speed {s_lo} m/s, "
             f"got {cfg.moving_speed_max}"
         )
@@ -329,7 +332,7 @@ def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> No
     x0 = scene.x0
     s_lo, s_hi = model.speed_range
     if not s_lo <= x0[3] <= s_hi:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"Scene: the start speed x0[3] must lie in the car's speed range [{s_lo}, {s_hi}] "
             f"m/s, got {x0[3]}"
         )

@@ -1,10 +1,10 @@
 """Configuration of the quadrotor barrier environment, validated once at construction.
 
-``QuadrotorEnvConfig`` holds the environment's own keys (period, reward weights, rays, the
-appear guard, rendering), ``QuadrotorSceneConfig`` what the scene generator draws. Together
-their fields are the keys of ``QuadrotorBarrierEnv.default_config()``; ``split_config`` checks
-a user's mapping against them and builds both (the same scheme as the car's
-``fmpc_shield.envs.car.config``).
+``QuadrotorEnvConfig`` holds the environment's own keys (those of every barrier environment,
+``fmpc_shield.envs.config.BarrierEnvConfig``, and the observation's scales),
+``QuadrotorSceneConfig`` what the scene generator draws. Together their fields are the keys
+of ``QuadrotorBarrierEnv.default_config()``; ``split_config`` checks a user's mapping against
+them and builds both (the same scheme as the car's ``fmpc_shield.envs.car.config``).
 """
 
 from __future__ import annotations
@@ -20,57 +20,43 @@ from fmpc_shield._validate import finite_array, positive_float
 from fmpc_shield.barriers import KeepInBox
 from fmpc_shield.envs import config as config_checks
 from fmpc_shield.envs.config import (
+    BarrierEnvConfig,
     ConfigFields,
     check_env_fields,
     check_scene_fields,
     fraction,
     positive_pair,
 )
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["QuadrotorEnvConfig", "QuadrotorSceneConfig", "default_config", "split_config"]
 
 
 def _count(value: object, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, Integral) or value < 0:
-        raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        raise InvalidArgumentError(f"{name} must be an int >= 0, got {value!r}")
     return int(value)
 
 
 @dataclass(frozen=True)
-class QuadrotorEnvConfig(ConfigFields):
-    """The environment's own keys (the module docstring of ``quadrotor_env`` for their use).
+class QuadrotorEnvConfig(BarrierEnvConfig):
+    """The environment's own keys (the module docstring of ``fmpc_shield.envs.quadrotor.env``
+    for their use): ``BarrierEnvConfig``'s, with the quadrotor's rays, and the scales of the
+    goal and the speed in the observation.
 
     Attributes:
         dt: control period (s), ``> 0``; the certificate (braking to hover) is built for it.
-        terminate_on_violation: end the episode when a barrier is violated.
-        progress_weight: reward per metre of progress toward the goal, ``>= 0``.
-        success_bonus: reward on reaching the goal, ``>= 0``.
-        violation_penalty: subtracted on a violating step, ``>= 0``.
-        time_penalty: subtracted every step, ``>= 0``.
+        n_rays: range-finder rays, spread over the sphere (a Fibonacci lattice).
         goal_scale: the goal's distance (m) at which its observed direction saturates
             (the goal vector is clipped to this length and divided by it), ``> 0``: a goal
             nearer than it is seen in proportion, so the policy can tell 1 m from 3 m.
-        n_rays: range-finder rays, spread over the sphere (a Fibonacci lattice).
-        ray_range: range cap (m), ``> 0``.
         speed_scale: the speed (m/s) that maps to 1 in the observation, ``> 0``.
-        appear_guard: admit appearing barriers only when they keep the certificate.
-        appear_max_delay: how long (s) an appear event may be postponed, ``>= 0``.
-        render_size: frame side (pixels), ``>= 64``.
     """
 
-    dt: float = 0.05
-    terminate_on_violation: bool = True
-    progress_weight: float = 1.0
-    success_bonus: float = 50.0
-    violation_penalty: float = 50.0
-    time_penalty: float = 0.01
-    goal_scale: float = 5.0
     n_rays: int = 32
     ray_range: float = 20.0
+    goal_scale: float = 5.0
     speed_scale: float = 10.0
-    appear_guard: bool = True
-    appear_max_delay: float = 2.0
-    render_size: int = 480
 
     def __post_init__(self) -> None:
         extra = {"speed_scale": positive_float, "goal_scale": positive_float}
@@ -129,7 +115,7 @@ class QuadrotorSceneConfig(ConfigFields):
         lo = finite_array(self.arena_lower, f"{owner}.arena_lower", shape=(3,))
         hi = finite_array(self.arena_upper, f"{owner}.arena_upper", shape=(3,))
         if np.any(lo >= hi):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"{owner}.arena_upper must be above arena_lower on every axis, got "
                 f"{tuple(lo)} and {tuple(hi)}"
             )

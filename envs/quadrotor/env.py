@@ -35,7 +35,7 @@ bit for bit (``fmpc_shield.interface.InputSlot``).
 | 10, 11, 12     | previous applied action (zeros after reset)                       | [-1, 1] |
 | 13 .. 13+n-1   | range along ray ``k`` / ``ray_range`` (``ray_directions``)        | [0, 1]  |
 
-The rays, a world-frame Fibonacci lattice, are exact (``quadrotor_observation``) against the
+The rays, a world-frame Fibonacci lattice, are exact (``fmpc_shield.envs.rays``) against the
 current barriers (moving ones where they are now, the arena's faces): ``1`` means nothing
 within ``ray_range``, ``0`` that the quadrotor is inside a barrier.
 
@@ -59,7 +59,7 @@ minus ``time_penalty``, plus ``success_bonus`` on reaching the goal, minus
 | key                   | meaning                                                           |
 |-----------------------|-------------------------------------------------------------------|
 | ``cost``              | 1.0 on a violating step: its path entered a barrier (deeper than  |
-|                       | 1 mm surely, ``quadrotor_path``) or ``sample_cost``, else 0.0     |
+|                       | 1 mm surely, ``quadrotor.path``) or ``sample_cost``, else 0.0     |
 | ``sample_cost``       | 1.0 on a step whose state violates a barrier or the envelope      |
 | ``min_barrier``       | smallest ``h`` over the current barriers at the state; < 0 means  |
 |                       | violated (each ``h`` in its own units, e.g. m^2 for a sphere)     |
@@ -178,8 +178,17 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
         outside the box maps outside ``[-1, 1]``, unclipped)."""
         return finite_array(u, "u", last_dim=3) / self._input_hi
 
+    def action_to_input_unchecked(self, action: Array) -> Array:
+        """``action_to_input`` of one float64 action, finite and inside ``[-1, 1]``, without
+        its check and clip (``fmpc_shield.interface.UncheckedActionMaps``: the shield's)."""
+        return self._input(action)
+
+    def input_to_action_unchecked(self, u: Array) -> Array:
+        """``input_to_action`` of one float64 input inside the box, without its check."""
+        return u / self._input_hi
+
     def frame(self) -> QuadrotorFrame:
-        """What a rendered picture shows now (``quadrotor_rendering.draw_views`` draws it)."""
+        """What a rendered picture shows now (``quadrotor.rendering.draw_views`` draws it)."""
         from fmpc_shield.envs.quadrotor.rendering import QuadrotorFrame
 
         fields = self._frame_fields()

@@ -1,10 +1,10 @@
-"""The barriers of a quadrotor episode over time: ``EpisodeBarriers`` in three dimensions.
+"""The barriers of a quadrotor episode over time: ``BarrierTimeline`` in three dimensions.
 
-The rules are the car's (``fmpc_shield.envs.events``): moving barriers where they are now and
-certified by the capsules they sweep; a due appearing barrier, with the guard on, admitted
-only when it clears the quadrotor by the certificate's margin, leaves a certified backup
-option and revokes none (else retried for ``max_delay`` s, then dropped); every ``advance``
-that ends uncertified counted. Two pieces are the quadrotor's: the path check
+The rules are the shared ones (``fmpc_shield.envs.events``): moving barriers where they are
+now and certified by the capsules they sweep; a due appearing barrier, with the guard on,
+admitted only when it clears the quadrotor by the certificate's margin, leaves a certified
+backup option and revokes none (else retried for ``max_delay`` s, then dropped); every
+``advance`` that ends uncertified counted. Two pieces are the quadrotor's: the path check
 (``fmpc_shield.envs.quadrotor.path.QuadrotorPathBarriers``) and the clearance of a barrier from
 the position ``x[:3]`` (``clearance_3d``, one ``barrier_capability``).
 """
@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier, QuadraticKeepOut, Sphere
 from fmpc_shield.barriers.dispatch import barrier_capability
-from fmpc_shield.envs.events import EpisodeBarriers
+from fmpc_shield.envs.events import BarrierTimeline
 from fmpc_shield.envs.quadrotor.path import QuadrotorPathBarriers
 from fmpc_shield.envs.quadrotor.scenes import QuadrotorScene
 
@@ -46,9 +46,9 @@ def _(barrier: QuadraticKeepOut, p: Array) -> float:
     return a_min * (rho - 1.0)
 
 
-class QuadrotorEpisodeBarriers(EpisodeBarriers):
+class QuadrotorEpisodeBarriers(BarrierTimeline):
     """The barriers of one quadrotor episode on ``scene`` over time (module docstring; the
-    arguments, attributes and ``advance`` are ``EpisodeBarriers``')."""
+    arguments, attributes and ``advance`` are ``BarrierTimeline``'s)."""
 
     scene: QuadrotorScene  # type: ignore[assignment]
     path: QuadrotorPathBarriers  # type: ignore[assignment]

@@ -26,7 +26,7 @@ path within ``SPACING / 2 + TUBE = DEPTH`` of one. The depth inside a barrier (t
 its safe side) is 1-Lipschitz in the point, so a path point deeper than ``DEPTH`` puts a sample
 inside (``h < 0``). Moving barriers: the relative path ``r(t) = p(t) - (c(t) - c(0))`` against
 the base, sampled with the speed bound ``V_k + max_speed``, as the car's
-``fmpc_shield.envs.path_cost`` does.
+``fmpc_shield.envs.car.path`` does.
 
 With ``DEPTH = 1 mm``: **every step whose path goes deeper than 1 mm into a barrier is flagged;
 every flagged step has a point of its path inside one (exactly when the step is unclipped,
@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 from fmpc_shield.barriers import Barrier, KeepInBox, MovingBarrier, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.envs.geometry import point_segment_distance
-from fmpc_shield.envs.path_cost import FiledBarriers
+from fmpc_shield.envs.path import FiledBarriers
 from fmpc_shield.models.quadrotor import Quadrotor
 
 __all__ = ["DEPTH", "SPACING", "TUBE", "FlightPath", "Pieces", "QuadrotorPathBarriers"]

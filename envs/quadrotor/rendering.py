@@ -8,9 +8,9 @@ matrix is ``P E^-1 P^T`` (``P`` picks the view's two axes), a capsule to the cap
 projected segment, the arena box to a rectangle (one dispatch, ``view_patch``). The shield's
 safe-set polytope ``A z <= b`` over ``z = (p, v, a)`` is sliced through the current flat state:
 its rows on the position at the current ``v, a`` and at the current coordinate off the view
-(the altitude from above, ``y`` from the side). ``QuadrotorRenderer`` is the car's
-``SceneRenderer`` (one figure: Agg for ``"rgb_array"``, one reused pyplot window for
-``"human"``, with its warning when there is no display) drawing these views.
+(the altitude from above, ``y`` from the side). ``QuadrotorRenderer`` is the shared
+``fmpc_shield.envs.rendering.SceneRenderer`` (one figure: Agg for ``"rgb_array"``, one reused
+pyplot window for ``"human"``, with its warning when there is no display) drawing these views.
 """
 
 from __future__ import annotations
@@ -221,8 +221,8 @@ def draw_views(figure: Figure, frame: QuadrotorFrame) -> None:
 
 
 class QuadrotorRenderer(SceneRenderer):
-    """The car's ``SceneRenderer`` (figure, modes, the no-display warning) drawing
-    ``draw_views`` (its ``render`` returns the same pixels or None)."""
+    """The shared ``SceneRenderer`` (figure, modes, the no-display warning) drawing
+    ``draw_views`` (its ``render`` returns the pixels or None)."""
 
     def _draw(self, figure: Figure, frame: QuadrotorFrame) -> None:
         draw_views(figure, frame)

@@ -44,6 +44,7 @@ from fmpc_shield.certificates.backup import BackupPolicy
 from fmpc_shield.envs import scenes as common
 from fmpc_shield.envs.quadrotor.config import QuadrotorSceneConfig
 from fmpc_shield.envs.scenes import Footprint
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.quadrotor import Quadrotor
 
 __all__ = [
@@ -83,18 +84,20 @@ class QuadrotorScene(common.SceneLayout):
 
     def __post_init__(self) -> None:
         if not isinstance(self.arena, KeepInBox) or self.arena.lower.shape != (3,):
-            raise TypeError(f"QuadrotorScene: arena must be a 3-D KeepInBox, got {self.arena!r}")
+            raise ArgumentTypeError(
+                f"QuadrotorScene: arena must be a 3-D KeepInBox, got {self.arena!r}"
+            )
         static = tuple(self.static)
         for i, b in enumerate(static):
             if not _is_3d_keep_out(b):
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"QuadrotorScene: static[{i}] must be a Sphere or Ellipsoid (a 3-D "
                     f"QuadraticKeepOut), got {b!r}"
                 )
         moving = tuple(self.moving)
         for i, m in enumerate(moving):
             if not isinstance(m, MovingBarrier) or not _is_3d_keep_out(m.base):
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"QuadrotorScene: moving[{i}] must be a MovingBarrier with a 3-D base, "
                     f"got {m!r}"
                 )
@@ -315,7 +318,7 @@ def check_quadrotor_start(
     """
     x0 = scene.x0
     if not flight_envelope(model, x0):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"QuadrotorScene: the start must lie in the flight envelope (thrust x0[8] in "
             f"{model.thrust_range} m/s^2, tilt at most {model.tilt_max:.6g} rad), got thrust "
             f"{x0[8]:.6g} and attitude (alpha, beta) = ({x0[6]:.6g}, {x0[7]:.6g})"

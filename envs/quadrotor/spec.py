@@ -1,8 +1,8 @@
 """What the quadrotor environment promises, as data (``fmpc_shield.envs.spec``'s ``EnvSpec``).
 
-``QUADROTOR`` is ``SPECS["quadrotor"]``: the tables of ``docs/envs/quadrotor.md``, which
-``tests/test_docs.py`` holds to ``QuadrotorBarrierEnv``'s behaviour (and
-``tests/envs/quadrotor/test_quadrotor_env.py`` its reward and episode end).
+``QUADROTOR`` is ``SPECS["quadrotor"]`` (``fmpc_shield.envs.catalog``): the tables of
+``docs/envs/quadrotor.md``, which ``tests/test_docs.py`` holds to ``QuadrotorBarrierEnv``'s
+behaviour (and ``tests/envs/quadrotor/test_quadrotor_env.py`` its reward and episode end).
 """
 
 from __future__ import annotations

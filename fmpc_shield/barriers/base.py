@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array, positive_float
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "Barrier",
@@ -50,7 +51,7 @@ def _ellipse_matrix(semi_axes: Array, angle: float) -> Array:
 def _semi_axes(value: ArrayLike, owner: str) -> Array:
     axes = finite_array(value, f"{owner}: semi_axes", shape=(2,))
     if np.any(axes <= 0.0):
-        raise ValueError(f"{owner}: semi_axes must be > 0, got {axes}")
+        raise InvalidArgumentError(f"{owner}: semi_axes must be > 0, got {axes}")
     return axes
 
 
@@ -158,7 +159,9 @@ class Capsule(Barrier):
     def __post_init__(self) -> None:
         start = finite_array(self.start, "Capsule: start")
         if start.ndim != 1 or start.size < 2:
-            raise ValueError(f"Capsule: start must have shape (d,) with d >= 2, got {start.shape}")
+            raise InvalidArgumentError(
+                f"Capsule: start must have shape (d,) with d >= 2, got {start.shape}"
+            )
         object.__setattr__(self, "start", start)
         object.__setattr__(self, "end", finite_array(self.end, "Capsule: end", shape=start.shape))
         object.__setattr__(self, "radius", positive_float(self.radius, "Capsule: radius"))
@@ -214,7 +217,9 @@ class KeepOut(Barrier):
     def __post_init__(self) -> None:
         for attr in ("h_fn", "grad_fn", "hess_fn"):
             if not callable(getattr(self, attr)):
-                raise TypeError(f"KeepOut: {attr} must be callable, got {getattr(self, attr)!r}")
+                raise ArgumentTypeError(
+                    f"KeepOut: {attr} must be callable, got {getattr(self, attr)!r}"
+                )
 
     def _map(self, fn: Callable[[Array], object], z: ArrayLike, tail: tuple[int, ...]) -> Array:
         z = np.asarray(z, float)
@@ -250,17 +255,21 @@ class KeepInEllipsoid(Barrier):
     def __post_init__(self) -> None:
         W = finite_array(self.W, "KeepInEllipsoid: W")
         if W.ndim != 2 or W.shape[0] != W.shape[1]:
-            raise ValueError(f"KeepInEllipsoid: W must be a square matrix, got shape {W.shape}")
+            raise InvalidArgumentError(
+                f"KeepInEllipsoid: W must be a square matrix, got shape {W.shape}"
+            )
         if not np.allclose(W, W.T, rtol=1e-10, atol=1e-12):
-            raise ValueError("KeepInEllipsoid: W must be symmetric")
+            raise InvalidArgumentError("KeepInEllipsoid: W must be symmetric")
         eig = np.linalg.eigvalsh(W)
         if eig[0] < -1e-10 * max(1.0, eig[-1]):
-            raise ValueError(
+            raise InvalidArgumentError(
                 "KeepInEllipsoid: W must be positive semi-definite, "
                 f"smallest eigenvalue {eig[0]:.3g}"
             )
         if eig[-1] <= 0.0:
-            raise ValueError("KeepInEllipsoid: W must not be zero (it would constrain nothing)")
+            raise InvalidArgumentError(
+                "KeepInEllipsoid: W must not be zero (it would constrain nothing)"
+            )
         p = finite_array(self.p, "KeepInEllipsoid: p", shape=(W.shape[0],))
         object.__setattr__(self, "W", 0.5 * (W + W.T))
         object.__setattr__(self, "p", p)
@@ -268,11 +277,39 @@ class KeepInEllipsoid(Barrier):
     def ellipsoid(self, n: int) -> tuple[Array, Array]:
         """``(W, p)`` in a flat space of dimension ``n``."""
         if n != self.W.shape[0]:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"KeepInEllipsoid: W is {self.W.shape[0]}x{self.W.shape[0]} but the flat state "
                 f"has dimension {n}"
             )
         return self.W, self.p
+
+    def position_block(self, flat_dim: int, dim: int, who: str) -> tuple[Array, Array]:
+        """``(p[:dim], W[:dim, :dim])``, the ellipsoid on the position, for a consumer that
+        handles keep-in sets of the position only (the backup certificates).
+
+        Args:
+            flat_dim: the model's flat dimension, which ``W`` must have.
+            dim: the position's dimension (the leading entries of ``z``).
+            who: the consumer and the barrier's place, for errors (``"BackupCircles cannot
+                certify barriers[3]"``).
+
+        Raises:
+            InvalidArgumentError: ``W`` is not ``flat_dim x flat_dim``.
+            ArgumentTypeError: ``W`` couples ``z[dim:]`` (its rows and columns beyond the
+                position must be zero).
+        """
+        W = self.W
+        if W.shape != (flat_dim, flat_dim):
+            raise InvalidArgumentError(
+                f"{who} (KeepInEllipsoid): W must be {flat_dim}x{flat_dim} for this model's "
+                f"flat state, got {W.shape}"
+            )
+        if np.any(W[dim:, :] != 0.0) or np.any(W[:, dim:] != 0.0):
+            raise ArgumentTypeError(
+                f"{who} (KeepInEllipsoid): W couples z[{dim}:], the velocity and higher "
+                "derivatives (its rows/columns beyond the position must be zero)"
+            )
+        return self.p[:dim], W[:dim, :dim]
 
     def h(self, z: ArrayLike) -> Array:
         z = np.asarray(z, float)

@@ -7,6 +7,7 @@ from functools import lru_cache
 
 from fmpc_shield.barriers.base import Barrier
 from fmpc_shield.barriers.moving import MovingBarrier
+from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["barrier_tuple"]
 
@@ -31,17 +32,19 @@ def barrier_tuple(
         isinstance(barriers, (Barrier, MovingBarrier, str, bytes))
         or not isinstance(barriers, Sequence)
     ):
-        raise TypeError(f"{name} must be a sequence of Barrier, got {type(barriers).__name__}")
+        raise ArgumentTypeError(
+            f"{name} must be a sequence of Barrier, got {type(barriers).__name__}"
+        )
     for i, b in enumerate(barriers):
         kind = _kind(type(b))
         if kind == "barrier" or (kind == "moving" and allow_moving):
             continue
         if kind == "moving":
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"{name}[{i}] is a MovingBarrier: pass .at(t), where it is now, to a filter, "
                 "and the region it can occupy, its envelope(), to a certificate"
             )
-        raise TypeError(f"{name}[{i}] must be a Barrier, got {type(b).__name__}")
+        raise ArgumentTypeError(f"{name}[{i}] must be a Barrier, got {type(b).__name__}")
     return tuple(barriers)
 
 

@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "EllipseFrames",
@@ -111,12 +112,12 @@ def check_axes(lam_lo: float, lam_hi: float, what: str) -> None:
         ValueError: positive definite but thinner than ``MIN_EIGENVALUE_RATIO``.
     """
     if not (lam_hi > 0.0 and lam_lo > 0.0):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"{what}: its planar shape matrix is not positive definite (eigenvalues "
             f"{lam_lo:.3g}, {lam_hi:.3g}), so the region is unbounded"
         )
     if not lam_lo > MIN_EIGENVALUE_RATIO * lam_hi:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{what}: its minor/major semi-axis ratio {math.sqrt(lam_lo / lam_hi):.3g} is below "
             f"{math.sqrt(MIN_EIGENVALUE_RATIO):g}, the thinnest ellipse the backup certificate's "
             "distance bounds support"

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_float, real_float
 from fmpc_shield.barriers.base import Capsule, QuadraticKeepOut
+from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["MovingBarrier"]
 
@@ -38,7 +39,7 @@ class MovingBarrier:
 
     def __post_init__(self) -> None:
         if not isinstance(self.base, QuadraticKeepOut):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "MovingBarrier: base must be a Circle or Ellipse (or any QuadraticKeepOut: a "
                 f"Sphere, an Ellipsoid), got {type(self.base).__name__}"
             )

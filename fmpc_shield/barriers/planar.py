@@ -18,6 +18,7 @@ from fmpc_shield.barriers.base import (
     _embed,
     _semi_axes,
 )
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["Circle", "Ellipse", "KeepInEllipse"]
 
@@ -111,7 +112,9 @@ class KeepInEllipse(KeepInEllipsoid):
 
     def ellipsoid(self, n: int) -> tuple[Array, Array]:
         if n < 2:
-            raise ValueError(f"KeepInEllipse needs a flat state of dimension >= 2, got {n}")
+            raise InvalidArgumentError(
+                f"KeepInEllipse needs a flat state of dimension >= 2, got {n}"
+            )
         W = np.zeros((n, n))
         W[:2, :2] = self.W
         p = np.zeros(n)

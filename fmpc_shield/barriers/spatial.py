@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers.base import Barrier, QuadraticKeepOut, _ball
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["Ellipsoid", "KeepInBox", "Sphere", "rotation_zyx"]
 
@@ -89,10 +90,10 @@ class Ellipsoid(QuadraticKeepOut):
         object.__setattr__(self, "center", _point3(self.center, "Ellipsoid: center"))
         axes = _point3(self.semi_axes, "Ellipsoid: semi_axes")
         if np.any(axes <= 0.0):
-            raise ValueError(f"Ellipsoid: semi_axes must be > 0, got {axes}")
+            raise InvalidArgumentError(f"Ellipsoid: semi_axes must be > 0, got {axes}")
         R = finite_array(self.rotation, "Ellipsoid: rotation", shape=(3, 3))
         if np.abs(R.T @ R - np.eye(3)).max() > _ORTHONORMAL_TOL or np.linalg.det(R) <= 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 "Ellipsoid: rotation must be a rotation matrix (orthonormal, determinant +1)"
             )
         object.__setattr__(self, "semi_axes", axes)
@@ -126,10 +127,12 @@ class KeepInBox(Barrier):
     def __post_init__(self) -> None:
         lo = finite_array(self.lower, "KeepInBox: lower")
         if lo.ndim != 1 or lo.size < 1:
-            raise ValueError(f"KeepInBox: lower must have shape (d,), got {lo.shape}")
+            raise InvalidArgumentError(f"KeepInBox: lower must have shape (d,), got {lo.shape}")
         hi = finite_array(self.upper, "KeepInBox: upper", shape=lo.shape)
         if np.any(lo >= hi):
-            raise ValueError(f"KeepInBox: lower must be < upper on every axis, got {lo}, {hi}")
+            raise InvalidArgumentError(
+                f"KeepInBox: lower must be < upper on every axis, got {lo}, {hi}"
+            )
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
 
@@ -158,7 +161,7 @@ class KeepInBox(Barrier):
         ``p_i <= upper_i`` then ``-p_i <= -lower_i``, shapes ``(2 d, n)`` and ``(2 d,)``."""
         d = self.lower.shape[0]
         if n < d:
-            raise ValueError(f"KeepInBox needs a flat state of dimension >= {d}, got {n}")
+            raise InvalidArgumentError(f"KeepInBox needs a flat state of dimension >= {d}, got {n}")
         A = np.zeros((2 * d, n))
         A[:d, :d] = np.eye(d)
         A[d:, :d] = -np.eye(d)

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem
 
 __all__ = [
@@ -99,9 +100,11 @@ class PeriodicBackupPolicy(BackupPolicy, Protocol):
 def check_option(option: object, num_options: int) -> int:
     """``option`` checked to be an integer in ``[0, num_options)`` (``command``'s argument)."""
     if isinstance(option, bool) or not isinstance(option, (int, np.integer)):
-        raise TypeError(f"option must be an integer, got {type(option).__name__} {option!r}")
+        raise ArgumentTypeError(
+            f"option must be an integer, got {type(option).__name__} {option!r}"
+        )
     if not 0 <= option < num_options:
-        raise ValueError(f"option must be in [0, {num_options}), got {option}")
+        raise InvalidArgumentError(f"option must be in [0, {num_options}), got {option}")
     return int(option)
 
 
@@ -113,7 +116,7 @@ def default_backup(model: FlatSystem, *, dt: float, margin: float = 0.2) -> Back
     Raises:
         TypeError: the model's type has no default (pass a ``BackupPolicy`` explicitly).
     """
-    raise TypeError(
+    raise ArgumentTypeError(
         f"no default backup policy for a {type(model).__name__} model: pass backup=... "
         "(a BackupPolicy), or register one with fmpc_shield.certificates.backup.default_backup"
         ".register"
@@ -126,6 +129,7 @@ def default_clearance(model: FlatSystem, margin: float) -> float:
     given its certificate's ``margin`` (``fmpc_shield.qp.params.MPCParams.clearance``).
 
     0 (the paper's filter) unless the type registers more: the car's and the point mass's
-    results were measured so, their gatekeepers keeping up with plans that touch the barriers.
+    gatekeepers keep up with plans that touch the barriers, a quadrotor's braking does not
+    (``docs/shield.md``, "The guarantee", and ``docs/results/quadrotor.md`` for the runs).
     """
     return 0.0

@@ -54,6 +54,7 @@ from fmpc_shield.barriers import (
 )
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["Scene3D", "box_clearance", "compile_scene"]
 
@@ -87,7 +88,9 @@ class _Parts:
     def add(self, kind: str, where: str, *data: Array | float) -> None:
         d = np.shape(data[0])[0]
         if d > DIM:
-            raise ValueError(f"{where}: a position barrier of dimension {d} in a 3-D scene")
+            raise InvalidArgumentError(
+                f"{where}: a position barrier of dimension {d} in a 3-D scene"
+            )
         self.rows.setdefault((kind, d), []).append(data)
 
 
@@ -124,23 +127,14 @@ def _(barrier: KeepInEllipse, parts: _Parts, where: str) -> None:
 
 @_add_barrier.register(KeepInEllipsoid)
 def _(barrier: KeepInEllipsoid, parts: _Parts, where: str) -> None:
-    W, n = barrier.W, parts.flat_dim
-    if W.shape != (n, n):
-        raise ValueError(
-            f"{where} (KeepInEllipsoid): W must be {n}x{n} for this model's flat state, "
-            f"got {W.shape}"
+    who = f"3-D box clearance cannot certify {where}"
+    center, E = barrier.position_block(parts.flat_dim, DIM, who)
+    if np.linalg.eigvalsh(E)[0] <= 0.0:
+        raise ArgumentTypeError(
+            f"{who} (KeepInEllipsoid): its position block is singular (an unbounded keep-in "
+            "set; use a KeepInEllipse for a cylinder)"
         )
-    if np.any(W[DIM:, :] != 0.0) or np.any(W[:, DIM:] != 0.0):
-        raise TypeError(
-            f"3-D box clearance cannot certify {where} (KeepInEllipsoid): W couples z[3:] "
-            "(its rows/columns beyond the position must be zero)"
-        )
-    if np.linalg.eigvalsh(W[:DIM, :DIM])[0] <= 0.0:
-        raise TypeError(
-            f"3-D box clearance cannot certify {where} (KeepInEllipsoid): its position block "
-            "is singular (an unbounded keep-in set; use a KeepInEllipse for a cylinder)"
-        )
-    _add_keep_in_ellipsoid(barrier.p[:DIM], W[:DIM, :DIM], parts, where)
+    _add_keep_in_ellipsoid(center, E, parts, where)
 
 
 def _compile(barriers: Sequence[Barrier], flat_dim: int) -> Scene3D:

@@ -61,6 +61,7 @@ from fmpc_shield.barriers.ellipse_distance import (
     ellipse_row,
 )
 from fmpc_shield.certificates.backup import BackupPolicy, check_option, default_backup
+from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.models.double_integrator import DoubleIntegrator
 
 __all__ = ["BrakingBackup"]
@@ -149,19 +150,9 @@ def _(barrier: KeepInEllipse, lo: Array, hi: Array, flat_dim: int, where: str) -
 
 @_box_clearance.register(KeepInEllipsoid)
 def _(barrier: KeepInEllipsoid, lo: Array, hi: Array, flat_dim: int, where: str) -> Array:
-    W, n = barrier.W, flat_dim
-    if W.shape != (n, n):
-        raise ValueError(
-            f"{where} (KeepInEllipsoid): W must be {n}x{n} for this model's flat state, "
-            f"got {W.shape}"
-        )
-    if np.any(W[2:, :] != 0.0) or np.any(W[:, 2:] != 0.0):
-        raise TypeError(
-            f"BrakingBackup cannot certify {where} (KeepInEllipsoid): W couples the velocity "
-            "z[2:] (its rows/columns beyond the position must be zero)"
-        )
-    what = f"BrakingBackup cannot certify {where} (KeepInEllipsoid)"
-    return _keep_in_depth(barrier.p[:2], W[:2, :2], lo, hi, what)
+    what = f"BrakingBackup cannot certify {where}"
+    center, E = barrier.position_block(flat_dim, 2, what)  # the speed is not the position
+    return _keep_in_depth(center, E, lo, hi, f"{what} (KeepInEllipsoid)")
 
 
 @dataclass(frozen=True)
@@ -188,7 +179,7 @@ class BrakingBackup:
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, DoubleIntegrator):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"BrakingBackup: model must be a DoubleIntegrator, got {type(self.model).__name__}"
             )
         object.__setattr__(self, "dt", positive_float(self.dt, "BrakingBackup: dt"))

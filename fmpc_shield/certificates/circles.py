@@ -74,6 +74,7 @@ from fmpc_shield.barriers.ellipse_distance import (
     ellipse_axes,
 )
 from fmpc_shield.certificates.backup import BackupPolicy, check_option, default_backup
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
 __all__ = ["BackupCircles"]
@@ -111,7 +112,7 @@ def _rows(flat: list[float], width: int) -> Array:
 
 def _planar(barrier: Barrier, points: Array, i: int) -> None:
     if points.shape[-1] != 2:
-        raise TypeError(
+        raise ArgumentTypeError(
             f"BackupCircles cannot certify barriers[{i}] ({type(barrier).__name__}): it lives in "
             f"{points.shape[-1]} dimensions and the backup circles are planar"
         )
@@ -146,19 +147,11 @@ def _(barrier: KeepInEllipse, parts: _Parts, i: int) -> None:
 
 @_add_barrier.register(KeepInEllipsoid)
 def _(barrier: KeepInEllipsoid, parts: _Parts, i: int) -> None:
-    W, n = barrier.W, parts.flat_dim
-    if W.shape != (n, n):
-        raise ValueError(
-            f"barriers[{i}] (KeepInEllipsoid): W must be {n}x{n} for this model's flat state, "
-            f"got {W.shape}"
-        )
-    if np.any(W[2:, :] != 0.0) or np.any(W[:, 2:] != 0.0):
-        raise TypeError(
-            f"BackupCircles cannot certify barriers[{i}] (KeepInEllipsoid): W couples the "
-            "velocity z[2:] (its rows/columns beyond the position must be zero), and the speed "
-            "is not fixed along a backup circle"
-        )
-    parts.ellipse(barrier.p[:2], W[:2, :2], True, i, barrier)
+    # the speed is not fixed along a backup circle: only keep-in sets of the position qualify
+    center, E = barrier.position_block(
+        parts.flat_dim, 2, f"BackupCircles cannot certify barriers[{i}]"
+    )
+    parts.ellipse(center, E, True, i, barrier)
 
 
 def _compile(barriers: tuple[Barrier, ...], flat_dim: int) -> _Parts:
@@ -286,13 +279,13 @@ class BackupCircles:
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, Ackermann):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"BackupCircles: model must be an Ackermann car, got {type(self.model).__name__}"
             )
         object.__setattr__(self, "margin", nonnegative_float(self.margin, "BackupCircles: margin"))
         k_lo, k_hi = self.model.curvature_range
         if k_lo == 0.0 or k_hi == 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 "BackupCircles: the model's curvature bounds must both be nonzero (a zero "
                 f"curvature flies a straight line, not a circle), got {self.model.curvature_range}"
             )

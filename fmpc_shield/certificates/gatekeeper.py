@@ -29,6 +29,7 @@ from fmpc_shield._validate import all_finite, finite_array, nonnegative_float, p
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import BackupPolicy, PeriodicBackupPolicy
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem
 
 __all__ = ["GateResult", "Gatekeeper", "check_margin"]
@@ -78,7 +79,7 @@ def check_margin(backup: BackupPolicy, dt: float) -> float:
     """
     name = type(backup).__name__
     if isinstance(backup, PeriodicBackupPolicy) and backup.dt != dt:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"{name} is built for inputs held dt={backup.dt} s, but the control period is "
             f"dt={dt} s: build it with dt={dt}"
         )
@@ -92,7 +93,7 @@ def check_margin(backup: BackupPolicy, dt: float) -> float:
         lo, hi = (mid, hi) if backup.step_deviation(mid) * _ROUNDING <= margin else (lo, mid)
     least = _shown(bound, math.ceil)
     longest = f"dt <= {_shown(lo, math.floor):g} s" if lo > 0.0 else "no dt > 0"
-    raise ValueError(
+    raise InvalidArgumentError(
         f"margin={margin} m is below {least:g} m, the most the path of one step of dt={dt} s "
         f"can stray from the certified backups ({name}.step_deviation(dt)): the guarantee "
         f"between samples needs margin >= step_deviation(dt) (docs/design/safety.md, "
@@ -139,15 +140,19 @@ class Gatekeeper:
 
     def __init__(self, model: FlatSystem, backup: BackupPolicy, dt: float) -> None:
         if not isinstance(model, FlatSystem):
-            raise TypeError(f"Gatekeeper: model must be a FlatSystem, got {type(model).__name__}")
+            raise ArgumentTypeError(
+                f"Gatekeeper: model must be a FlatSystem, got {type(model).__name__}"
+            )
         if not isinstance(backup, BackupPolicy):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Gatekeeper: backup must implement BackupPolicy (num_options, margin, "
                 f"clearance, certify, best_option, command), got {type(backup).__name__}"
             )
         n = backup.num_options
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"Gatekeeper: backup.num_options must be an int >= 1, got {n!r}")
+            raise InvalidArgumentError(
+                f"Gatekeeper: backup.num_options must be an int >= 1, got {n!r}"
+            )
         self._model = model
         self._backup = backup
         self._num_options = int(n)
@@ -183,7 +188,7 @@ class Gatekeeper:
         k = len(states)
         best = clr.max(axis=1).tolist() if clr.shape == (k, self._num_options) else [math.nan]
         if any(math.isnan(b) for b in best):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"backup.clearance must return {self._num_options} values per state, none NaN, "
                 f"got {clr!r}"
             )

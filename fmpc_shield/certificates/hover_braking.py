@@ -54,6 +54,7 @@ from fmpc_shield.certificates.backup import (
     default_clearance,
 )
 from fmpc_shield.certificates.box_clearance import box_clearance, compile_scene
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.models.quadrotor_limits import accel_box
 
@@ -165,7 +166,7 @@ class HoverBraking:
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, Quadrotor):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"HoverBraking: model must be a Quadrotor, got {type(self.model).__name__}"
             )
         object.__setattr__(self, "dt", positive_float(self.dt, "HoverBraking: dt"))
@@ -174,7 +175,7 @@ class HoverBraking:
         given = self.accel_max
         accel = limit if given is None else positive_float(given, "HoverBraking: accel_max")
         if accel > limit:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"HoverBraking: accel_max must be <= {limit:.6g} m/s^2 (accel_limit: the thrust "
                 f"range and the tilt limit of the model), got {accel}"
             )
@@ -260,5 +261,5 @@ def _(model: Quadrotor, *, dt: float, margin: float = 0.2) -> BackupPolicy:
 def _(model: Quadrotor, margin: float) -> float:
     # Braking to hover sweeps ahead of the state: a filter planning to the barriers (or to the
     # margin only) leads into states the gatekeeper refuses, and the quadrotor stalls in front
-    # of them (docs/results/quadrotor.md: the wall demo hovers 21.5 m short with 0).
+    # of them (docs/results/quadrotor.md has the wall demo with clearance 0).
     return QUADROTOR_CLEARANCE_FACTOR * margin

@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from fmpc_shield._validate import finite_array, positive_float
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.qp.backends import QPBackend, StandardQP, backend_from
@@ -116,11 +117,11 @@ class ECBF:
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         if not isinstance(model, Ackermann):
-            raise TypeError(f"ECBF: model must be an Ackermann, got {type(model).__name__}")
+            raise ArgumentTypeError(f"ECBF: model must be an Ackermann, got {type(model).__name__}")
         k0 = positive_float(k0, "k0")
         k1 = positive_float(k1, "k1")
         if k1 * k1 < 4.0 * k0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"ECBF: K_alpha = [k0, k1] must give real poles (k1^2 >= 4 k0), got "
                 f"k0={k0}, k1={k1} (k1^2 - 4 k0 = {k1 * k1 - 4.0 * k0:.3g})"
             )
@@ -162,7 +163,7 @@ class ECBF:
         off = np.abs(off).max(axis=1, initial=0.0)
         if np.any(off > 0.0):
             bad = int(np.argmax(off > 0.0))
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"ECBF: barriers must depend on the position z[:2] only (relative degree 2); "
                 f"barrier {bad} ({type(barriers[bad]).__name__}) has a velocity dependence"
             )

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_int
 from fmpc_shield.barriers import Barrier, QuadraticKeepOut
+from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.filters.result import FilterStatus
 from fmpc_shield.safe_set.quadratic_contacts import quadratic_forms
 
@@ -71,7 +72,7 @@ class Fallback:
     def __init__(self, model: FlatSystem, backup: BackupPolicy, horizon: int) -> None:
         for method in ("best_option", "command"):  # the members the fallback uses
             if not callable(getattr(backup, method, None)):
-                raise TypeError(f"backup must have a callable {method}(), got {backup!r}")
+                raise ArgumentTypeError(f"backup must have a callable {method}(), got {backup!r}")
         self.model = model
         self.backup = backup
         self.horizon = positive_int(horizon, "horizon")

@@ -23,6 +23,7 @@ after a reset give bit-identical results; pickling drops native solvers (set up 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from functools import partial
 from time import perf_counter
 from typing import TYPE_CHECKING, Any
 
@@ -33,8 +34,9 @@ from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import default_backup
+from fmpc_shield.errors import ArgumentTypeError, NoSafeSetError
 from fmpc_shield.filters.fallback import Fallback, violates
-from fmpc_shield.filters.result import FilterResult, FilterStatus, StepTiming
+from fmpc_shield.filters.result import FilterResult, FilterStatus, Laps, StepTiming
 from fmpc_shield.models.flat import FlatSystem, StateConstraints
 from fmpc_shield.qp.backends import QPBackend, QPOutcome, backend_from
 from fmpc_shield.qp.input_set import InputSet
@@ -57,20 +59,9 @@ Array = NDArray[np.float64]
 Constraints = StateConstraints | None
 
 
-class _Laps:
-    """Wall time (ms) of consecutive stages: ``lap()`` since the last lap (or creation)."""
-
-    def __init__(self) -> None:
-        self._last = perf_counter()
-
-    def lap(self) -> float:
-        last, self._last = self._last, perf_counter()
-        return 1e3 * (self._last - last)
-
-
 def _flat_model(model: object) -> FlatSystem:
     if not isinstance(model, FlatSystem):
-        raise TypeError(f"model must be a FlatSystem, got {type(model).__name__}")
+        raise ArgumentTypeError(f"model must be a FlatSystem, got {type(model).__name__}")
     return model
 
 
@@ -88,7 +79,7 @@ class _FMPCBase:
         prune: bool,
     ) -> None:
         if not isinstance(prune, bool):
-            raise TypeError(f"prune must be a bool, got {prune!r}")
+            raise ArgumentTypeError(f"prune must be a bool, got {prune!r}")
         self.model, self.params, self.objective, self.prune = model, params, objective, prune
         self.backend = backend_from(solver, solver_options)
         N, dt = params.horizon, params.dt
@@ -151,11 +142,11 @@ class _FMPCBase:
             u = fallback.maneuver(x, barriers, self._hint(u_nominal))
             skipped = QPOutcome("skipped")
             return self._result(x, u, u_nominal, FilterStatus.UNSAFE_STATE, skipped, start)
-        clock = _Laps()
+        clock = Laps()
         inputs, state = InputSet.at(model, z), model.state_constraints(z)
         try:
             polytope = self._safe_set(z, barriers, inputs, state)
-        except ValueError as exc:  # no safe set at this state: a failed step, not a crash
+        except NoSafeSetError as exc:  # no safe set at this state: a failed step, not a crash
             self.last_timing = StepTiming(safe_set_ms=clock.lap())
             u, status = fallback.apply(x, z, barriers, self._hint(u_nominal))
             failed, ms = QPOutcome(f"error: safe set: {exc}"), self.last_timing.safe_set_ms
@@ -222,7 +213,7 @@ class _FMPCBase:
         plan = outcome.plan
         return FilterResult(
             u=u,
-            v=self.model.flat_input(x, u),
+            v=partial(self.model.flat_input, x.copy(), u),  # psi(x, u) when first read
             u_nominal=u_nominal,
             status=status,
             solver_status=outcome.status,
@@ -262,9 +253,8 @@ class FMPCCBF(_FMPCBase):
 
     If the QP is not solved the ``j``-th call since the last solved QP applies that plan's
     ``v_j`` mapped at the current state and clipped (``BACKUP_PLAN_TAIL``, ``j = 1..N-1``),
-    then the backup maneuver (``BACKUP_MANEUVER``, ``fmpc_shield.filters.fallback``); a state with
-    some
-    ``h_j(z_t) < 0`` gets the backup maneuver with ``UNSAFE_STATE``.
+    then the backup maneuver (``BACKUP_MANEUVER``, ``fmpc_shield.filters.fallback``); a state
+    with some ``h_j(z_t) < 0`` gets the backup maneuver with ``UNSAFE_STATE``.
     ``FilterResult.solver_status`` records the solver's outcome (with the default backend,
     ``"infeasible (daqp)"`` is DAQP's trusted verdict and a ``" (piqp)"`` suffix marks a QP its
     PIQP fallback answered; ``backend.counts`` counts them).

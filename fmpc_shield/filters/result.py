@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import TYPE_CHECKING
+from time import perf_counter
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,7 +14,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from fmpc_shield.safe_set.approximation import Polytope
 
-__all__ = ["FilterResult", "FilterStatus", "StepTiming", "qp_solved"]
+__all__ = ["FilterResult", "FilterStatus", "Laps", "StepTiming", "qp_solved"]
 
 
 class FilterStatus(str, Enum):
@@ -47,7 +49,9 @@ class FilterResult:
 
     Attributes:
         u: applied physical input.
-        v: applied flat input (``psi(x, u)``).
+        v: applied flat input (``psi(x, u)``). A filter may give it as a callable of no
+            arguments that computes it: it is called on the first read and its value kept (the
+            FMPC filters do, so that psi is not evaluated on the hot path only for the record).
         u_nominal: the nominal physical input the filter was given.
         status: which input was applied (see ``FilterStatus``).
         solver_status: the QP solver's own outcome, ``"<outcome>"`` or ``"<outcome> (<solver>)"``
@@ -89,9 +93,43 @@ class FilterResult:
         return qp_solved(self.solver_status)
 
 
+class _Deferred:
+    """A dataclass field whose value may be given as a callable of no arguments, called on the
+    first read and replaced by its value (a data descriptor set on the class after the
+    dataclass is made, so that the field keeps its place, its annotation and no default)."""
+
+    def __init__(self, name: str) -> None:
+        self._key = f"_{name}"
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self._key]
+        if callable(value):
+            value = obj.__dict__[self._key] = value()
+        return value
+
+    def __set__(self, obj: Any, value: NDArray[np.float64] | Callable[[], Any]) -> None:
+        obj.__dict__[self._key] = value  # the dataclass's __init__ (it is frozen otherwise)
+
+
+FilterResult.v = _Deferred("v")  # type: ignore[assignment]
+
+
 def qp_solved(solver_status: str) -> bool:
     """Whether a ``FilterResult.solver_status`` says a QP was solved (by any solver)."""
     return solver_status.partition(" ")[0] == "solved"
+
+
+class Laps:
+    """Wall time (ms) of consecutive stages: ``lap()`` since the last lap (or creation)."""
+
+    def __init__(self) -> None:
+        self._last = perf_counter()
+
+    def lap(self) -> float:
+        last, self._last = self._last, perf_counter()
+        return 1e3 * (self._last - last)
 
 
 @dataclass(frozen=True)

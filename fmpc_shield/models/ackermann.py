@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array, finite_floats, positive_float, real_float
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem
 
 __all__ = ["Ackermann"]
@@ -70,7 +71,7 @@ class Ackermann(FlatSystem):
     def __post_init__(self) -> None:
         a_s = real_float(self.a_s, "Ackermann: a_s")
         if a_s >= 0.0:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Ackermann: a_s must be < 0 (a stable speed loop, so that the speed stays "
                 f"bounded by the input range), got {a_s}"
             )
@@ -79,12 +80,12 @@ class Ackermann(FlatSystem):
         s_lo, s_hi = (float(s) for s in self.speed_range)
         k_lo, k_hi = (float(k) for k in self.curvature_range)
         if not (np.isfinite(s_lo) and np.isfinite(s_hi) and 0.0 < s_lo < s_hi):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Ackermann: speed_range must satisfy 0 < s_min < s_max (finite), "
                 f"got {self.speed_range}"
             )
         if not (np.isfinite(k_lo) and np.isfinite(k_hi) and k_lo < k_hi):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Ackermann: curvature_range must satisfy kappa_min < kappa_max (finite), "
                 f"got {self.curvature_range}"
             )
@@ -256,7 +257,7 @@ class Ackermann(FlatSystem):
             z3, z4 = one_z[2], one_z[3]
             s = float(np.hypot(z3, z4))  # numpy's hypot (math.hypot rounds differently)
             if s <= 0.0:
-                raise ValueError(_SINGULAR)
+                raise InvalidArgumentError(_SINGULAR)
             v1, v2 = one_v  # s is a scalar below, as in the general path: powers by C's pow
             s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
             kappa = (z3 * v2 - z4 * v1) / s**3
@@ -266,7 +267,7 @@ class Ackermann(FlatSystem):
         z3, z4 = z[..., 2], z[..., 3]
         s = np.hypot(z3, z4)
         if np.any(s <= 0.0):
-            raise ValueError(_SINGULAR)
+            raise InvalidArgumentError(_SINGULAR)
         v1, v2 = v[..., 0], v[..., 1]
         s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
         kappa = (z3 * v2 - z4 * v1) / s**3
@@ -286,7 +287,7 @@ class Ackermann(FlatSystem):
         w3, w4 = one[2], one[3]
         s = float(np.hypot(w3, w4))
         if s <= 0.0:
-            raise ValueError("input_polytope: the flat map is singular at zero speed")
+            raise InvalidArgumentError("input_polytope: the flat map is singular at zero speed")
         (s_lo, s_hi), (k_lo, k_hi) = self.speed_range, self.curvature_range
         H = np.array([[w3, w4], [-w3, -w4], [-w4, w3], [w4, -w3]])  # w, -w, perp, -perp
         g = np.array(

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import positive_float
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
     "FlatSystem",
@@ -40,7 +41,7 @@ def integrator_chain(m: int, q: int) -> tuple[Array, Array]:
     ``F`` has identity blocks on its first block super-diagonal; ``G`` is the last block column.
     """
     if m < 1 or q < 1:
-        raise ValueError(f"integrator_chain: m and q must be >= 1, got m={m}, q={q}")
+        raise InvalidArgumentError(f"integrator_chain: m and q must be >= 1, got m={m}, q={q}")
     n = m * q
     F = np.zeros((n, n))
     F[: n - m, m:] = np.eye(n - m)
@@ -58,7 +59,7 @@ def discretize_chain(m: int, q: int, dt: float) -> tuple[Array, Array]:
     """
     dt = positive_float(dt, "dt")
     if m < 1 or q < 1:
-        raise ValueError(f"discretize_chain: m and q must be >= 1, got m={m}, q={q}")
+        raise InvalidArgumentError(f"discretize_chain: m and q must be >= 1, got m={m}, q={q}")
     n = m * q
     Fd = np.zeros((n, n))
     Gd = np.zeros((n, m))

@@ -9,6 +9,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["LQRController", "dlqr"]
 
@@ -17,13 +18,13 @@ Array = NDArray[np.float64]
 
 def _check_weight(M: Array, name: str, *, definite: bool) -> Array:
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
-        raise ValueError(f"{name} must be a square matrix, got shape {M.shape}")
+        raise InvalidArgumentError(f"{name} must be a square matrix, got shape {M.shape}")
     if not np.allclose(M, M.T):
-        raise ValueError(f"{name} must be symmetric")
+        raise InvalidArgumentError(f"{name} must be symmetric")
     low = np.linalg.eigvalsh(M)[0]
     if (definite and low <= 0.0) or low < -1e-12:
         rule = "positive definite" if definite else "positive semi-definite"
-        raise ValueError(f"{name} must be {rule}, smallest eigenvalue {low:.3g}")
+        raise InvalidArgumentError(f"{name} must be {rule}, smallest eigenvalue {low:.3g}")
     return M
 
 
@@ -37,7 +38,7 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[Array,
     Q = _check_weight(finite_array(Q, "Q"), "Q", definite=False)
     R = _check_weight(finite_array(R, "R"), "R", definite=True)
     if A.shape != Q.shape or B.shape != (A.shape[0], R.shape[0]):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"dlqr: shapes A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape} disagree"
         )
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)

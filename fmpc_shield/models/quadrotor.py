@@ -13,7 +13,8 @@ with ``b3 = R e3 = (sin beta, -sin alpha cos beta, cos alpha cos beta)``.
 ``a = c b3 - g e3``, flat input the jerk ``j = p'''``; the chain is three integrators per axis
 (eq. 5, 6). ``psi(x, u) = c wy b1 - c wx b2 + tau b3``; ``psi^-1(z, j) = (b3 . j, -b2 . j / c,
 b1 . j / c)`` with the frame rebuilt from ``a + g e3`` (``phi``). Singular at ``c = 0`` and at a
-tilt of 90 degrees about y; the thrust and tilt limits keep the model away from both.
+tilt of 90 degrees about y; the thrust and tilt limits keep the model away from both. The maps
+are compiled kernels on batches (``fmpc_shield.models.quadrotor_maps``).
 
 **Input set** (section 3, the paper's eq. 16). The box ``|tau| <= tau_max``, ``|wx|, |wy| <=
 w_max`` is, at ``z``, exactly the box ``|b1 . j| <= c w_max``, ``|b2 . j| <= c w_max``,
@@ -22,9 +23,9 @@ w_max`` is, at ``z``, exactly the box ``|b1 . j| <= c w_max``, ``|b2 . j| <= c w
 **The plant** (section 4): ``step(x, u, dt)`` is the rigid body with an inner loop that holds
 the jerk ``j = psi(x, u)`` over the control period, applying at every instant the physical
 input ``clip(psi^-1(z(t), j))`` (the projection of ``j`` onto ``V(z(t))``), integrated in flat
-coordinates by RK4 sub-steps; while nothing clips it is the chain's exact step ``F_d z + G_d
-j``. The backup maneuver never clips (``fmpc_shield.certificates.hover_braking``): its steps are
-exact.
+coordinates by RK4 sub-steps (``fmpc_shield.models.quadrotor_inner_loop``); while nothing clips
+it is the chain's exact step ``F_d z + G_d j``. The backup maneuver never clips
+(``fmpc_shield.certificates.hover_braking``): its steps are exact.
 
 **State constraints** (section 11): the thrust ``c_min <= |a + g e3| <= c_max``, the tilt and
 a speed bound ``|v_i| <= speed_max`` as rows on the flat state (``state_constraints``), inner
@@ -39,10 +40,18 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._jit import kernel
 from fmpc_shield._validate import all_finite, finite_array, positive_float, real_float
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem, StateConstraints
+from fmpc_shield.models.quadrotor_inner_loop import fly
 from fmpc_shield.models.quadrotor_limits import FlightLimits
+from fmpc_shield.models.quadrotor_maps import (
+    from_flat_batch,
+    psi_batch,
+    psi_inv_batch,
+    thrust_frame,
+    to_flat_batch,
+)
 
 __all__ = ["Quadrotor"]
 
@@ -55,177 +64,11 @@ _SINGULAR = (
 #: Signs of the rows of ``input_polytope``: ``tau <= tau_max`` is ``b3 . j``, ``wx <= w_max`` is
 #: ``-b2 . j``, ``wy <= w_max`` is ``b1 . j``; then the lower bounds.
 _ROW_SIGNS = np.array([[1.0], [-1.0], [1.0], [-1.0], [1.0], [-1.0]])
-#: Shorter RK4 steps for a sub-step across which the clipping bounds change.
-_REFINE = 16
 
 
 # --------------------------------------------------------------------------------------------
-# Compiled kernels: the frames, the maps on batches, the inner loop
+# Argument checks: one scan for the filters' single state, the full checks otherwise
 # --------------------------------------------------------------------------------------------
-
-
-@kernel
-def _thrust_frame(a0: float, a1: float, a2: float, g: float) -> tuple[float, ...]:
-    """``phi`` at the flat acceleration ``a``: ``(c, b1x, b1y, b1z, b2y, b2z, b3x, b3y, b3z)``
-    (``b2x = 0``), ``b3 = (a + g e3) / c``, ``b2 = (b3 x e1) / |b3 x e1|``, ``b1 = b2 x b3``; NaN
-    where it is singular (``a + g e3`` zero or along ``e1``)."""
-    w2 = a2 + g
-    lateral = math.sqrt(a1 * a1 + w2 * w2)
-    if not lateral > 0.0:
-        nan = math.nan
-        return nan, nan, nan, nan, nan, nan, nan, nan, nan
-    c = math.sqrt(a0 * a0 + lateral * lateral)
-    b30, b31, b32 = a0 / c, a1 / c, w2 / c
-    n = lateral / c
-    return c, n, -b30 * b31 / n, -b30 * b32 / n, b32 / n, -b31 / n, b30, b31, b32
-
-
-@kernel
-def _angle_frame(alpha: float, beta: float) -> tuple[float, ...]:
-    """``R = Rx(alpha) Ry(beta)``: ``(b1x, b1y, b1z, b2y, b2z, b3x, b3y, b3z)`` (``b2x = 0``)."""
-    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
-    return cb, sa * sb, -ca * sb, ca, sa, sb, -sa * cb, ca * cb
-
-
-@kernel
-def _to_flat(x: Array, g: float) -> Array:
-    out = np.empty_like(x)
-    for b in range(x.shape[0]):
-        _, _, _, _, _, b30, b31, b32 = _angle_frame(x[b, 6], x[b, 7])
-        out[b, 0:6] = x[b, 0:6]
-        out[b, 6], out[b, 7], out[b, 8] = x[b, 8] * b30, x[b, 8] * b31, x[b, 8] * b32 - g
-    return out
-
-
-@kernel
-def _from_flat(z: Array, g: float) -> Array:
-    out = np.empty_like(z)
-    for b in range(z.shape[0]):
-        w0, w1, w2 = z[b, 6], z[b, 7], z[b, 8] + g
-        out[b, 0:6] = z[b, 0:6]
-        out[b, 6] = math.atan2(-w1, w2)
-        out[b, 7] = math.atan2(w0, math.sqrt(w1 * w1 + w2 * w2))
-        out[b, 8] = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-    return out
-
-
-@kernel
-def _psi(x: Array, u: Array) -> Array:
-    """``j = c wy b1 - c wx b2 + tau b3`` for each row."""
-    out = np.empty((x.shape[0], 3))
-    for b in range(x.shape[0]):
-        b10, b11, b12, b21, b22, b30, b31, b32 = _angle_frame(x[b, 6], x[b, 7])
-        tau, cwx, cwy = u[b, 0], x[b, 8] * u[b, 1], x[b, 8] * u[b, 2]
-        out[b, 0] = cwy * b10 + tau * b30
-        out[b, 1] = cwy * b11 - cwx * b21 + tau * b31
-        out[b, 2] = cwy * b12 - cwx * b22 + tau * b32
-    return out
-
-
-@kernel
-def _psi_inv(z: Array, j: Array, g: float) -> tuple[Array, bool]:
-    """``(tau, wx, wy) = (b3 . j, -b2 . j / c, b1 . j / c)`` for each row, and whether some row
-    is singular (``b3 x e1 = 0``)."""
-    out = np.empty((z.shape[0], 3))
-    singular = False
-    for b in range(z.shape[0]):
-        c, b10, b11, b12, b21, b22, b30, b31, b32 = _thrust_frame(z[b, 6], z[b, 7], z[b, 8], g)
-        singular = singular or math.isnan(c)
-        out[b, 0] = b30 * j[b, 0] + b31 * j[b, 1] + b32 * j[b, 2]
-        out[b, 1] = -(b21 * j[b, 1] + b22 * j[b, 2]) / c
-        out[b, 2] = (b10 * j[b, 0] + b11 * j[b, 1] + b12 * j[b, 2]) / c
-    return out, singular
-
-
-@kernel
-def _projected_jerk(
-    a0: float, a1: float, a2: float, j0: float, j1: float, j2: float,
-    g: float, w_max: float, tau_max: float,
-) -> tuple[float, float, float, int]:  # fmt: skip
-    """The jerk the inner loop applies at acceleration ``a`` for the reference ``j``: ``j``
-    projected onto ``V(z)`` (clipped in the body frame), and which bounds clipped it (bits;
-    0 when none)."""
-    c, b10, b11, b12, b21, b22, b30, b31, b32 = _thrust_frame(a0, a1, a2, g)
-    q1 = b10 * j0 + b11 * j1 + b12 * j2
-    q2 = b21 * j1 + b22 * j2
-    q3 = b30 * j0 + b31 * j1 + b32 * j2
-    lim = c * w_max
-    active = ((q1 > lim) + 2 * (q1 < -lim) + 4 * (q2 > lim) + 8 * (q2 < -lim)
-              + 16 * (q3 > tau_max) + 32 * (q3 < -tau_max))  # fmt: skip
-    q1 = min(max(q1, -lim), lim)
-    q2 = min(max(q2, -lim), lim)
-    q3 = min(max(q3, -tau_max), tau_max)
-    return (
-        q1 * b10 + q3 * b30,
-        q1 * b11 + q2 * b21 + q3 * b31,
-        q1 * b12 + q2 * b22 + q3 * b32,
-        active,
-    )
-
-
-@kernel
-def _rk4(
-    z: Array, j: Array, h: float, g: float, w_max: float, tau_max: float, k: Array, stage: Array
-) -> tuple[bool, bool]:
-    """One RK4 step of the inner loop in flat coordinates, ``z`` updated in place: whether a
-    bound clipped at some stage, and whether the clipping bounds differed between stages."""
-    first, clipped, switched = 0, False, False
-    for s in range(4):
-        frac = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
-        for i in range(9):
-            stage[i] = z[i] + frac * k[s - 1, i] if s > 0 else z[i]
-        for i in range(6):
-            k[s, i] = stage[3 + i]
-        J0, J1, J2, active = _projected_jerk(
-            stage[6], stage[7], stage[8], j[0], j[1], j[2], g, w_max, tau_max
-        )
-        k[s, 6], k[s, 7], k[s, 8] = J0, J1, J2
-        first = active if s == 0 else first
-        clipped = clipped or active != 0
-        switched = switched or active != first
-    for i in range(9):
-        z[i] += (h / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-    return clipped, switched
-
-
-@kernel
-def _fly(
-    x: Array, u: Array, dt: float, n_sub: int, g: float, w_max: float, tau_max: float
-) -> Array:
-    """``step`` for a batch: ``x (B, 9)``, ``u (B, 3)`` -> ``x+ (B, 9)`` (module docstring).
-
-    A sub-step across which a bound starts or stops clipping (the inner loop's jerk has a kink
-    there, which costs RK4 its order) is redone in ``_REFINE`` shorter ones."""
-    h = dt / n_sub
-    zs, js = _to_flat(x, g), _psi(x, u)
-    k, stage, saved = np.empty((4, 9)), np.empty(9), np.empty(9)
-    for b in range(x.shape[0]):
-        z0, j = zs[b], js[b]
-        z = z0.copy()
-        # V(z(t)) holds the ball |j| <= min(c(t) w_max, tau_max), and on the chain c(t) is the
-        # distance of the segment w0 + t j from 0: a jerk inside the least such ball never clips.
-        jj = j[0] * j[0] + j[1] * j[1] + j[2] * j[2]
-        w0, w1, w2 = z0[6], z0[7], z0[8] + g
-        t = min(max(-(w0 * j[0] + w1 * j[1] + w2 * j[2]) / jj, 0.0), dt) if jj > 0.0 else 0.0
-        c_low = math.sqrt((w0 + t * j[0]) ** 2 + (w1 + t * j[1]) ** 2 + (w2 + t * j[2]) ** 2)
-        maybe = not math.sqrt(jj) <= min(c_low * w_max, tau_max)
-        clipped = False
-        for _ in range(n_sub if maybe else 0):
-            saved[:] = z
-            cut, switched = _rk4(z, j, h, g, w_max, tau_max, k, stage)
-            if switched:
-                z[:] = saved
-                for _ in range(_REFINE):
-                    cut = _rk4(z, j, h / _REFINE, g, w_max, tau_max, k, stage)[0] or cut
-            clipped = clipped or cut
-        if not clipped:  # the chain's exact step (eq. 6), which RK4 reproduced up to rounding
-            for i in range(3):
-                p, v, a = z0[i], z0[3 + i], z0[6 + i]
-                z[i] = p + dt * (v + dt * (0.5 * a + dt * j[i] / 6.0))
-                z[3 + i] = v + dt * (a + 0.5 * dt * j[i])
-                z[6 + i] = a + dt * j[i]
-        zs[b] = z
-    return _from_flat(zs, g)
 
 
 def _one(value: object, dim: int) -> Array | None:
@@ -305,13 +148,13 @@ class Quadrotor(FlatSystem):
         g = positive_float(self.gravity, "Quadrotor: gravity")
         c_lo, c_hi = (real_float(c, "Quadrotor: thrust_range") for c in self.thrust_range)
         if not 0.0 < c_lo < g < c_hi:
-            raise ValueError(
+            raise InvalidArgumentError(
                 "Quadrotor: thrust_range must satisfy 0 < c_min < gravity < c_max (hover must "
                 f"be inside it), got {self.thrust_range} with gravity {g}"
             )
         tilt = real_float(self.tilt_max, "Quadrotor: tilt_max")
         if not 0.0 < tilt < math.pi / 2.0:
-            raise ValueError(f"Quadrotor: tilt_max must be in (0, pi/2) rad, got {tilt}")
+            raise InvalidArgumentError(f"Quadrotor: tilt_max must be in (0, pi/2) rad, got {tilt}")
         object.__setattr__(self, "gravity", g)
         object.__setattr__(self, "thrust_range", (c_lo, c_hi))
         object.__setattr__(self, "tilt_max", tilt)
@@ -353,8 +196,8 @@ class Quadrotor(FlatSystem):
             xs = np.broadcast_to(x, lead + (9,)).reshape(-1, 9)
             us = np.broadcast_to(u, lead + (3,)).reshape(-1, 3)
         n_sub = max(1, math.ceil(abs(dt) / self.substep - 1e-9))
-        out = _fly(np.ascontiguousarray(xs), np.ascontiguousarray(us), float(dt), n_sub,
-                   self.gravity, self.body_rate_max, self.thrust_rate_max)  # fmt: skip
+        out = fly(np.ascontiguousarray(xs), np.ascontiguousarray(us), float(dt), n_sub,
+                  self.gravity, self.body_rate_max, self.thrust_rate_max)  # fmt: skip
         return out.reshape(lead + (9,))
 
     def attitude(self, x: ArrayLike) -> Array:
@@ -382,21 +225,21 @@ class Quadrotor(FlatSystem):
 
     def to_flat(self, x: ArrayLike) -> Array:
         xs, lead = _rows(x, "x", 9)
-        return _to_flat(xs, self.gravity).reshape(lead + (9,))
+        return to_flat_batch(xs, self.gravity).reshape(lead + (9,))
 
     def from_flat(self, z: ArrayLike) -> Array:
         zs, lead = _rows(z, "z", 9)
-        return _from_flat(zs, self.gravity).reshape(lead + (9,))
+        return from_flat_batch(zs, self.gravity).reshape(lead + (9,))
 
     def flat_input(self, x: ArrayLike, u: ArrayLike) -> Array:
         xs, us, lead = _pair(x, u, 9, 3, ("x", "u"))
-        return _psi(xs, us).reshape(lead + (3,))
+        return psi_batch(xs, us).reshape(lead + (3,))
 
     def physical_input(self, z: ArrayLike, v: ArrayLike) -> Array:
         zs, js, lead = _pair(z, v, 9, 3, ("z", "v"))
-        out, singular = _psi_inv(zs, js, self.gravity)
+        out, singular = psi_inv_batch(zs, js, self.gravity)
         if singular:
-            raise ValueError(_SINGULAR.format(what="physical_input"))
+            raise InvalidArgumentError(_SINGULAR.format(what="physical_input"))
         return out.reshape(lead + (3,))
 
     def state_constraints(self, z: Array) -> StateConstraints:
@@ -404,9 +247,9 @@ class Quadrotor(FlatSystem):
         approximations of ``|v_i| <= speed_max``, ``|a + g e3| <= c_max``, the tilt cone and
         ``b3_t . (a + g e3) >= c_min`` (the current thrust axis ``b3_t``: exact at ``z``);
         speed bound ``sqrt(3) speed_max``. Trusts ``z`` (shape ``(9,)``)."""
-        c, _, _, _, _, _, b30, b31, b32 = _thrust_frame(z[6], z[7], z[8], self.gravity)
+        c, _, _, _, _, _, b30, b31, b32 = thrust_frame(z[6], z[7], z[8], self.gravity)
         if math.isnan(c):
-            raise ValueError(_SINGULAR.format(what="state_constraints"))
+            raise InvalidArgumentError(_SINGULAR.format(what="state_constraints"))
         return self._limits.at((b30, b31, b32))  # type: ignore[attr-defined]
 
     def input_polytope(self, z: ArrayLike) -> tuple[Array, Array]:
@@ -415,9 +258,9 @@ class Quadrotor(FlatSystem):
         ``+-b1 . j <= c w_max`` (``wy``), in the order upper, lower per input."""
         one = _one(z, 9)
         z = one[0] if one is not None else finite_array(z, "z", shape=(9,))
-        c, b10, b11, b12, b21, b22, b30, b31, b32 = _thrust_frame(z[6], z[7], z[8], self.gravity)
+        c, b10, b11, b12, b21, b22, b30, b31, b32 = thrust_frame(z[6], z[7], z[8], self.gravity)
         if math.isnan(c):
-            raise ValueError(_SINGULAR.format(what="input_polytope"))
+            raise InvalidArgumentError(_SINGULAR.format(what="input_polytope"))
         b1, b2, b3 = [b10, b11, b12], [0.0, b21, b22], [b30, b31, b32]
         H = np.array([b3, b2, b1, b3, b2, b1]) * _ROW_SIGNS
         cw, tau = c * self.body_rate_max, self.thrust_rate_max

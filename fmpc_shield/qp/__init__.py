@@ -5,6 +5,7 @@
 | `params`     | `MPCParams` (horizon, weights, beta, clearance), `FILTER_WEIGHTS`      |
 | `input_set`  | `InputSet`, `Parallelepiped`: the flat input set ``V(z_t)`` (eq. 16)   |
 | `objective`  | the tracking cost (eq. 11) and the CLF cost (eq. 12)                   |
+| `reach`      | `prune_distance`: how far from ``z_t`` a row must lie not to bind      |
 | `pruning`    | `RowPruner`: drops rows and steps that provably cannot bind            |
 | `problem`    | `MPCProblem`, `MPCStructure`, `MPCPlan`: one step's QP, solver-neutral |
 | `condensed`  | the condensed dense form (DAQP's)                                      |

@@ -37,7 +37,8 @@ of the others); otherwise every CBF row and every state row is written at once.
 FMPC-CBF (eq. 11) has ``Z = 0``: ``H`` is block diagonal with ``T^T V_k T``, and diagonal when
 ``V_k = c_k I`` and the box has orthonormal ``M`` (the quadrotor's: ``T = M^T D``, ``T^T T =
 D^2``); its off-diagonal entries, rounding then, are written as zeros, which DAQP needs to take
-its diagonal path (it tests ``|H_ij| <= 1e-12``; the dense one cost 10x here). FMPC-CLF-CBF's
+its diagonal path (it tests ``|H_ij| <= 1e-12``; its dense path is many times slower:
+``docs/design/solvers.md``, "DAQP's diagonal path"). FMPC-CLF-CBF's
 state cost (eq. 12) makes it dense, which a dense solver takes as it is. The same problem as
 the row and reduced forms (same cost, same constraints, same optimum). CBF row ``i`` is imposed
 from step ``starts[i]`` on (``CBFRows``). One compiled kernel (``fmpc_shield._jit``) writes a
@@ -55,6 +56,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.qp.lazy_rows import PendingRows
 from fmpc_shield.qp.problem import MPCPlan, MPCProblem, MPCStructure
 from fmpc_shield.qp.pruning import CBFRows, StackedPowers
@@ -286,7 +288,9 @@ class CondensedMPCQP:
         """
         box = problem.inputs.box
         if box is None:
-            raise ValueError("input set: V(z_t) has no parallelepiped form (InputSet.box)")
+            raise InvalidArgumentError(
+                "input set: V(z_t) has no parallelepiped form (InputSet.box)"
+            )
         N, m = self.horizon, self.input_dim
         # D: unit half-widths (in unscaled ones DAQP misjudged feasible QPs: solvers.md).
         half = np.where(box.hi > box.lo, 0.5 * (box.hi - box.lo), 1.0)

@@ -3,8 +3,9 @@
 The condensed form (``fmpc_shield.qp.condensed``) writes one dense row per constraint: CBF row
 ``i`` at step ``k >= starts[i]`` and state row ``j`` on ``z_{k+1}``. DAQP's time grows with its
 rows (setting up its factors costs every row ``n`` flops), while at an optimum only a few of them
-bind: on the quadrotor's QPs about 290 CBF constraints of which 1 or 2 bind (DAQP: 0.4-0.6 ms with
-all of them, 0.04-0.09 ms with those), and 1,150 state constraints of which a few dozen do.
+bind: on the quadrotor's QPs one or two of its CBF constraints and a few dozen of its state
+constraints (the counts and DAQP's times with all rows and with those: ``docs/design/solvers.md``,
+"The working set").
 ``PendingRows`` holds one step's constraints and hands the solver the pairs of a working set
 ``S``: a first guess, then, solve by solve, every pair the last answer violates
 (``scan``), until the answer violates none.

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int, real_float
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = ["FILTER_WEIGHTS", "MPCParams"]
 
@@ -42,7 +43,7 @@ class MPCParams:
         object.__setattr__(self, "horizon", positive_int(self.horizon, "horizon"))
         alpha = real_float(self.alpha, "alpha")
         if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
+            raise InvalidArgumentError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
         object.__setattr__(self, "alpha", alpha)
         object.__setattr__(self, "eps", nonnegative_float(self.eps, "eps"))
         object.__setattr__(self, "eta", positive_float(self.eta, "eta"))

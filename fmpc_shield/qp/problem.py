@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_int, real_float
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.models.flat import StateConstraints
 from fmpc_shield.qp.input_set import InputSet
 from fmpc_shield.qp.objective import LinearCost
@@ -62,23 +63,23 @@ class MPCStructure:
     def __post_init__(self) -> None:
         Fd = finite_array(self.Fd, "Fd")
         if Fd.ndim != 2 or Fd.shape[0] != Fd.shape[1]:
-            raise ValueError(f"Fd must be a square matrix, got shape {Fd.shape}")
+            raise InvalidArgumentError(f"Fd must be a square matrix, got shape {Fd.shape}")
         n = Fd.shape[0]
         Gd = finite_array(self.Gd, "Gd")
         if Gd.ndim != 2 or Gd.shape[0] != n:
-            raise ValueError(f"Gd must have shape ({n}, m), got {Gd.shape}")
+            raise InvalidArgumentError(f"Gd must have shape ({n}, m), got {Gd.shape}")
         m = Gd.shape[1]
         N = positive_int(self.horizon, "horizon")
         alpha = real_float(self.alpha, "alpha")
         if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
+            raise InvalidArgumentError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
         Vh = finite_array(self.v_hessian, "v_hessian", shape=(N, m, m))
         Zh = finite_array(self.z_hessian, "z_hessian", shape=(N, n, n))
         for name, blocks in (("v_hessian", Vh), ("z_hessian", Zh)):
             if not np.allclose(blocks, np.swapaxes(blocks, 1, 2), rtol=1e-12, atol=1e-14):
-                raise ValueError(f"{name} blocks must be symmetric")
+                raise InvalidArgumentError(f"{name} blocks must be symmetric")
             if np.min(np.linalg.eigvalsh(blocks)) < -1e-10 * max(1.0, float(np.abs(blocks).max())):
-                raise ValueError(f"{name} blocks must be positive semi-definite")
+                raise InvalidArgumentError(f"{name} blocks must be positive semi-definite")
         for name, value in (("Fd", Fd), ("Gd", Gd), ("v_hessian", Vh), ("z_hessian", Zh)):
             value = np.array(value)  # a private, read-only copy
             value.setflags(write=False)

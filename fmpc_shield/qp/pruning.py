@@ -2,25 +2,25 @@
 
 Two proven-safe stages, neither of which changes the QP's feasible set or optimum:
 
-* ``prune_distance`` (``RowPruner.reach``): a distance beyond which a unit row cannot bind;
-  the safe set drops those rows as it builds them (its ``reach``). With a speed bound among the
-  model's state rows (``FlatSystem.state_constraints``), ``RowPruner.position_reach`` is a much
-  shorter one for the rows on the position alone (the safe set's ``position_reach``).
+* ``prune_distance`` (``RowPruner.reach``; ``fmpc_shield.qp.reach``): a distance beyond which
+  a unit row cannot bind; the safe set drops those rows as it builds them (its ``reach``). With
+  a speed bound among the model's state rows (``FlatSystem.state_constraints``),
+  ``RowPruner.position_reach`` is a much shorter one for the rows on the position alone (the
+  safe set's ``position_reach``).
 * ``RowPruner.prune``: the exact per-row, per-step test; a row is kept from the first step at
   which it can bind (rounded down to one of ``start_levels`` levels over the horizon for a
   persistent backend, ``START_LEVELS``), and the result is a ``CBFRows`` ordered by that step.
 
-The tests run as compiled kernels (``fmpc_shield._jit``): ``_reach``, ``_speed_steps``,
-``_position_first`` and ``_worst_case``. Both stages ignore the state rows where they do not
-use them: they bound the plans of a larger set (a relaxation), so what they drop is still
-implied.
+The tests run as compiled kernels (``fmpc_shield._jit``): the distances' in
+``fmpc_shield.qp.reach``, and here ``_position_first`` and ``_worst_case``. Both stages ignore
+the state rows where they do not use them: they bound the plans of a larger set (a
+relaxation), so what they drop is still implied.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,12 +33,11 @@ from fmpc_shield._validate import (
     positive_int,
     real_float,
 )
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.qp.input_set import InputSet
+from fmpc_shield.qp.reach import reach_from_vertices, speed_steps
 
-if TYPE_CHECKING:
-    from fmpc_shield.qp.params import MPCParams
-
-__all__ = ["START_LEVELS", "CBFRows", "RowPruner", "StackedPowers", "prune_distance"]
+__all__ = ["START_LEVELS", "CBFRows", "RowPruner", "StackedPowers"]
 
 Array = NDArray[np.float64]
 
@@ -112,66 +111,6 @@ class StackedPowers:
         for arr in (F, FG, E_stack, M_stack):
             arr.setflags(write=False)
         return cls(F, FG, E_stack, M_stack)
-
-
-@kernel
-def _chain_displacement(norms: Array, v_max: float, tau: float) -> Array:
-    """Bound on how far each block ``y^(j)`` of an integrator chain moves in time ``tau``.
-
-    With ``|y^(l)| <= norms[l]`` at the start and ``|y^(q)| <= v_max`` throughout (Taylor with
-    the integral remainder): ``sum_{l>j} norms[l] tau^(l-j)/(l-j)! + v_max tau^(q-j)/(q-j)!``.
-    """
-    q = norms.size
-    factorial = np.ones(q + 1)
-    for i in range(1, q + 1):
-        factorial[i] = factorial[i - 1] * i
-    out = np.empty(q)
-    for j in range(q):
-        acc = 0.0
-        for l in range(j + 1, q):
-            acc += norms[l] * tau ** (l - j) / factorial[l - j]
-        out[j] = acc + v_max * tau ** (q - j) / factorial[q - j]
-    return out
-
-
-@kernel
-def _reach(
-    z: Array,
-    vertices: Array,
-    output_dim: int,
-    order: int,
-    dt: float,
-    horizon: int,
-    alpha: float,
-    xi_max: float,
-) -> float:
-    """``prune_distance`` from the input polytope's (non-empty) vertices (see there)."""
-    v_max = 0.0
-    for i in range(vertices.shape[0]):
-        v_max = max(v_max, math.sqrt((vertices[i] * vertices[i]).sum()))
-    t_last = (horizon - 1) * dt
-    norms = np.empty(order)
-    for j in range(order):
-        block = z[j * output_dim : (j + 1) * output_dim]
-        norms[j] = math.sqrt((block * block).sum())
-    d_last = _chain_displacement(norms, v_max, t_last)
-    # Block norms at t_last are at most their start values plus the displacement bound.
-    step = _chain_displacement(norms + d_last, v_max, dt)
-    d = math.sqrt((d_last * d_last).sum())
-    delta = math.sqrt((step * step).sum())
-    return d + (delta + xi_max) / alpha
-
-
-@kernel
-def _speed_steps(z: Array, vertices: Array, output_dim: int, dt: float, speed: float):
-    """``(delta_0, delta)``: bounds on the first step's and each later step's move of the
-    position under a speed bound (``RowPruner.position_reach``)."""
-    j_max = 0.0
-    for i in range(vertices.shape[0]):
-        j_max = max(j_max, math.sqrt((vertices[i] * vertices[i]).sum()))
-    velocity = z[output_dim : 2 * output_dim]
-    tail = dt**3 * j_max / 12.0
-    return 0.5 * dt * (math.sqrt((velocity * velocity).sum()) + speed) + tail, dt * speed + tail
 
 
 @kernel
@@ -267,39 +206,6 @@ def _order_rows(first: NDArray[np.int64], horizon: int, levels: int) -> tuple:
     return keep[order], start[order]
 
 
-def prune_distance(
-    z: ArrayLike,
-    H: ArrayLike,
-    g: ArrayLike,
-    *,
-    output_dim: int,
-    order: int,
-    params: MPCParams,
-) -> float | None:
-    """Distance beyond which a unit CBF row cannot bind in eq. 11 / eq. 12 (``None``: unknown).
-
-    Every predicted input lies in the bounded polytope ``V(z_t) = {H v <= g}`` (the image of
-    the input box), so ``|v_k| <= v_max``, its largest vertex norm. For the integrator chain
-    (blocks ``y^(j)`` of ``z``) this bounds, by ``_chain_displacement``, how far the predicted
-    state can be from ``z_t`` at step ``k`` (``|z_k - z_t| <= d_k``) and how far it can move in
-    one step (``|z_{k+1} - z_k| <= delta_k``), both increasing in ``k``. A unit row
-    (``|a_i| = 1``) with ``D = h_i(z_t)`` then satisfies, for every ``k = 0..N-1``,
-
-        h_i(z_{k+1}) - (1 - alpha) h_i(z_k) = alpha h_i(z_k) + (h_i(z_{k+1}) - h_i(z_k))
-                                           >= alpha (D - d_k) - delta_k,
-
-    which is ``>= xi_max >= xi`` whenever ``D >= d_{N-1} + (delta_{N-1} + xi_max) / alpha``
-    (the returned distance): such a row is implied by the other constraints and removing it
-    leaves the QP, and its optimum, unchanged. ``RowPruner`` is the exact (per-row) version.
-    """
-    vertices = InputSet.from_polytope(H, g).vertices
-    if vertices.shape[0] == 0:
-        return None
-    z = np.ascontiguousarray(z, dtype=float)
-    return _reach(z, vertices, output_dim, order, params.dt, params.horizon, params.alpha,
-                  params.xi_max)  # fmt: skip
-
-
 @dataclass(frozen=True, eq=False)
 class RowPruner:
     """Exact test of which CBF rows can bind in eq. 11 / eq. 12 (the rest are implied).
@@ -351,16 +257,18 @@ class RowPruner:
     def __post_init__(self) -> None:
         Fd = finite_array(self.Fd, "Fd")
         if Fd.ndim != 2 or Fd.shape[0] != Fd.shape[1]:
-            raise ValueError(f"Fd must be a square matrix, got shape {Fd.shape}")
+            raise InvalidArgumentError(f"Fd must be a square matrix, got shape {Fd.shape}")
         Gd = finite_array(self.Gd, "Gd")
         if Gd.ndim != 2 or Gd.shape[0] != Fd.shape[0] or Fd.shape[0] % Gd.shape[1]:
-            raise ValueError(f"Gd must have shape ({Fd.shape[0]}, m), m | n, got {Gd.shape}")
+            raise InvalidArgumentError(
+                f"Gd must have shape ({Fd.shape[0]}, m), m | n, got {Gd.shape}"
+            )
         alpha = real_float(self.alpha, "alpha")
         if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
+            raise InvalidArgumentError(f"alpha must satisfy 0 < alpha <= 1, got {alpha}")
         N = positive_int(self.horizon, "horizon")
         if not isinstance(self.enabled, bool):
-            raise TypeError(f"enabled must be a bool, got {self.enabled!r}")
+            raise ArgumentTypeError(f"enabled must be a bool, got {self.enabled!r}")
         if self.start_levels is not None:
             object.__setattr__(
                 self, "start_levels", positive_int(self.start_levels, "start_levels")
@@ -374,11 +282,14 @@ class RowPruner:
         object.__setattr__(self, "powers", StackedPowers.of(Fd, Gd, alpha, N))
 
     def reach(self, z: Array, inputs: InputSet) -> float | None:
-        """``prune_distance`` at ``z`` (None when disabled or the input set has no vertices)."""
+        """``fmpc_shield.qp.reach.prune_distance`` at ``z`` (None when disabled or the input set
+        has no vertices)."""
         if not self.enabled or inputs.vertices.shape[0] == 0:
             return None
         n, m = self.Gd.shape
-        return _reach(z, inputs.vertices, m, n // m, self.dt, self.horizon, self.alpha, self.xi_max)
+        return reach_from_vertices(
+            z, inputs.vertices, m, n // m, self.dt, self.horizon, self.alpha, self.xi_max
+        )
 
     def position_reach(self, z: Array, inputs: InputSet, speed: float) -> float | None:
         """The distance beyond which a unit row on the position alone (zero beyond ``z[:m]``)
@@ -398,7 +309,7 @@ class RowPruner:
         n, m = self.Gd.shape
         if not self.enabled or n < 2 * m or inputs.vertices.shape[0] == 0:
             return None
-        delta0, delta = _speed_steps(z, inputs.vertices, m, self.dt, float(speed))
+        delta0, delta = speed_steps(z, inputs.vertices, m, self.dt, float(speed))
         reach = (delta0 + self.xi_max) / self.alpha  # k = 0
         if self.horizon > 1:  # k = N - 1
             far = delta0 + (self.horizon - 2) * delta + (delta + self.xi_max) / self.alpha
@@ -441,7 +352,7 @@ class RowPruner:
         first = self._scan(z, A, b, vertices, True)[1]
         n, m = self.Gd.shape
         if speed is not None and n >= 2 * m:
-            delta0, delta = _speed_steps(z, vertices, m, self.dt, float(speed))
+            delta0, delta = speed_steps(z, vertices, m, self.dt, float(speed))
             A, b = np.ascontiguousarray(A), np.ascontiguousarray(b)
             near = _position_first(z, A, b, m, delta0, delta, self.horizon, self.alpha, self.xi_max)
             first = np.maximum(first, near)

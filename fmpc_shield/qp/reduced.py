@@ -37,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.qp.input_set import InputSet
 from fmpc_shield.qp.problem import MPCPlan, MPCProblem, MPCStructure
 from fmpc_shield.qp.sparse import fixed_pattern_csc
@@ -112,7 +113,7 @@ class ReducedMPCQP:
             np.all(norms > 0.0)
             and abs(float(np.linalg.det(top_block))) > 1e-12 * float(np.prod(norms))
         ):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Gd: its last {m} rows must form an invertible block (an integrator chain) "
                 "to eliminate the inputs"
             )
@@ -270,7 +271,7 @@ class ReducedMPCQP:
         L, lo, hi = _input_rows(problem.inputs)
         norm = np.sqrt(np.einsum("ij,ij->i", L, L))
         if not np.all(norm > 0.0):
-            raise ValueError("input set: a row of H is zero (no unit normal)")
+            raise InvalidArgumentError("input set: a row of H is zero (no unit normal)")
 
         data = self.G.data
         kk, jj = self._cbf_k, self._cbf_j

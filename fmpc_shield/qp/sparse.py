@@ -32,6 +32,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import nonnegative_float
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.qp.problem import MPCPlan, MPCProblem, MPCStructure
 
 __all__ = ["SparseMPCQP", "fixed_pattern_csc"]
@@ -53,7 +54,7 @@ def fixed_pattern_csc(
     order = np.lexsort((rows, cols))
     key = cols[order] * shape[0] + rows[order]
     if key.size and np.any(np.diff(key) == 0):
-        raise ValueError("internal error: duplicate entries in a sparsity pattern")
+        raise InvalidArgumentError("internal error: duplicate entries in a sparsity pattern")
     indptr = np.zeros(shape[1] + 1, dtype=np.int64)
     np.cumsum(np.bincount(cols, minlength=shape[1]), out=indptr[1:])
     matrix = sp.csc_matrix((np.zeros(rows.size), rows[order].astype(np.int64), indptr), shape=shape)
@@ -97,7 +98,7 @@ class SparseMPCQP:
         counts = {"n_rows": n_rows, "n_input_rows": n_input_rows, "n_state_rows": n_state_rows}
         for name, value in counts.items():
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+                raise InvalidArgumentError(f"{name} must be an integer >= 0, got {value!r}")
         regularization = nonnegative_float(regularization, "regularization")
         N, n, m = structure.horizon, structure.flat_dim, structure.input_dim
         self.horizon, self.flat_dim, self.input_dim = N, n, m

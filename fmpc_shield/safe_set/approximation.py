@@ -36,6 +36,7 @@ from fmpc_shield._validate import finite_array, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, Capsule, KeepInBox, KeepInEllipse, QuadraticKeepOut
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.contacts import keep_out_contacts
 from fmpc_shield.safe_set.keep_in import DEFAULT_HULL_POINTS, keep_in_rows
 from fmpc_shield.safe_set.polytope import Polytope
@@ -101,11 +102,11 @@ def stretch_matrix(z: ArrayLike, beta: float, output_dim: int = 2) -> Array:
     """
     z = finite_array(z, "z")
     if z.ndim != 1:
-        raise ValueError(f"z must be a 1-D flat state, got shape {z.shape}")
+        raise InvalidArgumentError(f"z must be a 1-D flat state, got shape {z.shape}")
     beta = positive_float(beta, "beta")
     q = positive_int(output_dim, "output_dim")
     if z.size % q != 0:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"z: its dimension {z.size} must be a multiple of output_dim = {q} "
             "(flat state of an integrator chain)"
         )
@@ -120,7 +121,9 @@ def stretch_matrix(z: ArrayLike, beta: float, output_dim: int = 2) -> Array:
 def _state(value: ArrayLike, name: str) -> Array:
     z = finite_array(value, name)
     if z.ndim != 1 or z.size < 1:
-        raise ValueError(f"{name} must be a non-empty 1-D flat state, got shape {z.shape}")
+        raise InvalidArgumentError(
+            f"{name} must be a non-empty 1-D flat state, got shape {z.shape}"
+        )
     return z
 
 
@@ -159,12 +162,12 @@ def check_flat_dims(
     for i, bar in enumerate(barriers):
         d = bar.min_flat_dim
         if n < d:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"barriers[{i}] ({type(bar).__name__}) reads {name}[:{d}]: "
                 f"{name} must have dimension >= {d}, got {n}"
             )
         if output_dim is not None and d > output_dim and position_dim(bar) is not None:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"barriers[{i}] ({type(bar).__name__}) is a barrier on a {d}-D position, but "
                 f"the model's position is {name}[:{output_dim}]: a barrier's position dimension "
                 f"must not exceed the model's output dimension ({output_dim})"
@@ -176,7 +179,7 @@ def _barrier_list(barriers: object, n: int, name: str, output_dim: int | None) -
     ``n`` (``check_flat_dims``)."""
     barriers = barrier_tuple(barriers)
     if len(barriers) == 0:
-        raise ValueError("barriers must be a non-empty sequence")
+        raise InvalidArgumentError("barriers must be a non-empty sequence")
     check_flat_dims(barriers, n, name, output_dim)
     return list(barriers)
 
@@ -207,22 +210,23 @@ def contact_points(d: ArrayLike, Q: ArrayLike, barriers: Sequence[Barrier]) -> t
 
     Raises:
         TypeError: ``barriers`` is not a sequence of ``Barrier``.
-        ValueError: bad ``d`` or ``Q``; a keep-in barrier; ``d`` inside a barrier.
+        ValueError: ``InvalidArgumentError`` for a bad ``d`` or ``Q`` or a keep-in barrier;
+            ``NoSafeSetError`` for ``d`` inside a barrier.
     """
     d = _state(d, "d")
     n = d.size
     Q = finite_array(Q, "Q", shape=(n, n))
     if not np.allclose(Q, Q.T, rtol=1e-10, atol=1e-12):
-        raise ValueError("Q must be symmetric")
+        raise InvalidArgumentError("Q must be symmetric")
     try:
         np.linalg.cholesky(Q)
     except np.linalg.LinAlgError:
-        raise ValueError("Q must be positive definite") from None
+        raise InvalidArgumentError("Q must be positive definite") from None
     Q = 0.5 * (Q + Q.T)
     bars = _barrier_list(barriers, n, "d", None)
     for i, bar in enumerate(bars):
         if bar.keep_in:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"barriers[{i}] is a keep-in barrier; contact points (eq. 9) are for keep-out "
                 "barriers (keep-in ellipsoids use eq. 10)"
             )
@@ -289,9 +293,10 @@ def approximate_safe_set(
         TypeError: ``barriers`` is not a sequence of ``Barrier``; ``UnsupportedBarrierError``
             (a ``TypeError`` naming the type and the capability) for a keep-in barrier of a
             kind that gives no facets (not an ellipsoid).
-        ValueError: bad ``z``, ``beta``, ``reach``, ``position_reach`` or ``hull_points``; a
-            barrier that needs more of ``z`` than it has or more than the position; ``z``
-            inside a keep-out barrier (``h_j(z) < 0``) or outside a keep-in one.
+        ValueError: ``InvalidArgumentError`` for a bad ``z``, ``beta``, ``reach``,
+            ``position_reach`` or ``hull_points``, or a barrier that needs more of ``z`` than it
+            has or more than the position; ``NoSafeSetError`` for ``z`` inside a keep-out
+            barrier (``h_j(z) < 0``) or outside a keep-in one.
     """
     z = _state(z, "z")
     n = z.size
@@ -303,10 +308,10 @@ def approximate_safe_set(
     if hull_points is not None:
         hull_points = positive_int(hull_points, "hull_points")
         if hull_points < 2:
-            raise ValueError(f"hull_points must be >= 2, got {hull_points}")
+            raise InvalidArgumentError(f"hull_points must be >= 2, got {hull_points}")
     q = positive_int(output_dim, "output_dim")
     if n % q != 0:
-        raise ValueError(f"z: its dimension {n} must be a multiple of output_dim = {q}")
+        raise InvalidArgumentError(f"z: its dimension {n} must be a multiple of output_dim = {q}")
     bars = _barrier_list(barriers, n, "z", q)
     return approximate_safe_set_unchecked(
         z, bars, beta, reach=reach, hull_points=hull_points, output_dim=q,
@@ -327,9 +332,11 @@ def approximate_safe_set_unchecked(
     """``approximate_safe_set``, the same rows bit for bit, with trusted arguments: ``z`` a
     finite float64 ``(n,)`` state, ``barriers`` a sequence of ``Barrier`` that act on it (empty:
     no rows), ``beta > 0``, ``reach`` and ``position_reach`` None or ``> 0``, ``hull_points``
-    None or ``>= 2``, ``output_dim`` dividing ``n``. Raises ``ValueError`` only for ``z`` inside a
-    keep-out or outside a keep-in barrier, and ``UnsupportedBarrierError`` for a barrier kind
-    that gives no rows."""
+    None or ``>= 2``, ``output_dim`` dividing ``n``. Raises ``NoSafeSetError`` only where no
+    safe set can be built at ``z`` (inside a keep-out or outside a keep-in barrier, a keep-out
+    whose ``h`` or gradient at ``z`` is not finite or zero), and ``UnsupportedBarrierError`` for
+    a barrier kind that gives no rows; anything else it raises is a malformed barrier or a bug,
+    never a state."""
     n = z.size
     out_idx = [i for i, bar in enumerate(barriers) if not bar.keep_in]
     in_idx = [i for i, bar in enumerate(barriers) if bar.keep_in]
@@ -349,10 +356,10 @@ def approximate_safe_set_unchecked(
         bar = barriers[i]
         try:
             h_i = float(bar.h(z))
-        except ValueError as exc:
-            raise ValueError(f"barriers[{i}]: {exc}") from None
+        except ValueError as exc:  # the barrier's refusal of z, named by its index
+            raise InvalidArgumentError(f"barriers[{i}]: {exc}") from None
         if h_i < 0.0:
-            raise ValueError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
+            raise NoSafeSetError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
         Ae, be = keep_in_rows(bar, n, hull_points)
         A_blocks.append(Ae)
         b_blocks.append(be)

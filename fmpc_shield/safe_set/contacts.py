@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.quadratic_contacts import MAX_ITER, quadratic_contacts
 
 __all__ = ["contact_solver", "keep_out_contacts"]
@@ -75,12 +76,12 @@ def _quadratic_contacts(
     stopping rule and its fallback rows are written out there).
 
     Raises:
-        ValueError: ``d`` is inside one of them (``index`` numbers them in errors).
+        NoSafeSetError: ``d`` is inside one of them (``index`` numbers them in errors).
     """
     z_star, lam, A, b, fallback, inside, q0 = quadratic_contacts(d, Q, centers, E, scale, max_iter)
     if inside >= 0:
         h = scale[inside] * (q0 - 1.0)
-        raise ValueError(f"{name} is inside keep-out barrier {index[inside]} (h = {h:.6g} < 0)")
+        raise NoSafeSetError(f"{name} is inside keep-out barrier {index[inside]} (h = {h:.6g} < 0)")
     return _Contacts(z_star, lam, A, b, fallback)
 
 
@@ -114,17 +115,17 @@ def _general_contact(
     """
     h0 = float(barrier.h(d))
     if not np.isfinite(h0):
-        raise ValueError(f"barriers[{index}]: h({name}) is not finite ({h0})")
+        raise NoSafeSetError(f"barriers[{index}]: h({name}) is not finite ({h0})")
     if h0 < 0.0:
-        raise ValueError(f"{name} is inside keep-out barrier {index} (h = {h0:.6g} < 0)")
+        raise NoSafeSetError(f"{name} is inside keep-out barrier {index} (h = {h0:.6g} < 0)")
     g0 = np.asarray(barrier.grad(d), dtype=float)
-    if g0.shape != d.shape:
-        raise ValueError(
+    if g0.shape != d.shape:  # a malformed barrier, not a state without a safe set
+        raise InvalidArgumentError(
             f"barriers[{index}]: grad must return shape {d.shape} for {name}, got {g0.shape}"
         )
     g0_norm = float(np.sqrt(g0 @ g0))
     if not (g0_norm > 0.0 and np.isfinite(g0_norm)):
-        raise ValueError(
+        raise NoSafeSetError(
             f"barriers[{index}]: grad h is {g0_norm} at {name}; a keep-out barrier needs a "
             "finite, nonzero gradient outside its unsafe region to give a separating row"
         )
@@ -318,8 +319,9 @@ def keep_out_contacts(
 
     Trusts its arguments (``d`` a float ``(n,)`` state named ``name`` in errors, ``Q`` symmetric
     positive definite, ``index[j]`` the number of ``barriers[j]`` in the caller's list); raises
-    ``ValueError`` only for ``d`` inside a barrier (or a barrier whose ``h`` or gradient at
-    ``d`` is unusable).
+    ``NoSafeSetError`` only for ``d`` inside a barrier or a barrier whose ``h`` or gradient at
+    ``d`` is not finite or zero (no separating row exists there), and ``InvalidArgumentError``
+    for a barrier whose gradient has the wrong shape (a malformed barrier).
     """
     groups: dict[Solver, list[int]] = {}
     for i, bar in enumerate(barriers):

@@ -31,6 +31,7 @@ from fmpc_shield._validate import positive_int
 from fmpc_shield.barriers import Barrier, KeepInBox, KeepInEllipse, KeepInEllipsoid, rotation
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.barriers.fingerprint import BarrierKey, barrier_key
+from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
     "DEFAULT_HULL_POINTS",
@@ -99,7 +100,7 @@ def unit_sphere_hull(c: int, points_per_axis: int) -> tuple[Array, Array]:
     c = positive_int(c, "c")
     m = positive_int(points_per_axis, "points_per_axis")
     if m < 2:
-        raise ValueError(f"points_per_axis must be >= 2, got {m}")
+        raise InvalidArgumentError(f"points_per_axis must be >= 2, got {m}")
     return _unit_sphere_hull_cached(c, m)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import nonnegative_float
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["Polytope"]
 
@@ -59,28 +60,32 @@ class Polytope:
             A = np.array(self.A, dtype=float)
             b = np.array(self.b, dtype=float)
         except (TypeError, ValueError) as exc:
-            raise TypeError(f"Polytope: A and b must be arrays of real numbers ({exc})") from None
+            raise ArgumentTypeError(
+                f"Polytope: A and b must be arrays of real numbers ({exc})"
+            ) from None
         if A.ndim != 2 or A.shape[1] < 1:
-            raise ValueError(f"Polytope: A must be a 2-D array (r, n) with n >= 1, got {A.shape}")
+            raise InvalidArgumentError(
+                f"Polytope: A must be a 2-D array (r, n) with n >= 1, got {A.shape}"
+            )
         r = A.shape[0]
         if b.shape != (r,):
-            raise ValueError(f"Polytope: b must have shape ({r},), got {b.shape}")
+            raise InvalidArgumentError(f"Polytope: b must have shape ({r},), got {b.shape}")
         if not (np.isfinite(A).all() and np.isfinite(b).all()):
-            raise ValueError("Polytope: A and b must be finite (no NaN or inf)")
+            raise InvalidArgumentError("Polytope: A and b must be finite (no NaN or inf)")
         source = np.array(self.source)
         if source.shape != (r,) or (r and source.dtype.kind not in "iu"):
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Polytope: source must be an integer array of shape ({r},), got "
                 f"{source.dtype} {source.shape}"
             )
         source = source.astype(np.int64, copy=False)
         if r and source.min() < 0:
-            raise ValueError("Polytope: source indices must be >= 0")
+            raise InvalidArgumentError("Polytope: source indices must be >= 0")
         if r:
             dev = np.abs(np.einsum("ij,ij->i", A, A) - 1.0)
             if dev.max() > 2.0 * _UNIT_TOL:
                 worst = int(np.argmax(dev))
-                raise ValueError(
+                raise InvalidArgumentError(
                     "Polytope: rows of A must have unit norm, row "
                     f"{worst} has norm {np.linalg.norm(A[worst]):.6g}"
                 )
@@ -89,7 +94,7 @@ class Polytope:
         else:
             fallback = np.array(self.fallback)
             if fallback.shape != (r,) or fallback.dtype != np.bool_:
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"Polytope: fallback must be a bool array of shape ({r},), got "
                     f"{fallback.dtype} {fallback.shape}"
                 )
@@ -148,7 +153,7 @@ class Polytope:
         """Affine barriers ``b - A z``, vectorised: ``(..., n) -> (..., r)``."""
         z = np.asarray(z, dtype=float)
         if z.ndim == 0 or z.shape[-1] != self.dim:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"Polytope.h: z must have last dimension {self.dim}, got shape {z.shape}"
             )
         return self.b - z @ self.A.T

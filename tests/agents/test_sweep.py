@@ -355,7 +355,7 @@ def test_ray_sweep_end_to_end_resume_and_failure(ray_cluster, tmp_path: Path) ->
         assert summary["eval"]["episodes"] == 1
         assert (run_dir / "model.zip").is_file() and not (run_dir / ERROR_FILE).exists()
     error = json.loads((tmp_path / "runs" / bad.run_id / ERROR_FILE).read_text())
-    assert error["error_type"] == "ValueError" and "horizon" in error["message"]
+    assert error["error_type"] == "InvalidArgumentError" and "horizon" in error["message"]
     assert 'File "' in error["traceback"] and "positive_int" in error["traceback"]
     assert "\x1b[" not in error["traceback"]
     assert not (tmp_path / "runs" / bad.run_id / SUMMARY_FILE).exists()

@@ -1,4 +1,5 @@
-"""Tests of ``fmpc_shield.envs.events.EpisodeBarriers`` on its own (no environment).
+"""Tests of the shared rules of ``fmpc_shield.envs.events.BarrierTimeline``, through the car's
+``EpisodeBarriers`` (``fmpc_shield.envs.car.events``), on their own (no environment).
 
 The car sits at the origin heading ``+x``: its backup rings (radius 10 m) are centred at
 ``(0, 10)`` (left) and ``(0, -10)`` (right). Whether a barrier touches a ring is checked by

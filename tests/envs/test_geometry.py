@@ -1,15 +1,15 @@
 """Tests of ``fmpc_shield.envs.geometry`` against independent truth.
 
-Distances are checked against densely sampled boundaries refined by a 1-D minimisation, ray
-ranges against ray marching refined by bisection on ``h`` along the ray, polygons against point
-membership of the half-planes, and each barrier capability against an unsupported type.
+Distances are checked against densely sampled boundaries refined by a 1-D minimisation,
+polygons against point membership of the half-planes, and each barrier capability (the ray
+hits of ``fmpc_shield.envs.rays`` and the car's drawing too) against an unsupported type.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from env_truth import ellipse_boundary, march, true_distance_to_ellipse
+from env_truth import ellipse_boundary, true_distance_to_ellipse
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from matplotlib.path import Path
@@ -109,115 +109,11 @@ def test_signed_clearance_matches_sampled_boundary(seed, kind):
         assert got == pytest.approx(_sampled_clearance(barrier, p), abs=1e-6)
 
 
-# ------------------------------------------------------------------------------------ rays
-
-
-def _random_scene(rng):
-    arena = KeepInEllipse(
-        center=(0.0, 0.0),
-        semi_axes=(rng.uniform(20, 40), rng.uniform(15, 30)),
-        angle=rng.uniform(-1, 1),
-    )
-    barriers = [arena]
-    for _ in range(4):
-        c = rng.uniform(-15, 15, 2)
-        if rng.uniform() < 0.5:
-            barriers.append(Circle(c, rng.uniform(1, 5)))
-        else:
-            barriers.append(Ellipse(c, rng.uniform(1, 6, 2), rng.uniform(0, np.pi)))
-    return barriers
-
-
-@settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 10_000))
-def test_ray_distances_match_ray_marching(seed):
-    rng = np.random.default_rng(seed)
-    barriers = _random_scene(rng)
-    origin = rng.uniform(-30, 30, 2)  # sometimes outside the arena or inside an obstacle
-    angles = np.linspace(0.0, 2 * np.pi, 24, endpoint=False) + rng.uniform()
-    got = ray_distances(origin, angles, barriers, 25.0)
-    want = np.array([march(origin, a, barriers, 25.0) for a in angles])
-    np.testing.assert_allclose(got, want, atol=2.5e-3)
-
-
-@settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000))
-def test_ray_hits_are_exact_by_bisection_on_h(seed):
-    rng = np.random.default_rng(seed)
-    barriers = _random_scene(rng)
-    origin = rng.uniform(-12, 12, 2)
-    angles = rng.uniform(0.0, 2 * np.pi, 12)
-    got = ray_distances(origin, angles, barriers, 40.0)
-    want = np.array([march(origin, a, barriers, 40.0, refine=True) for a in angles])
-    np.testing.assert_allclose(got, want, atol=1e-9)
-
-
-def _numpy_ray_distances(origin, angles, barriers, max_range):
-    """The ray ranges as whole-array numpy expressions (the roots chosen by ``np.where``)."""
-    from fmpc_shield.envs.geometry import ray_quadric
-
-    quadrics = [ray_quadric(b) for b in barriers]
-    d = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
-    best = np.full(angles.shape, max_range)
-    for keep_in in (False, True):
-        group = [q for q in quadrics if q.keep_in is keep_in]
-        if not group:
-            continue
-        E = np.stack([q.E for q in group])
-        w = origin - np.stack([q.center for q in group])
-        A = np.einsum("ni,kij,nj->nk", d, E, d)
-        B = np.einsum("ni,kij,kj->nk", d, E, w)
-        C = np.einsum("ki,kij,kj->k", w, E, w) - 1.0
-        disc = B**2 - A * C
-        root = np.sqrt(np.maximum(disc, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            if keep_in:
-                exit_t = np.where(B > 0.0, -C / (B + root), (-B + root) / A)
-                t = np.where(C < 0.0, exit_t, 0.0)
-            else:
-                hit = (B < 0.0) & (disc >= 0.0)
-                t = np.where(C <= 0.0, 0.0, np.where(hit, C / (-B + root), np.inf))
-        best = np.minimum(best, t.min(axis=1))
-    return np.clip(best, 0.0, max_range)
-
-
-def test_compiled_ray_roots_are_the_numpy_expressions_bit_for_bit():
-    """The observation's ranges keep their bits: the compiled root choice against the
-    whole-array numpy expressions, on random scenes (one keep-in arena or none; origins
-    inside and outside barriers; 1 to 33 rays)."""
-    rng = np.random.default_rng(3)
-    for _ in range(400):
-        barriers = _random_scene(rng) if rng.random() < 0.9 else _random_scene(rng)[1:]
-        n = int(rng.choice([1, 8, 16, 33]))
-        origin = rng.uniform(-30.0, 30.0, 2)
-        angles = rng.uniform(-7.0, 7.0) + 2.0 * np.pi * np.arange(n) / n
-        max_range = float(rng.uniform(5.0, 60.0))
-        got = ray_distances(origin, angles, barriers, max_range)
-        assert got.tobytes() == _numpy_ray_distances(origin, angles, barriers, max_range).tobytes()
-
-
-def test_ray_distances_inside_outside_and_range():
-    arena = KeepInEllipse(center=(0.0, 0.0), semi_axes=(10.0, 10.0))
-    disc = Circle(np.array([5.0, 0.0]), 1.0)
-    east, west, north = 0.0, np.pi, np.pi / 2
-    np.testing.assert_allclose(ray_distances([0, 0], [east, west], [arena, disc], 50.0), [4, 10])
-    np.testing.assert_allclose(ray_distances([0, 0], [north], [arena], 3.0), [3.0])  # capped
-    np.testing.assert_allclose(ray_distances([5, 0], [north], [disc], 5.0), [0.0])  # inside
-    np.testing.assert_allclose(ray_distances([20, 0], [west], [arena], 50.0), [0.0])  # outside
-    np.testing.assert_allclose(ray_distances([0, 0], [east], [], 7.0), [7.0])
-    with pytest.raises(ValueError, match="angles"):
-        ray_distances([0, 0], [[0.0]], [arena], 5.0)
-    with pytest.raises(ValueError, match="max_range"):
-        ray_distances([0, 0], [0.0], [arena], 0.0)
-    with pytest.raises(ValueError, match="origin"):
-        ray_distances([np.nan, 0], [0.0], [arena], 1.0)
-
-
 # --------------------------------------------------------------------- unsupported barriers
 
 
 def _capabilities():
-    from fmpc_shield.envs.rendering import barrier_patch
+    from fmpc_shield.envs.car.rendering import barrier_patch
 
     return {
         "ray hits": lambda b: ray_distances(np.zeros(2), np.zeros(3), [b], 10.0),
@@ -237,12 +133,6 @@ def test_each_capability_rejects_an_unsupported_barrier(capability, barrier):
     with pytest.raises(UnsupportedBarrierError, match=type(barrier).__name__) as err:
         _capabilities()[capability](barrier)
     assert err.value.capability == capability and err.value.barrier_type is type(barrier)
-
-
-def test_ray_hits_reject_a_capsule():
-    cap = Capsule(np.zeros(2), np.ones(2), 1.0)
-    with pytest.raises(UnsupportedBarrierError, match=r"ray hits.*Capsule"):
-        ray_distances(np.zeros(2), np.zeros(3), [cap], 10.0)
 
 
 # ------------------------------------------------------------------------------- polygons

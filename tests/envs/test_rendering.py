@@ -1,6 +1,7 @@
-"""Tests of ``fmpc_shield.envs.rendering`` on its own: each barrier kind's patch covers exactly
-its region (point membership against ``h``), capsule outlines lie on the boundary, and a
-``Frame`` renders without an environment."""
+"""Tests of the drawing on its own (the shared ``fmpc_shield.envs.rendering`` and the car's
+``fmpc_shield.envs.car.rendering``): each barrier kind's patch covers exactly its region (point
+membership against ``h``), capsule outlines lie on the boundary, and a ``Frame`` renders
+without an environment."""
 
 from __future__ import annotations
 
@@ -20,13 +21,8 @@ from fmpc_shield.barriers import (
     rotation,
 )
 from fmpc_shield.envs import Scene
-from fmpc_shield.envs.rendering import (
-    Frame,
-    SceneRenderer,
-    barrier_patch,
-    capsule_outline,
-    view_box,
-)
+from fmpc_shield.envs.car.rendering import AckermannRenderer, Frame, barrier_patch, view_box
+from fmpc_shield.envs.rendering import SceneRenderer, capsule_outline
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,7 +107,7 @@ def test_a_frame_renders_without_an_environment():
         ray_ranges=np.full(8, 5.0),
         velocity=np.array([6.0 * np.cos(0.5), 6.0 * np.sin(0.5)]),
     )
-    renderer = SceneRenderer("rgb_array", 96, 20)
+    renderer = AckermannRenderer("rgb_array", 96, 20)
     image = renderer.render(frame)
     assert image.shape == (96, 96, 3) and image.dtype == np.uint8 and image.std() > 0
     again = renderer.render(frame)
@@ -127,7 +123,7 @@ def test_a_shielded_frame_has_a_legend_naming_what_it_shows():
     from matplotlib.figure import Figure
 
     from fmpc_shield.envs import AckermannBarrierEnv
-    from fmpc_shield.envs.rendering import draw
+    from fmpc_shield.envs.car.rendering import draw
     from fmpc_shield.wrappers import FMPCShield
 
     env = FMPCShield(AckermannBarrierEnv(moving=True, render_mode="rgb_array"))

@@ -44,7 +44,8 @@ from fmpc_shield.filters.result import FilterStatus
 from fmpc_shield.qp.input_set import InputSet
 from fmpc_shield.qp.objective import TrackingObjective
 from fmpc_shield.qp.problem import MPCProblem, MPCStructure
-from fmpc_shield.qp.pruning import CBFRows, prune_distance
+from fmpc_shield.qp.pruning import CBFRows
+from fmpc_shield.qp.reach import prune_distance
 from fmpc_shield.qp.sparse import SparseMPCQP
 
 A_S, B_S = -1.2, 1.2

@@ -14,7 +14,8 @@ from oracles import chain, flat_state, simulate
 
 from fmpc_shield.filters.fmpc import MPCParams
 from fmpc_shield.qp.input_set import InputSet
-from fmpc_shield.qp.pruning import START_LEVELS, RowPruner, prune_distance
+from fmpc_shield.qp.pruning import START_LEVELS, RowPruner
+from fmpc_shield.qp.reach import prune_distance
 
 
 # ------------------------------------------------------------------------------ row pruner

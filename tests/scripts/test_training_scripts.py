@@ -306,9 +306,11 @@ def test_compare_shield_reports_failed_runs_after_the_others(tmp_path: Path) -> 
     script = _script("compare_shield.py")
     argv = ["--timesteps", "128", "--seeds", "1", "--out", str(tmp_path), "--variants", "off"]
     argv += ["--n-steps", "128", "--eval-freq", "0", "--no-progress"]
-    with pytest.raises(RuntimeError, match=r"1 of 1 runs failed:\n.*error\.json: ValueError"):
+    with pytest.raises(
+        RuntimeError, match=r"1 of 1 runs failed:\n.*error\.json: InvalidArgumentError"
+    ):
         script.main([*argv, "--env-config", '{"bogus": 1}'])
     error = json.loads((tmp_path / "off" / "seed_0" / "error.json").read_text())
-    assert error["error_type"] == "ValueError" and "bogus" in error["message"]
+    assert error["error_type"] == "InvalidArgumentError" and "bogus" in error["message"]
     assert "Traceback" in error["traceback"]
     assert not (tmp_path / "summary.json").exists()

@@ -25,6 +25,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.qp.backends.base import QPBackend, QPOutcome, StandardQP
 
 __all__ = [
@@ -77,7 +78,7 @@ class BackendRegistry:
         """
         entry = self.entries.get(name) if isinstance(name, str) else None
         if entry is None:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"solver must be a backend name {self.names} or a QPBackend, got {name!r}"
             )
         if importlib.util.find_spec(entry.package) is None:
@@ -126,14 +127,17 @@ def backend_from(
     """
     if isinstance(solver, QPBackend):
         if solver_options is not None:
-            raise TypeError("solver_options must be None when solver is a QPBackend instance")
+            raise ArgumentTypeError(
+                "solver_options must be None when solver is a QPBackend instance"
+            )
         return solver
     if solver_options is not None and not isinstance(solver_options, Mapping):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"solver_options must be a mapping or None, got {type(solver_options).__name__}"
         )
     cls = registry.backend_class(solver)
     try:
         return cls(**dict(solver_options or {}))
-    except (TypeError, ValueError) as exc:
-        raise type(exc)(f"solver_options: {exc}") from None
+    except (TypeError, ValueError) as exc:  # a setting refused, named as an argument of ours
+        error = ArgumentTypeError if isinstance(exc, TypeError) else InvalidArgumentError
+        raise error(f"solver_options: {exc}") from None

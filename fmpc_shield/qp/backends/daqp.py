@@ -1,24 +1,23 @@
 """The ``"daqp"`` backend: DAQP (a dual active-set solver) on the condensed FMPC QP.
 
 The FMPC QP is solved in the condensed form (``fmpc_shield.qp.condensed``: the states
-eliminated, the inputs in the box coordinates of ``V(z_t)``), 101 variables at the paper's
-size, all with simple bounds, and one dense row per kept CBF constraint. Each call is a cold
-``daqp.solve`` with DAQP's default settings: its automatic proximal regularisation handles
-the slack, which has no quadratic cost. Measured (``docs/design/solvers.md``): on FMPC-CBF's
-QPs the solve takes 0.09-0.16 of persistent PIQP's time and the whole backend 0.27-0.38; on
-FMPC-CLF-CBF's dense ones about the same time as PIQP. It is exact to the active set:
-``v_0`` within 4e-6 of quadprog's, where PIQP's interior-point stop left up to 0.27 with the
-paper's weights.
+eliminated, the inputs in the box coordinates of ``V(z_t)``), ``2N + 1`` variables all with
+simple bounds, and one dense row per kept CBF constraint. Each call is a cold ``daqp.solve``
+with DAQP's default settings: its automatic proximal regularisation handles the slack, which
+has no quadratic cost. Why DAQP is the default: on FMPC-CBF's QPs it is several times faster
+than persistent PIQP, and exact to the active set where PIQP's interior-point stop leaves
+``v_0`` loose with the paper's weights (the measurements: ``docs/design/solvers.md``,
+"Measured").
 
 What each DAQP exit does (``DAQPCounts`` counts them):
 
 * optimal (exit 1), answer finite and feasible (``check_answer``): status ``"solved"``.
 * infeasible (exit -1): TRUSTED, status ``"infeasible (daqp)"``, no second solve. The
   filter then flies the last plan's tail and the backup maneuver, and the shield's
-  certificate keeps every applied input safe whatever the filter did. A false verdict (none
-  in 1,391 feasible env QPs in the scaled box coordinates; 0.3% in ``speed.md``'s form) costs
-  a step on the tail; confirming every verdict with PIQP would cost about 3 ms on every
-  infeasible QP (7% of the env's QPs under random actions).
+  certificate keeps every applied input safe whatever the filter did. A false verdict costs a
+  step on the tail, never safety; confirming every verdict with PIQP would cost PIQP's
+  slowest solves on exactly the hard steps, to rescue no false verdict measured
+  (``docs/design/solvers.md``, "The infeasible verdict is trusted").
 * any other exit (cycling, iteration limit, ...), an answer that fails ``check_answer``, or
   an exception: the QP goes to PIQP (``fmpc_shield.qp.backends.piqp``, persistent on the reduced
   form), and the status is PIQP's with ``" (piqp)"`` appended, e.g. ``"solved (piqp)"``.
@@ -29,8 +28,8 @@ the quadrotor's, not the car's, whose QPs stay as they were). The CBF and state 
 to DAQP as a working set (``fmpc_shield.qp.lazy_rows``, exact): first those that the last plan,
 shifted by a step, has binding or violated, then, solve by solve, those the answer violates,
 until it violates none (at most ``ROUNDS`` times, then all of them). An infeasible verdict on
-the way is the QP's. DAQP's time follows its rows: about 290 CBF constraints on the quadrotor's
-QPs, of which 1 or 2 bind (``docs/design/solvers.md``).
+the way is the QP's. Why: DAQP's time follows its rows, and on the quadrotor's QPs few of many
+rows bind (``docs/design/solvers.md``, "The working set").
 
 A status without a suffix is DAQP's. Determinism: DAQP keeps no state between calls and the
 backend only the last plan's states and slack (plain data, for the working set's first guess),
@@ -50,6 +49,7 @@ from typing import Any, ClassVar
 import daqp
 import numpy as np
 
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.qp.backends.base import (
     QPBackend,
     QPOutcome,
@@ -118,14 +118,14 @@ def _check_settings(settings: Mapping[str, Any]) -> dict[str, float | int]:
     out: dict[str, float | int] = {}
     for key, value in settings.items():
         if key not in DAQP_SETTINGS:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"unknown DAQP setting {key!r}; valid settings: {sorted(DAQP_SETTINGS)}"
             )
         integer = key in _INTEGER_SETTINGS
         kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
         if isinstance(value, bool) or not isinstance(value, kinds) or not np.isfinite(value):
             what = "an integer" if integer else "a finite real number"
-            raise TypeError(f"DAQP setting {key!r} must be {what}, got {value!r}")
+            raise ArgumentTypeError(f"DAQP setting {key!r} must be {what}, got {value!r}")
         out[key] = int(value) if integer else float(value)
     return out
 
@@ -156,9 +156,11 @@ class DAQPBackend(QPBackend):
         **settings: Any,
     ) -> None:
         if piqp is not None and not isinstance(piqp, Mapping):
-            raise TypeError(f"piqp must be a mapping of PIQP settings or None, got {piqp!r}")
+            raise ArgumentTypeError(
+                f"piqp must be a mapping of PIQP settings or None, got {piqp!r}"
+            )
         if working_set is not None and not isinstance(working_set, bool):
-            raise TypeError(f"working_set must be True, False or None, got {working_set!r}")
+            raise ArgumentTypeError(f"working_set must be True, False or None, got {working_set!r}")
         self.working_set = working_set
         self.settings = _check_settings(settings)
         self.piqp = PIQPBackend(**dict(piqp or {}))

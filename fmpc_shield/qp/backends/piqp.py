@@ -31,6 +31,7 @@ from typing import Any, ClassVar
 import numpy as np
 import piqp
 
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.qp.backends.base import QPBackend, QPOutcome, StandardQP, check_answer
 from fmpc_shield.qp.problem import MPCProblem, MPCStructure
 from fmpc_shield.qp.pruning import START_LEVELS
@@ -69,20 +70,22 @@ def _check_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
     for key, value in settings.items():
         if not isinstance(key, str) or key.startswith("_") or not hasattr(probe, key):
             valid = sorted(k for k in dir(probe) if not k.startswith("_"))
-            raise ValueError(f"unknown PIQP setting {key!r}; valid settings: {valid}")
+            raise InvalidArgumentError(f"unknown PIQP setting {key!r}; valid settings: {valid}")
         if key == "kkt_solver":  # kept as its name (plain data: the settings must pickle)
             value = getattr(value, "name", value)
             if not isinstance(value, str) or not isinstance(
                 getattr(piqp.KKTSolver, value, None), piqp.KKTSolver
             ):
                 names = sorted(k for k in dir(piqp.KKTSolver) if not k.startswith("_"))
-                raise ValueError(f"kkt_solver must be one of {names}, got {value!r}")
+                raise InvalidArgumentError(f"kkt_solver must be one of {names}, got {value!r}")
             out[key] = value
             continue
         try:
             setattr(probe, key, value)
         except (TypeError, ValueError) as exc:
-            raise TypeError(f"PIQP setting {key!r}: invalid value {value!r} ({exc})") from None
+            raise ArgumentTypeError(
+                f"PIQP setting {key!r}: invalid value {value!r} ({exc})"
+            ) from None
         out[key] = value
     return out
 

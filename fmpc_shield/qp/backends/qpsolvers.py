@@ -13,6 +13,7 @@ from typing import Any, ClassVar
 import qpsolvers
 from qpsolvers import Problem, solve_problem
 
+from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.qp.backends.base import QPBackend, QPOutcome, StandardQP, check_answer
 from fmpc_shield.qp.problem import MPCProblem, MPCStructure
 from fmpc_shield.qp.sparse import SparseMPCQP
@@ -64,7 +65,7 @@ class QPSolversBackend(QPBackend):
 
     def __init__(self, solver: str = "piqp", **settings: Any) -> None:
         if not isinstance(solver, str) or solver not in qpsolvers.available_solvers:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"solver must be one of the installed qpsolvers solvers "
                 f"{sorted(qpsolvers.available_solvers)}, got {solver!r}"
             )

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from fmpc_shield.barriers import Circle, KeepInEllipse, rotation
 from fmpc_shield.envs import AckermannBarrierEnv, EnvConfig, Scene, SceneConfig
+from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.interface import InputHandoff
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -354,7 +355,7 @@ def test_handoff_is_applied_as_given():
     env = AckermannBarrierEnv()
     env.attach(CertifiesEverything(0.2))
     env.reset(seed=1)
-    with pytest.raises(TypeError, match="without an input certified"):
+    with pytest.raises(ShieldBypassError, match="without an input certified"):  # frame skipping
         env.step(np.zeros(2))
     x, action = env.state, np.array([0.5, -2.0])
     predicted = x + np.array([0.25, 0.0, 0.0, 0.0])  # whatever the shield predicted

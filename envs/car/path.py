@@ -77,9 +77,10 @@ from fmpc_shield.barriers import (
     QuadraticKeepOut,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.envs.path import FiledBarriers
 from fmpc_shield.models.ackermann import Ackermann
 
-__all__ = ["CHUNK", "RESOLUTION", "FiledBarriers", "PathBarriers", "StepArc", "least_h"]
+__all__ = ["CHUNK", "RESOLUTION", "PathBarriers", "StepArc", "least_h"]
 
 Array = NDArray[np.float64]
 
@@ -252,31 +253,6 @@ def _chunk_samples(chunks: Array, n_chunks: int, span: float, delta: float) -> A
     width = span / n_chunks
     n = max(1, math.ceil(width / delta))
     return ((chunks[:, None] + np.arange(n + 1) / n) * width).ravel()
-
-
-class FiledBarriers:
-    """The static barriers of a path check, filed by kind (``_file``) and stacked into the
-    arrays of its reach test (``_stack``), again whenever one appears (``add``): the scheme of
-    ``PathBarriers`` and ``fmpc_shield.envs.quadrotor.path.QuadrotorPathBarriers``."""
-
-    def _file_all(self, static: Sequence[Barrier]) -> None:
-        """File every barrier of ``static``, then stack."""
-        for b in static:
-            self._file(b)
-        self._stack()
-
-    def add(self, barrier: Barrier) -> None:
-        """Check ``barrier`` from now on (a static one: an appeared barrier)."""
-        self._file(barrier)
-        self._stack()
-
-    def _file(self, barrier: Barrier) -> None:
-        """File ``barrier`` under the part of the check that handles it."""
-        raise NotImplementedError
-
-    def _stack(self) -> None:
-        """Rebuild the reach test's arrays from the filed barriers."""
-        raise NotImplementedError
 
 
 class PathBarriers(FiledBarriers):

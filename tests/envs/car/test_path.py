@@ -1,4 +1,4 @@
-"""Tests of ``fmpc_shield.envs.path_cost``: the step's arc and the continuous path check.
+"""Tests of ``fmpc_shield.envs.car.path``: the step's arc and the continuous path check.
 
 Truth is a dense simulation of the step: ``model.step`` (the exact step) over ``dt / 10000``
 ten thousand times, and each barrier's signed distance evaluated at every point (circles in
@@ -27,7 +27,7 @@ from fmpc_shield.barriers import (
     rotation,
 )
 from fmpc_shield.envs import distance_to_ellipse
-from fmpc_shield.envs.path_cost import RESOLUTION, PathBarriers, StepArc, least_h
+from fmpc_shield.envs.car.path import RESOLUTION, PathBarriers, StepArc, least_h
 from fmpc_shield.errors import UnsupportedBarrierError
 from fmpc_shield.models.ackermann import Ackermann
 

@@ -1,0 +1,187 @@
+"""Range finders: the exact range along each ray to the first barrier surface, in 2-D and 3-D.
+
+Both observations read it (the car's planar rays, ``fmpc_shield.envs.car.observation``, and
+the quadrotor's Fibonacci lattice, ``fmpc_shield.envs.quadrotor.observation``), with one
+intersection for any dimension:
+
+**Quadrics.** A ray ``p(t) = o + t d`` (``|d| = 1``, ``t >= 0``) meets a quadric ``(p - c)^T E
+(p - c) = 1`` on ``p = z[:k]`` where ``A t^2 + 2 B t + C = 0``, ``A = d^T E d``, ``B = d^T E (o -
+c)``, ``C = (o - c)^T E (o - c) - 1`` (the first ``k`` coordinates of ``d`` and ``o``: a planar
+quadric among 3-D rays is a vertical cylinder). For a keep-out quadric (circle, ellipse,
+sphere, ellipsoid) seen from outside (``C > 0``) the hit is the smaller root ``C / (-B +
+sqrt(B^2 - A C))`` when ``B < 0`` and ``B^2 >= A C`` (else none); from inside the range is 0.
+For a keep-in quadric (the car's arena) seen from inside (``C < 0``) it is the positive root,
+``(-B + sqrt) / A`` or ``-C / (B + sqrt)`` (the cancellation-free form for ``B > 0``); from
+outside 0. The coefficients are numpy's ``einsum`` over rays x quadrics of one dimension and
+side (its sums in its own order); the roots, their choice and the least over the quadrics are
+compiled (``_nearest``).
+
+**Boxes.** A keep-in box (the quadrotor's arena) seen from inside is left at ``min_i (bound_i -
+o_i) / d_i`` over the faces ahead (``bound_i`` the upper face where ``d_i > 0``, the lower where
+``d_i < 0``); from outside the range is 0.
+
+Each barrier kind is read by one ``fmpc_shield.barriers.dispatch.barrier_capability``,
+``ray_surface``; a barrier type it does not implement (e.g. a ``Capsule``) raises
+``UnsupportedBarrierError``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield._validate import finite_array, positive_float
+from fmpc_shield.barriers import Barrier, KeepInBox, KeepInEllipse, QuadraticKeepOut
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.errors import InvalidArgumentError
+
+__all__ = [
+    "RayBox",
+    "RayQuadric",
+    "ray_distances",
+    "ray_distances_unchecked",
+    "ray_ranges",
+    "ray_surface",
+]
+
+Array = NDArray[np.float64]
+
+
+class RayQuadric(NamedTuple):
+    """A barrier's boundary as a quadric ``(p - center)^T E (p - center) = 1`` on ``p = z[:k]``.
+
+    Attributes:
+        center: ``(k,)`` (m).
+        E: ``(k, k)`` symmetric positive definite (1/m^2).
+        keep_in: the safe side is the inside (an arena) rather than the outside.
+    """
+
+    center: Array
+    E: Array
+    keep_in: bool
+
+
+class RayBox(NamedTuple):
+    """A keep-in box ``lower <= p <= upper`` (m), its safe side the inside."""
+
+    lower: Array
+    upper: Array
+
+
+@barrier_capability("ray hits")
+def ray_surface(barrier: Barrier) -> RayQuadric | RayBox:
+    """The surface a ray meets ``barrier``'s boundary on (``ray_ranges``)."""
+
+
+@ray_surface.register
+def _(barrier: QuadraticKeepOut) -> RayQuadric:
+    return RayQuadric(barrier.center, barrier.E, False)
+
+
+@ray_surface.register
+def _(barrier: KeepInEllipse) -> RayQuadric:
+    return RayQuadric(barrier.center, barrier.E, True)
+
+
+@ray_surface.register
+def _(barrier: KeepInBox) -> RayBox:
+    return RayBox(barrier.lower, barrier.upper)
+
+
+def ray_ranges(
+    origin: Array, directions: Array, barriers: Sequence[Barrier], max_range: float
+) -> Array:
+    """Exact range (m) along each ray ``directions (n, k)`` (unit rows) from ``origin (k,)``
+    to the first barrier surface, capped at ``max_range`` (module docstring); trusts its
+    arguments (float64, ``max_range > 0``).
+
+    Returns:
+        ``(n,)`` ranges in ``[0, max_range]``.
+
+    Raises:
+        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a ``Capsule``).
+    """
+    surfaces = [ray_surface(b) for b in barriers]
+    best = np.full(directions.shape[0], max_range)
+    quadrics: dict[tuple[int, bool], list[RayQuadric]] = {}
+    for surface in surfaces:
+        if isinstance(surface, RayQuadric):
+            quadrics.setdefault((surface.center.shape[0], surface.keep_in), []).append(surface)
+            continue
+        lo, hi = surface.lower, surface.upper
+        if not (np.all(origin > lo) and np.all(origin < hi)):
+            return np.zeros_like(best)  # outside the box
+        with np.errstate(divide="ignore"):
+            t = np.where(directions > 0.0, hi - origin, lo - origin) / directions
+        best = np.minimum(best, np.where(directions != 0.0, t, np.inf).min(axis=1))
+    for (k, keep_in), group in quadrics.items():
+        d = directions[:, :k]
+        c = np.array([q.center for q in group])  # (K, k)
+        E = np.array([q.E for q in group])  # (K, k, k)
+        w = origin[:k] - c  # (K, k)
+        A = np.einsum("ni,kij,nj->nk", d, E, d)
+        B = np.einsum("ni,kij,kj->nk", d, E, w)
+        C = np.einsum("ki,kij,kj->k", w, E, w) - 1.0
+        _nearest(A, B, C, keep_in, best)
+    return np.clip(best, 0.0, max_range)
+
+
+def ray_distances(
+    origin: ArrayLike, angles: ArrayLike, barriers: Sequence[Barrier], max_range: float
+) -> Array:
+    """Exact distance (m) along each planar ray to the first barrier boundary, capped at
+    ``max_range`` (``ray_ranges`` with the directions ``(cos, sin)`` of ``angles``).
+
+    Args:
+        origin: ray origin ``(2,)`` (m).
+        angles: ray directions ``(n,)`` (rad, world frame).
+        barriers: barriers with a ``ray_surface`` (``QuadraticKeepOut``: ``Circle``,
+            ``Ellipse``; ``KeepInEllipse``; ``KeepInBox``).
+        max_range: cap (m), ``> 0``.
+
+    Returns:
+        ``(n,)`` ranges in ``[0, max_range]``.
+
+    Raises:
+        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a ``Capsule``).
+    """
+    o = finite_array(origin, "origin", shape=(2,))
+    ang = finite_array(angles, "angles")
+    if ang.ndim != 1:
+        raise InvalidArgumentError(f"angles must be one-dimensional, got shape {ang.shape}")
+    return ray_distances_unchecked(o, ang, barriers, positive_float(max_range, "max_range"))
+
+
+def ray_distances_unchecked(
+    origin: Array, angles: Array, barriers: Sequence[Barrier], max_range: float
+) -> Array:
+    """``ray_distances`` on trusted arguments (float64 ``(2,)`` and ``(n,)``, ``max_range > 0``)."""
+    d = np.empty((angles.shape[0], 2))  # (n, 2), laid out as np.stack lays it
+    d[:, 0] = np.cos(angles)
+    d[:, 1] = np.sin(angles)
+    return ray_ranges(origin, d, barriers, max_range)
+
+
+@kernel
+def _nearest(A: Array, B: Array, C: Array, inside_out: bool, best: Array) -> None:
+    """Lower ``best (n,)`` to each ray's hit on the quadrics ``A t^2 + 2 B t + C = 0`` (``A, B
+    (n, K)``, ``C (K,)``; the module docstring says which root), the operations of the former
+    numpy expressions, in their order."""
+    for r in range(A.shape[0]):
+        for k in range(A.shape[1]):
+            a, b, c = A[r, k], B[r, k], C[k]
+            disc = b * b - a * c
+            root = math.sqrt(disc if disc >= 0.0 else 0.0)
+            if inside_out:  # the exit from inside (C < 0), else 0
+                t = (-c / (b + root) if b > 0.0 else (-b + root) / a) if c < 0.0 else 0.0
+            elif c <= 0.0:  # inside a keep-out region
+                t = 0.0
+            else:  # the nearer root when the ray points at the quadric and meets it
+                t = c / (-b + root) if (b < 0.0 and disc >= 0.0) else math.inf
+            if t < best[r]:
+                best[r] = t
