@@ -3,9 +3,10 @@
 A step adds to the step counters from its ``info`` (``record``): the env's ``info["cost"]``
 (the package's cost convention, ``fmpc_shield.envs.cmdp``: ``>= 0``, ``> 0`` on a violating
 step) and, when ``fmpc_shield.wrappers.FMPCShield`` wrote one, ``info["shield"]``
-(``intervened``, ``backup_used``, ``infeasible``, ``certified``, ``correction``). The end of an
-episode adds to the episode counters from its last step's ``info`` (``end_episode``):
-``info["is_success"]``, the env's ``not_viable_events``, and the episode's cost. A success is
+(``intervened``, ``backup_used``, ``infeasible``, ``solver_fault``, ``certified``,
+``correction``). The end of an episode adds to the episode counters from its last step's
+``info`` (``end_episode``): ``info["is_success"]``, the env's ``not_viable_events``, and the
+episode's cost. A success is
 the goal reached with no violating step in the episode (in the constrained view a violation
 does not end the episode, and reaching the goal after one is no success).
 Counters add (``+``), so a rollout, an evaluation, a training run or a stress test is the sum
@@ -46,6 +47,9 @@ class SafetyCounters:
         interventions: steps where the shield changed the action.
         backups: steps flown on the backup maneuver.
         infeasible: steps whose filter QP was not solved.
+        solver_faults: of those, steps whose QP backend faulted (it raised, or its "solved"
+            answer was malformed or broke the QP's rows: ``info["shield"]["solver_fault"]``,
+            ``fmpc_shield.qp.backends.boundary``; 0 for an info without the flag).
         uncertified: steps from a state with no certified backup.
         correction: the shield's action corrections ``|a_applied - a_agent|``, summed
             (action units).
@@ -69,6 +73,7 @@ class SafetyCounters:
     interventions: int = 0
     backups: int = 0
     infeasible: int = 0
+    solver_faults: int = 0
     uncertified: int = 0
     correction: float = 0.0
     episodes: int = 0
@@ -104,6 +109,7 @@ class SafetyCounters:
             interventions=int(bool(shield["intervened"])),
             backups=int(backup),
             infeasible=int(bool(shield["infeasible"])),
+            solver_faults=int(bool(shield.get("solver_fault", False))),
             uncertified=int(not certified),
             correction=float(shield["correction"]),
         )
@@ -158,6 +164,7 @@ class SafetyCounters:
             "intervention_step_rate": _rate(self.interventions, per_step),
             "backup_step_rate": _rate(self.backups, per_step),
             "infeasible_step_rate": _rate(self.infeasible, per_step),
+            "solver_fault_step_rate": _rate(self.solver_faults, per_step),
             "correction_per_step": _rate(self.correction, per_step),
             "success_rate": _rate(self.successes, per_episode),
             "violation_rate": _rate(self.violating_episodes, per_episode),
@@ -166,6 +173,7 @@ class SafetyCounters:
             "interventions_per_episode": _rate(self.interventions, per_episode),
             "backups_per_episode": _rate(self.backups, per_episode),
             "infeasible_per_episode": _rate(self.infeasible, per_episode),
+            "solver_faults_per_episode": _rate(self.solver_faults, per_episode),
         }
 
     def totals(self) -> dict[str, int]:

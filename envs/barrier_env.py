@@ -26,6 +26,7 @@ and ``_trail``.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any, ClassVar, Generic, TypeVar
 
 import gymnasium as gym
@@ -162,12 +163,14 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
 
     def attach(self, certificate: BackupPolicy) -> None:
         """A shield wraps this env: every step now needs its handoff, and appearing barriers
-        are admitted with the shield's certificate (its margin)."""
+        are admitted with the shield's certificate (its margin). A second shield is refused
+        (``ShieldBypassError``, ``InputSlot.attach``)."""
         if not isinstance(certificate, BackupPolicy):
             raise ArgumentTypeError(
                 f"attach: certificate must be a BackupPolicy, got {type(certificate).__name__}"
             )
-        self._slot.attach()
+        name, margin = type(certificate).__name__, f"{certificate.margin:g} m"
+        self._slot.attach(f"the shield certifying with {name} (margin {margin})")
         self._certificate = certificate
 
     def hand_over(self, handoff: InputHandoff) -> None:
@@ -180,14 +183,16 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Start an episode: a new random scene (drawn from ``self.np_random``), the fixed
-        scene if the platform has one, or ``options["scene"]`` (the last two checked by
-        ``_check_start``)."""
+        scene if the platform has one, or ``options["scene"]`` (the last two with the start's
+        angles wrapped, ``model.normalized_state``, then checked by ``_check_start``)."""
         super().reset(seed=seed)
         self._slot.clear()
         scene = requested_scene(options, self._fixed_scene, self._scene_type)
-        if scene is None:  # drawn scenes are certified by construction
+        if scene is None:  # drawn scenes are certified by construction, their angles in range
             scene = self._draw_scene(self.np_random)
-        else:
+        else:  # a start heading of 1e15 rad could not turn (its float spacing is 0.125 rad)
+            x0 = self.model.normalized_state(scene.x0)
+            scene = scene if x0 is scene.x0 else replace(scene, x0=x0)
             self._check_start(scene, self.model, self._certificate)
         self._start(scene)
         self._reset_called = True
@@ -203,9 +208,9 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         """Apply ``action_to_input(action)`` for ``dt`` (``model.step``), or the input a shield
         handed over; check the path of the step; process the appear events due by the new
         time."""
-        self._check_steppable()
         x = self._x
-        handoff = self._slot.take(action, x)
+        handoff = self._slot.take(action, x)  # taken first: a refused step leaves none pending
+        self._check_steppable()
         if handoff is None:
             a = np.clip(finite_array(action, "action", shape=self.action_space.shape), -1.0, 1.0)
             u, nxt, known = self._input(a), None, None

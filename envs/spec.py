@@ -300,6 +300,12 @@ SHIELD_INFO = (
         "infeasible", bool, "the filter's QP was not solved (a filter backup was used)", "False"
     ),
     InfoEntry(
+        "solver_fault",
+        bool,
+        "of those, the backend raised or answered garbage (`FilterResult.solver_fault`)",
+        "False",
+    ),
+    InfoEntry(
         "backup_used", bool, "the gatekeeper flew a backup instead of the filter's input", "False"
     ),
     InfoEntry(

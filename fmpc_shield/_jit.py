@@ -1,75 +1,262 @@
-"""The compiled kernels' decorator: numba's ``njit``, cached on disk, for any install.
+"""The compiled kernels' decorator: numba's ``njit``, cached on disk under a key of the sources.
 
 Every compiled kernel of the hot path (``fmpc_shield.safe_set.quadratic_contacts``,
 ``fmpc_shield.qp.reach``, ``fmpc_shield.qp.pruning``, ``fmpc_shield.qp.condensed``,
 ``fmpc_shield.barriers.ellipse_distance``, ``fmpc_shield.certificates.circles``, the
-quadrotor's ``fmpc_shield.models.quadrotor_maps`` and ``quadrotor_inner_loop``) is declared
-with ``@kernel``: ``numba.njit(cache=True)``, so that a process after the first loads the
-machine code instead of compiling it (``docs/bench/bench.md`` has the compile and load times).
-There is one implementation of each kernel and no pure-numpy twin.
+quadrotor's ``fmpc_shield.models.quadrotor_maps`` and ``quadrotor_inner_loop``, ...) is declared
+with ``@kernel``: ``numba.njit`` in nopython mode with an on-disk cache, so that a process after
+the first loads the machine code instead of compiling it (``docs/bench/bench.md`` has the
+compile and load times). There is one implementation of each kernel and no pure-numpy twin.
 
-Where the cache goes, first that applies:
+**The key.** numba's own cache checks only the file of the function it loads, not the files
+of the kernels compiled into it (numba issue #1833): the ring clearance of
+``fmpc_shield.certificates.circles`` links in the ellipse-distance kernels of
+``fmpc_shield.barriers.ellipse_distance``, so after an edit of the latter numba would load the
+old certificate. So every kernel of the package is cached under one key, ``fmpc_shield-<key>``:
+16 hex digits of the SHA-256 of numba's version and the sources of every *kernel module* (each
+``.py`` file of the package, ``fmpc_shield.envs`` and ``fmpc_shield.agents`` included, with a
+line that starts with ``@kernel``; and this module). An edit of any kernel module changes the
+key, and every kernel is compiled afresh into the new key's folder; nothing compiled from other
+sources can be loaded. The key is computed once per process, at the first ``@kernel`` (reading
+the package's sources: about 2 ms). A kernel may read, besides its arguments, only kernels and
+constants of kernel modules (``tests/test_kernel_cache.py`` checks it), so the key covers
+everything compiled into it. The key names a folder (rather than entering numba's index) so
+that the caches of two versions of the sources (two branches) live side by side, and the warm
+cache of given sources is one folder per place.
 
-1. ``NUMBA_CACHE_DIR`` when it is set (numba's own setting);
-2. the ``__pycache__`` folder beside the module, when it is writable (an editable or
-   user-owned install);
-3. the user's cache folder (``$XDG_CACHE_HOME/numba``, else ``~/.cache/numba``), when
+**Where the cache goes**, the first writable of:
+
+1. ``$NUMBA_CACHE_DIR/fmpc_shield-<key>/<folder>_<hash>/`` when ``NUMBA_CACHE_DIR`` is set;
+2. ``__pycache__/fmpc_shield-<key>/`` beside each kernel module (an editable or user-owned
+   install);
+3. ``$XDG_CACHE_HOME/numba/fmpc_shield-<key>/<folder>_<hash>/`` (else ``~/.cache/numba``) when
    the package folder is read-only (a system-wide install);
-4. ``fmpc_shield-numba-<user>`` in the temporary folder, when neither is writable;
+4. ``<temporary folder>/fmpc_shield-numba-<user>/fmpc_shield-<key>/<folder>_<hash>/``;
 
-and if none is writable the kernels are compiled in each process, uncached (a ``RuntimeWarning``
-says so). Numba picks 1-3 itself; 4 and the last resort are this module's.
+(``<folder>_<hash>``: the module's folder name and a hash of its path, numba's naming), and if
+none is writable the kernels are compiled in each process, uncached (a ``RuntimeWarning`` says
+so). Inside a key's folder numba's own checks still apply (its version, the Python version, the
+CPU, each module's own source). The cache is numba's per-function cache with a locator of this
+module (``_KeyedLocator``), set on each kernel's dispatcher: no global setting of numba's is
+changed (``NUMBA_CACHE_DIR`` is read, never written), so other libraries' kernels cache as they
+would without this package. A kernel declared with ``@kernel`` outside the package (a test's
+module) goes to the same places under the package's key, with numba's check of its own file.
+(numba's ``NUMBA_CACHE_LOCATOR_CLASSES``, when set, replaces the locator and the key with it.)
+
+**Clearing it.** Old keys' folders are left behind (a change of sources or of numba leaves the
+previous folder; a key's folders hold up to about 10 MB). To remove them all (the next process
+compiles afresh)::
+
+    python -c "import fmpc_shield._jit as j; print(*j.cache_folders(), sep='\\n')"  # list
+    python -c "import fmpc_shield._jit as j; j.clear_cache()"                       # remove
+
+``cache_folders`` finds every ``fmpc_shield-*`` folder at the four places above (the package's
+``__pycache__`` folders, ``$NUMBA_CACHE_DIR``, the user cache folder, the temporary one).
+Caches written before the key existed (``*.nbi``, ``*.nbc`` directly in ``__pycache__``) can be
+deleted as well.
 """
 
 from __future__ import annotations
 
+import functools
 import getpass
+import hashlib
+import importlib.util
 import os
+import re
+import shutil
 import tempfile
 import warnings
-from collections.abc import Callable
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
 
 import numba
 from numba.core import config as numba_config
+from numba.core.caching import FunctionCache, _CacheLocator
+from numba.core.dispatcher import Dispatcher
+from numba.misc.appdirs import AppDirs
 
-__all__ = ["kernel"]
+__all__ = ["cache_folders", "clear_cache", "kernel", "kernel_modules", "source_key"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+#: A line that declares a kernel: what makes a module a kernel module.
+_DECLARATION = re.compile(rb"^[ \t]*@kernel\b", re.MULTILINE)
+#: The subpackages an editable install maps from folders outside ``fmpc_shield/`` (pyproject's
+#: ``package-dir``; ``tests/test_kernel_cache.py`` checks this list against it).
+_MAPPED = ("fmpc_shield.envs", "fmpc_shield.agents")
+_PREFIX = "fmpc_shield-"
 
-def _temporary_cache_dir() -> str | None:
-    """A writable folder for the cache in the temporary folder, or None."""
+
+def _package_folders() -> list[tuple[str, Path]]:
+    """``(package, folder)`` of the package's sources: ``fmpc_shield/``, and each mapped
+    subpackage's folder where it lies outside it (an editable install)."""
+    here = Path(__file__).resolve().parent
+    folders = [("fmpc_shield", here)]
+    for name in _MAPPED:
+        try:
+            spec = importlib.util.find_spec(name)  # finds it; imports nothing of it
+        except (ImportError, ValueError):
+            spec = None
+        for location in (spec and spec.submodule_search_locations) or ():
+            folder = Path(location).resolve()
+            if folder != here and here not in folder.parents:
+                folders.append((name, folder))
+    return folders
+
+
+@functools.cache
+def _kernel_sources() -> tuple[tuple[str, Path, bytes], ...]:
+    """``(name, path, source)`` of every kernel module, sorted by name (``pkg/sub/mod.py``)."""
+    this = os.path.realpath(__file__)
+    found = {}
+    for package, folder in _package_folders():
+        prefix, root = package.replace(".", "/"), str(folder)
+        for dirpath, dirnames, filenames in os.walk(root):
+            dirnames[:] = [d for d in dirnames if d != "__pycache__" and not d.startswith(".")]
+            for filename in filenames:
+                if not filename.endswith(".py"):
+                    continue
+                path = os.path.join(dirpath, filename)
+                with open(path, "rb") as f:
+                    source = f.read()
+                if path == this or (b"@kernel" in source and _DECLARATION.search(source)):
+                    name = f"{prefix}/{Path(os.path.relpath(path, root)).as_posix()}"
+                    found[name] = (name, Path(path), source)
+    return tuple(found[name] for name in sorted(found))
+
+
+def kernel_modules() -> tuple[str, ...]:
+    """The kernel modules the key covers, as ``fmpc_shield/qp/pruning.py`` (sorted)."""
+    return tuple(name for name, _, _ in _kernel_sources())
+
+
+@functools.cache
+def source_key() -> str:
+    """The cache key: 16 hex digits of the SHA-256 of numba's version and every kernel
+    module's name and source (computed once per process)."""
+    digest = hashlib.sha256(f"numba {numba.__version__}\0".encode())
+    for name, _, source in _kernel_sources():
+        digest.update(f"{name}\0{len(source)}\0".encode())
+        digest.update(source)
+    return digest.hexdigest()[:16]
+
+
+def _temporary_base() -> Path:
+    """``fmpc_shield-numba-<user>`` in the temporary folder."""
     try:
         user = getpass.getuser()
     except (KeyError, OSError):  # no user name (e.g. an unnamed uid in a container)
         user = str(os.getuid()) if hasattr(os, "getuid") else "user"
-    path = os.path.join(tempfile.gettempdir(), f"fmpc_shield-numba-{user}")
-    try:
-        os.makedirs(path, exist_ok=True)
-        tempfile.TemporaryFile(dir=path).close()
-    except OSError:
+    return Path(tempfile.gettempdir(), f"fmpc_shield-numba-{user}")
+
+
+def _user_base() -> Path:
+    """numba's user cache folder (``$XDG_CACHE_HOME/numba``, else ``~/.cache/numba``)."""
+    return Path(AppDirs(appname="numba", appauthor=False).user_cache_dir)
+
+
+def _candidates(py_file: str) -> Iterator[Path]:
+    """The folders for the kernels of ``py_file``, in the order of the module docstring (each
+    computed only when the ones before it are not writable)."""
+    folder, subpath = _PREFIX + source_key(), _CacheLocator.get_suitable_cache_subpath
+    if numba_config.CACHE_DIR:
+        yield Path(numba_config.CACHE_DIR, folder, subpath(py_file))
+    yield Path(os.path.dirname(py_file), "__pycache__", folder)
+    for base in (_user_base, _temporary_base):
+        yield base() / folder / subpath(py_file)
+
+
+@functools.cache
+def _file_hash(path: str, st_mtime: float, st_size: int) -> str:
+    """SHA-256 of a file's bytes (memoised on its stat, as numba does)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class _KeyedLocator(_CacheLocator):
+    """numba's cache locator for ``@kernel``: the first writable of ``_candidates``; the
+    source stamp is the hash of the kernel's own file (numba's own check, kept)."""
+
+    def __init__(self, py_func: Callable[..., Any], py_file: str, path: Path) -> None:
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        self._path = str(path)
+
+    def get_cache_path(self) -> str:
+        return self._path
+
+    def get_source_stamp(self) -> str:
+        st = os.stat(self._py_file)
+        return _file_hash(self._py_file, st.st_mtime, st.st_size)
+
+    def get_disambiguator(self) -> str:
+        return str(self._lineno)
+
+    @classmethod
+    def from_function(cls, py_func: Callable[..., Any], py_file: str) -> _KeyedLocator | None:
+        if not os.path.isfile(py_file):  # not a module's file: no cache
+            return None
+        for path in _candidates(py_file):
+            locator = cls(py_func, py_file, path)
+            try:
+                locator.ensure_cache_path()  # makes the folder and writes a file in it
+            except OSError:
+                continue
+            return locator
         return None
-    return path
+
+
+class _KeyedCacheImpl(FunctionCache._impl_class):  # type: ignore[misc, name-defined]
+    _locator_classes: ClassVar[list[type]] = [_KeyedLocator]
+
+
+class _KeyedCache(FunctionCache):
+    """numba's per-function cache with ``_KeyedLocator`` as its only locator."""
+
+    _impl_class = _KeyedCacheImpl
 
 
 def kernel(fn: F) -> F:
-    """``fn`` compiled by ``numba.njit`` in nopython mode, cached on disk (module docstring)."""
+    """``fn`` compiled by ``numba.njit`` in nopython mode, cached on disk under the key of the
+    package's kernel sources (module docstring)."""
+    dispatcher = numba.njit(cache=False)(fn)
+    if not isinstance(dispatcher, Dispatcher):  # NUMBA_DISABLE_JIT: the plain function
+        return dispatcher
     try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:  # numba found no writable cache folder for fn's module
-        pass
-    path = _temporary_cache_dir()
-    if path is not None and not numba_config.CACHE_DIR:
-        numba_config.CACHE_DIR = path  # numba reads it when a kernel is declared
-        try:
-            return numba.njit(cache=True)(fn)
-        except RuntimeError:
-            pass
-    warnings.warn(
-        f"fmpc_shield: no writable folder for numba's cache; {fn.__qualname__} is compiled "
-        "in every process (set NUMBA_CACHE_DIR to a writable folder)",
-        RuntimeWarning,
-        stacklevel=2,
-    )
-    return numba.njit(cache=False)(fn)
+        dispatcher._cache = _KeyedCache(fn)  # what Dispatcher.enable_caching does
+    except RuntimeError:  # numba's "no locator available": no writable folder
+        warnings.warn(
+            f"fmpc_shield: no writable folder for numba's cache; {fn.__qualname__} is compiled "
+            "in every process (set NUMBA_CACHE_DIR to a writable folder)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return dispatcher
+
+
+def cache_folders() -> list[Path]:
+    """Every key's folder (``fmpc_shield-*``, this key's and older ones) at the places of the
+    module docstring: the package's ``__pycache__`` folders, ``$NUMBA_CACHE_DIR``, the user
+    cache folder and the temporary one."""
+    bases = [Path(folder, "__pycache__") for _, path, _ in _kernel_sources()
+             for folder in [path.parent]]  # fmt: skip
+    if numba_config.CACHE_DIR:
+        bases.append(Path(numba_config.CACHE_DIR))
+    bases += [_user_base(), _temporary_base()]
+    found: dict[Path, None] = {}
+    for base in bases:
+        if base.is_dir():
+            for path in sorted(base.glob(_PREFIX + "*")):
+                if path.is_dir():
+                    found[path] = None
+    return list(found)
+
+
+def clear_cache() -> list[Path]:
+    """Remove every folder of ``cache_folders`` (this process's kernels keep what they loaded;
+    the next process compiles afresh); returns the folders removed."""
+    folders = cache_folders()
+    for path in folders:
+        shutil.rmtree(path, ignore_errors=True)
+    return folders

@@ -16,7 +16,8 @@ the action it received is exactly the one the shield passed down and that its st
 repeated) would otherwise make the plant apply an input nobody certified, so the plant raises
 ``ShieldBypassError`` (a ``TypeError``) naming the wrappers in between. Wrappers that leave
 actions alone (observation, reward, time-limit wrappers, Gymnasium's checker) keep working
-underneath.
+underneath. A second shield below the shield changes actions too: one plant takes one shield
+(``InputSlot`` refuses a second).
 
 **The action, checked once.** ``FMPCShield`` checks the agent's action where it enters (real,
 finite, the action space's shape) and clips it into the space's bounds, once. A plant that also
@@ -78,16 +79,27 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
+def _path(route: tuple[str, ...]) -> str:
+    return " -> ".join(route) if route else "(none)"
+
+
 class InputSlot:
     """The plant's half of the handoff: hold the pending ``InputHandoff``, check and release it.
 
     Before ``attach()`` (no shield on top) ``take`` returns ``None`` and the plant maps the
     action itself. After it, every step must come with a fresh handoff. Copies and pickles
     carry the pending handoff, so a copied env steps on exactly as the original would.
+
+    **One shield per plant.** A shield under a shield hands the plant its own input after the
+    outer one did, so the plant would apply an input the outer gatekeeper never certified
+    (``FMPCShield(FMPCShield(env, certify=False))`` enters barriers in random rollouts). The slot
+    refuses the stack twice, with ``ShieldBypassError``: a second ``attach`` (at construction),
+    and a second ``put`` before the plant took the first (at run time).
     """
 
     def __init__(self) -> None:
         self._attached = False
+        self._owner = ""
         self._pending: InputHandoff | None = None
 
     @property
@@ -95,10 +107,44 @@ class InputSlot:
         """True once a shield has attached itself (every step then needs a handoff)."""
         return self._attached
 
-    def attach(self) -> None:
+    def attach(self, owner: str = "a second shield") -> None:
+        """A shield, described by ``owner`` (for the message), attaches itself.
+
+        Raises:
+            ShieldBypassError: a shield is attached already; a second one on the same plant
+                would stack on it (class docstring).
+        """
+        if self._attached:
+            first = f" ({self._owner})" if self._owner else ""
+            raise ShieldBypassError(
+                f"a shield under a shield: the plant already has a shield on top{first}, so "
+                f"{owner} cannot attach too. The shield that hands the plant its input last "
+                "decides what it applies, so the other's certificate would not hold. Use one "
+                "shield per plant: FMPCShield(env) on an env that no shield wraps yet, with the "
+                "options you want (a copy, a pickle or gym.make of a shielded id brings its own "
+                "plant)"
+            )
         self._attached = True
+        self._owner = owner
 
     def put(self, handoff: InputHandoff) -> None:
+        """Hold ``handoff`` for the plant's next step.
+
+        Raises:
+            ShieldBypassError: a handoff is pending already (two shields stacked on the plant,
+                or a step that raised between the shield and the plant after its handoff: the
+                episode must be reset); the message names both routes.
+        """
+        pending = self._pending
+        if pending is not None:
+            raise ShieldBypassError(
+                "the plant was handed a second certified input before it took the first: two "
+                f"shields are stacked on it (the first came down {_path(pending.route)}, the "
+                f"second down {_path(handoff.route)}), and the plant would apply the last, "
+                "which the other shield never certified. Use one shield per plant (a step "
+                "that raised below the shield after its handoff also leaves one pending: "
+                "reset() the env)"
+            )
         self._attached = True
         self._pending = handoff
 
@@ -113,7 +159,8 @@ class InputSlot:
         Raises:
             ShieldBypassError: a shield is attached and there is no pending handoff (a wrapper
                 below the shield stepped the plant on its own), or the action or state differs
-                from what the shield certified (a wrapper below it changed the action).
+                from what the shield certified (a wrapper below it changed the action, or
+                moved the plant's state between the handoff and the step).
         """
         if not self._attached:
             return None
@@ -125,16 +172,23 @@ class InputSlot:
                 "skipping). Put such wrappers outside the shield: Wrapper(FMPCShield(env))"
             )
         received = np.asarray(action)
-        if not _same_bits(received, handoff.action) or not _same_bits(
-            np.asarray(state, dtype=float), handoff.state
-        ):
-            between = " -> ".join(handoff.route) if handoff.route else "(none)"
+        if not _same_bits(received, handoff.action):
             raise ShieldBypassError(
                 "the plant received an action other than the one the shield certified "
                 f"(shield passed {handoff.action.tolist()}, plant received "
-                f"{received.tolist()}); wrappers between the shield and the plant: {between}. "
-                "Wrappers that change actions belong outside the shield: "
-                "Wrapper(FMPCShield(env)), never FMPCShield(Wrapper(env))"
+                f"{received.tolist()}); wrappers between the shield and the plant: "
+                f"{_path(handoff.route)}. Wrappers that change actions belong outside the "
+                "shield: Wrapper(FMPCShield(env)), never FMPCShield(Wrapper(env))"
+            )
+        now = np.asarray(state, dtype=float)
+        if not _same_bits(now, handoff.state):
+            raise ShieldBypassError(
+                "the plant's state changed between the shield's handoff and the plant's step "
+                f"(the shield certified the input at {handoff.state.tolist()}, the plant is at "
+                f"{now.tolist()}): the input and the predicted next state belong to the state "
+                f"certified. Wrappers between the shield and the plant: {_path(handoff.route)}; "
+                "a wrapper that moves the plant belongs outside the shield: "
+                "Wrapper(FMPCShield(env))"
             )
         return handoff
 
@@ -181,7 +235,9 @@ class ShieldableEnv(Protocol):
     def attach(self, certificate: BackupPolicy) -> None:
         """Called once by a shield wrapping this env: from then on every ``step`` must come
         with a handoff, and barrier events (appearing barriers) are admitted with
-        ``certificate``, the backup policy the shield certifies with (its margin included)."""
+        ``certificate``, the backup policy the shield certifies with (its margin included).
+        A second call is a second shield on the plant and must raise ``ShieldBypassError``
+        (``InputSlot.attach`` does)."""
         ...
 
     def hand_over(self, handoff: InputHandoff) -> None:

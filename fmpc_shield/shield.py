@@ -12,9 +12,10 @@ applies the filter's input only when the next state is still certified, and othe
 the backup certified at the current state. ``certify=False`` runs the filter bare (the
 paper's setting, an ablation).
 
-``Shield.step`` validates its arguments once, clips ``u_nominal`` into the input box and then
-calls only trusted stages: the filter's ``filter_unchecked`` and ``Gatekeeper.step_unchecked``.
-The FMPC-CBF filter returns inputs inside the box (``psi^-1`` and every fallback clipped), which
+``Shield.step`` validates its arguments once (the state's angles wrapped, its range checked:
+``FlatSystem.checked_state``), clips ``u_nominal`` into the input box and then calls only
+trusted stages: the filter's ``filter_unchecked`` and ``Gatekeeper.step_unchecked``. The
+FMPC-CBF filter returns inputs inside the box (``psi^-1`` and every fallback clipped), which
 go to the gatekeeper as they are; the input of another filter is clipped first (ECBF's
 ``INFEASIBLE_ZERO`` leaves the box on purpose). ``Shield.step_nominal_unchecked`` is the same
 step for a nominal input its caller has checked and clipped (``FMPCShield``'s).
@@ -291,7 +292,10 @@ class Shield:
         """Filter ``u_nominal`` at state ``x``.
 
         Args:
-            x: physical state, finite real, shape ``(model.state_dim,)``.
+            x: physical state, finite real, shape ``(model.state_dim,)``, in the model's range
+                (``FlatSystem.checked_state``: the car's speed in ``state_speed_range``, the
+                quadrotor in its flight envelope); its angles wrapped first (the car's heading
+                into ``[-pi, pi]``): the result, ``next_state`` included, is the wrapped state's.
             u_nominal: the input asked for, finite real, shape ``(model.input_dim,)``
                 (clipped into the box first).
             barriers: the barriers now (the filter's safe set is built from them).
@@ -300,11 +304,12 @@ class Shield:
 
         Raises:
             TypeError: an argument is not real numbers, or not a sequence of ``Barrier``.
-            ValueError: a wrong shape, or a NaN or infinite entry.
+            ValueError: a wrong shape, a NaN or infinite entry, or ``x`` out of the model's
+                range (the message states the range and why).
         """
         start = perf_counter()
         model = self.model
-        x = finite_array(x, "x", shape=(model.state_dim,))
+        x = model.checked_state(finite_array(x, "x", shape=(model.state_dim,)))
         u_nom = model.clip_input(finite_array(u_nominal, "u_nominal", shape=(model.input_dim,)))
         return self._step(x, u_nom, barriers, certification_barriers, start)
 
@@ -319,7 +324,8 @@ class Shield:
         ``(model.input_dim,)``, finite, inside the input box, used as it is (no check, no clip).
 
         What ``FMPCShield`` calls with the input of the agent's action, which it has checked and
-        clipped once; ``x`` and the barriers are checked as in ``step``.
+        clipped once; ``x`` is checked finite but not wrapped or range-checked (the plant's reset
+        did that and its steps keep the range), the barriers as in ``step``.
         """
         start = perf_counter()
         x = finite_array(x, "x", shape=(self.model.state_dim,))

@@ -29,6 +29,7 @@ ids forward theirs here (``shielded_entry_point``).
 | `xi`          | the FMPC-CBF slack at the optimum (nan when no QP was solved) | nan         |
 | `status`      | the filter's `FilterStatus` value, e.g. `"optimal"`          | `"reset"`   |
 | `infeasible`  | the filter's QP was not solved (a filter backup was used)    | False       |
+| `solver_fault`| of those, the backend faulted (`FilterResult.solver_fault`)  | False       |
 | `backup_used` | the gatekeeper flew a backup instead of the filter's input   | False       |
 | `certified`   | the state had a certified backup (True with `certify=False`) | the start's |
 
@@ -48,7 +49,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import finite_array, nonnegative_float
-from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError, ShieldBypassError
 from fmpc_shield.interface import InputHandoff, ShieldableEnv, UncheckedActionMaps
 from fmpc_shield.shield import SHIELD_OPTIONS, Shield, ShieldResult, shield_options
 
@@ -77,6 +78,8 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
     Raises:
         TypeError: an unknown keyword argument (the message names it and lists the allowed
             ones), or an environment that is not a ``ShieldableEnv`` with a ``Box`` action space.
+        ShieldBypassError: (a ``TypeError``) a shield under a shield: ``env`` is already
+            shielded, or its plant has a shield attached (the message names the stack).
         ValueError: an option ``Shield`` refuses, or infinite action bounds.
     """
 
@@ -103,6 +106,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         self._intervention_tol = INTERVENTION_TOL * half
         self.correction_penalty = nonnegative_float(correction_penalty, "correction_penalty")
         self.shield = Shield(plant.model, plant.dt, **options)
+        _refuse_a_shield_below(self.shield, env)
         #: The plant maps the checked action and the certified input without checking them.
         self._unchecked_maps = isinstance(plant, UncheckedActionMaps)
         plant.attach(self.shield.backup)
@@ -123,6 +127,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         self._set_overlay(None)
         obs, info = self.env.reset(seed=seed, options=options)
         plant = self.plant
+        self._check_start(plant.state)
         certified = True
         if self.shield.certify:
             cert = self.shield.backup.certify(plant.state, plant.certification_barriers)
@@ -134,6 +139,7 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             "xi": float("nan"),
             "status": "reset",
             "infeasible": False,
+            "solver_fault": False,
             "backup_used": False,
             "certified": certified,
         }
@@ -171,11 +177,30 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             "xi": float(result.filter_result.xi),
             "status": result.status.value,
             "infeasible": result.status.is_backup,
+            "solver_fault": result.filter_result.solver_fault,
             "backup_used": result.backup_used,
             "certified": result.certified,
         }
         reward = float(reward) - self.correction_penalty * correction
         return obs, reward, terminated, truncated, info
+
+    def _check_start(self, x: np.ndarray) -> None:
+        """The plant's start, checked once an episode where ``Shield.step`` would check every
+        state (``FlatSystem.checked_state``): the trusted steps neither wrap its angles nor
+        check its range, so the plant's reset must have done both (``BarrierEnv`` does).
+
+        Raises:
+            InvalidArgumentError: the start lies outside the model's range, or its angles
+                are not wrapped into one period (``model.normalized_state`` changes it).
+        """
+        name = f"FMPCShield.reset: the start of {type(self.plant).__name__}, x = {x.tolist()}"
+        if self.shield.model.checked_state(x, name) is not x:
+            raise InvalidArgumentError(
+                f"{name}, has an angle outside one period (model.normalized_state wraps it): "
+                "the shield's steps take the plant's state as it is, and a heading of 1e15 "
+                "rad cannot turn by one step's angle in floats; the environment's reset must "
+                "wrap it (BarrierEnv's does)"
+            )
 
     def _set_overlay(self, result: ShieldResult | None) -> None:
         """Hand the current polytope and plan to the environment's renderer, if it draws them."""
@@ -187,6 +212,29 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             "polytope": None if fr is None else fr.polytope,
             "plan": None if fr is None or fr.z_plan is None else fr.z_plan[:, :2],
         }
+
+
+def _refuse_a_shield_below(shield: Shield, env: gym.Env) -> None:
+    """Raise ``ShieldBypassError`` when a shield already wraps ``env``: a shield under a shield
+    hands the plant its own input after the outer one did, and the plant applies the last one
+    handed over, which the outer gatekeeper never certified (``InputSlot``'s class docstring;
+    the plant refuses a second ``attach`` too, for a shield on ``env.unwrapped``)."""
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, FMPCShield):
+            route = " -> ".join([*_route(env), type(env.unwrapped).__name__])
+            raise ShieldBypassError(
+                f"a shield under a shield: {_named(shield)} cannot wrap an environment that "
+                f"{_named(inner.shield)} shields already (below the new shield: {route}). The "
+                "inner shield hands the plant its own input last, so the plant would apply an "
+                "input the outer gatekeeper never certified. Use one shield: FMPCShield(env) on "
+                "the unshielded env, with the options you want (filter=..., certify=...)"
+            )
+        inner = inner.env
+
+
+def _named(shield: Shield) -> str:
+    return f"FMPCShield(filter={shield.filter_name!r}, certify={shield.certify})"
 
 
 def _route(env: gym.Env) -> tuple[str, ...]:

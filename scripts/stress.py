@@ -2,8 +2,8 @@
 
     python scripts/stress.py --steps 1000000 --seed 0 --out DIR [--jobs 2]
 
-Episode ``i`` uses seed ``S + i``, scene type ``SCENE_TYPES[i % 9]`` and policy
-``STRESS_POLICIES[(i // 9) % 3]``, so every combination is covered evenly; episodes run until
+Episode ``i`` uses seed ``S + i``, scene type ``SCENE_TYPES[i % 12]`` and policy
+``STRESS_POLICIES[(i // 12) % 3]``, so every combination is covered evenly; episodes run until
 ``--steps`` env steps are done. Every exception is caught per episode, counted and recorded
 (the seed replays it).
 
@@ -15,7 +15,14 @@ with ``l_max`` the longest arc of a step, ``s_max dt`` for the paper's car;
 ``fmpc_shield.certificates.gatekeeper.check_margin``): ``large_dt`` runs the largest ``dt`` the
 default margin accepts, ``small_margin`` the smallest margin at ``dt = 0.05``, ``appearing_margin``
 appearing barriers with a shield margin below the scene's, ``observation_wrapper`` a
-``RescaleObservation`` between the shield and the car. ``DIR/summary.json``:
+``RescaleObservation`` between the shield and the car. Three attack the guarantee's other
+edges: ``stacked_shield`` first tries a shield over an uncertified shield (FMPC-CBF or ECBF
+inside, by the seed), which must be refused (``ShieldBypassError``; an accepted stack is run
+and counted), then runs the one shield; ``huge_heading`` starts the car at a heading near
+``+-1e15`` rad (one whose wrapped value is certified), which the env and the shield must wrap;
+``solver_faults`` gives the filter a QP backend (``FaultInjector``, DAQP inside) whose answers
+are faulty one call in four: it raises, or answers NaN, a plan of the wrong shape, or a
+"solved" plan that breaks the QP's rows. ``DIR/summary.json``:
 
 | key                          | meaning                                                      |
 |------------------------------|--------------------------------------------------------------|
@@ -25,6 +32,9 @@ appearing barriers with a shield margin below the scene's, ``observation_wrapper
 | `certified_violation_steps`  | of the path violations, those from a certified state         |
 | `backup_violations`          | violating steps on which a backup circle was flown           |
 | `exceptions`                 | episodes that raised (listed in `exception_list`)            |
+| `stacks_refused`, `stacks_accepted` | stacked shields refused at construction / accepted    |
+| `huge_heading_starts`        | episodes started at a heading beyond 1e15 rad               |
+| `solver_faults`              | steps whose backend answer was a fault (caught, counted)     |
 | `infeasible_steps`           | steps whose filter QP was not solved                         |
 | `backup_steps`               | steps on which the gatekeeper flew a backup circle           |
 | `uncertified_steps`          | steps from a state with no certified circle                  |
@@ -44,6 +54,7 @@ has those counts too.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -63,7 +74,10 @@ from fmpc_shield.agents.heuristics import make_policy
 from fmpc_shield.agents.rollouts import Episode, run_episode, timing_summary
 from fmpc_shield.certificates.backup import default_backup
 from fmpc_shield.envs.car.env import AckermannBarrierEnv
+from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.qp.backends import QPBackend, QPOutcome
+from fmpc_shield.qp.backends.daqp import DAQPBackend
 from fmpc_shield.registration import MAX_EPISODE_STEPS
 from fmpc_shield.shield import DEFAULT_MARGIN
 from fmpc_shield.wrappers import FMPCShield
@@ -97,11 +111,17 @@ class SceneType:
         env: env config overrides.
         margin: the shield's margin (m); None: its default.
         observation_wrapper: put a ``RescaleObservation`` between the shield and the car.
+        stack: first try a shield over an uncertified shield (it must be refused).
+        huge_heading: start at a heading near ``+-1e15`` rad (``HugeHeadingStart``).
+        solver_faults: the filter's backend is a ``FaultInjector``.
     """
 
     env: Mapping[str, Any] = field(default_factory=dict)
     margin: float | None = None
     observation_wrapper: bool = False
+    stack: bool = False
+    huge_heading: bool = False
+    solver_faults: bool = False
 
 
 _LARGEST_DT, _SMALLEST_MARGIN = accepted_limits()
@@ -117,7 +137,73 @@ SCENE_TYPES: dict[str, SceneType] = {
     "small_margin": SceneType({"dt": DEFAULT_DT}, margin=_SMALLEST_MARGIN),
     "appearing_margin": SceneType({"appear": True, "n_appear": 3}, margin=APPEARING_MARGIN),
     "observation_wrapper": SceneType({}, observation_wrapper=True),
+    "stacked_shield": SceneType({}, stack=True),
+    "huge_heading": SceneType({}, huge_heading=True),
+    "solver_faults": SceneType({}, solver_faults=True),
 }
+#: One backend call in this many gets a fault (``solver_faults``).
+FAULT_EVERY = 4
+#: The headings (rad) a ``huge_heading`` start may take: float neighbours of 1e15 are 0.125
+#: apart, so their wrapped values spread over the circle.
+HUGE_HEADINGS = 1e15 + 0.125 * np.arange(64)
+
+
+class FaultInjector(QPBackend):
+    """DAQP whose answers are faulty every ``FAULT_EVERY``-th call, cycling through the kinds:
+    it raises, answers NaN, a plan of the wrong shape, or a "solved" plan shifted by 3 m (its
+    rows and dynamics broken). The filter's boundary check must catch each."""
+
+    def __init__(self) -> None:
+        self.inner, self.calls = DAQPBackend(), 0
+
+    def solve_mpc(self, problem: Any) -> QPOutcome:
+        outcome = self.inner.solve_mpc(problem)
+        self.calls += 1
+        if self.calls % FAULT_EVERY or outcome.plan is None:
+            return outcome
+        kind, plan = (self.calls // FAULT_EVERY) % 4, outcome.plan
+        if kind == 0:
+            raise RuntimeError("injected fault")
+        if kind == 1:
+            plan = dataclasses.replace(plan, v=np.full_like(plan.v, np.nan))
+        elif kind == 2:
+            plan = dataclasses.replace(plan, v=np.ascontiguousarray(plan.v.T))
+        else:
+            plan = dataclasses.replace(plan, z=plan.z + 3.0)
+        return dataclasses.replace(outcome, plan=plan)
+
+    def solve_qp(self, qp: Any) -> QPOutcome:
+        return self.inner.solve_qp(qp)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
+class HugeHeadingStart(gym.Wrapper):
+    """Resets to the seed's drawn scene with its start heading replaced by the first of
+    ``+-HUGE_HEADINGS`` whose wrapped heading the car's certificate certifies there (else the
+    drawn scene); ``huge`` counts the starts it changed."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.huge = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> Any:
+        self.env.reset(seed=seed)
+        plant = self.env.unwrapped
+        backup = default_backup(plant.model, dt=plant.dt, margin=DEFAULT_MARGIN)
+        sign = 1.0 if (seed or 0) % 2 == 0 else -1.0
+        for heading in sign * HUGE_HEADINGS:
+            x0 = plant.scene.x0.copy()
+            x0[2] = heading
+            wrapped = plant.model.normalized_state(x0)
+            if backup.certify(wrapped, plant.certification_barriers).any():
+                self.huge += 1
+                scene = dataclasses.replace(plant.scene, x0=x0)
+                return self.env.reset(seed=seed, options={"scene": scene})
+        return self.env.reset(seed=seed)
+
+
 #: Hostile policies: uniform random, saturated bang-bang, aimed at the nearest barrier.
 STRESS_POLICIES = ("random", "bang_bang", "adversarial")
 
@@ -142,7 +228,19 @@ def make_env(scene: str, max_episode_steps: int = MAX_EPISODE_STEPS, **overrides
     env: gym.Env = AckermannBarrierEnv(config={**kind.env, **overrides})
     if kind.observation_wrapper:
         env = gym.wrappers.RescaleObservation(env, np.float32(-1.0), np.float32(1.0))
-    return gym.wrappers.TimeLimit(FMPCShield(env, margin=kind.margin), max_episode_steps)
+    options = {"filter_options": {"solver": FaultInjector()}} if kind.solver_faults else {}
+    env = gym.wrappers.TimeLimit(FMPCShield(env, margin=kind.margin, **options), max_episode_steps)
+    return HugeHeadingStart(env) if kind.huge_heading else env
+
+
+def try_stack(seed: int, max_episode_steps: int = MAX_EPISODE_STEPS) -> gym.Env | None:
+    """A shield over an uncertified shield (FMPC-CBF inside for an even ``seed``, ECBF for an
+    odd one): None when it is refused, as it must be; else the accepted stack."""
+    inner = FMPCShield(AckermannBarrierEnv(), certify=False, filter=("fmpc_cbf", "ecbf")[seed % 2])
+    try:
+        return gym.wrappers.TimeLimit(FMPCShield(inner), max_episode_steps)
+    except ShieldBypassError:
+        return None
 
 
 def run_one(job: tuple[int, str, str]) -> dict:
@@ -150,9 +248,13 @@ def run_one(job: tuple[int, str, str]) -> dict:
     seed, scene, policy = job
     record: dict = {"seed": seed, "scene": scene, "policy": policy}
     try:
-        env = make_env(scene)
+        stacked = try_stack(seed) if SCENE_TYPES[scene].stack else None
+        if SCENE_TYPES[scene].stack:
+            record["stack_refused"] = stacked is None
+        env = make_env(scene) if stacked is None else stacked  # an accepted stack is run
         try:
             episode = run_episode(env, make_policy(policy), seed)
+            record["huge_heading"] = getattr(env, "huge", 0)
         finally:
             env.close()
     except Exception as exc:  # a stress test counts every failure instead of stopping
@@ -181,6 +283,9 @@ def _scene_type(kind: SceneType) -> dict:
         "dt": kind.env.get("dt", DEFAULT_DT),
         "margin": DEFAULT_MARGIN if kind.margin is None else kind.margin,
         "observation_wrapper": kind.observation_wrapper,
+        "stack": kind.stack,
+        "huge_heading": kind.huge_heading,
+        "solver_faults": kind.solver_faults,
     }
 
 
@@ -220,6 +325,10 @@ def summarise(records: list[dict], args: argparse.Namespace) -> dict:
         "episodes": total.episodes + len(exceptions),
         "backup_violations": total.backup_violation_steps,
         "exceptions": len(exceptions),
+        "stacks_refused": sum(r.get("stack_refused") is True for r in records),
+        "stacks_accepted": sum(r.get("stack_refused") is False for r in records),
+        "huge_heading_starts": sum(r.get("huge_heading", 0) for r in records),
+        "solver_faults": total.solver_faults,
         **total.totals(),
         "violation_episodes": violations,
         "exception_list": exceptions,

@@ -34,6 +34,7 @@ SHIELD_KEYS = {
     "xi",
     "status",
     "infeasible",
+    "solver_fault",
     "backup_used",
     "certified",
 }
@@ -125,7 +126,7 @@ def test_reset_info_has_neutral_shield_values(case):
     assert set(shield) == SHIELD_KEYS
     assert shield["status"] == "reset" and np.isnan(shield["xi"])
     assert (shield["intervened"], shield["correction"]) == (False, 0.0)
-    assert (shield["infeasible"], shield["backup_used"]) == (False, False)
+    assert (shield["infeasible"], shield["backup_used"], shield["solver_fault"]) == (False,) * 3
     plant = env.unwrapped
     truth = bool(env.shield.backup.certify(plant.state, plant.certification_barriers).any())
     assert shield["certified"] is truth is True  # both plants start certified

@@ -24,7 +24,6 @@ an episode starts on a given scene, what the generator guarantees by constructio
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,10 +55,6 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-
-#: Relative rounding forgiven on the thrust and tilt limits (``flight_envelope``): far above
-#: the certificate's own (``hover_braking.ACCEL_TOL``, 1e-9), far below anything physical.
-ENVELOPE_TOL = 1e-6
 
 
 def _is_3d_keep_out(barrier: object) -> bool:
@@ -114,13 +109,11 @@ class QuadrotorScene(common.SceneLayout):
 
 
 def flight_envelope(model: Quadrotor, x: Array) -> bool:
-    """Whether the state ``x`` has its thrust in ``thrust_range`` and its tilt (of the thrust
-    axis from vertical, ``acos(cos(alpha) cos(beta))``) at most ``tilt_max``, up to
-    ``ENVELOPE_TOL`` relative. Every state the certificate certifies does."""
-    c_lo, c_hi = model.thrust_range
-    c, cos_tilt = float(x[8]), math.cos(float(x[6])) * math.cos(float(x[7]))
-    thrust_ok = c_lo * (1.0 - ENVELOPE_TOL) <= c <= c_hi * (1.0 + ENVELOPE_TOL)
-    return thrust_ok and cos_tilt >= math.cos(model.tilt_max * (1.0 + ENVELOPE_TOL))
+    """Whether the state ``x`` lies in the model's flight envelope
+    (``Quadrotor.in_flight_envelope``: thrust in ``thrust_range``, tilt at most ``tilt_max``,
+    up to ``models.quadrotor.ENVELOPE_TOL`` relative, and ``cos(beta) > 0``). Every state the
+    certificate certifies does."""
+    return model.in_flight_envelope(x)
 
 
 def segment_distance_3d(a0: Array, a1: Array, b0: Array, b1: Array) -> Array:
@@ -312,15 +305,17 @@ def check_quadrotor_start(
     Raises:
         ValueError: naming the rule broken: the start or the goal outside the arena; the start
             outside the flight envelope (``flight_envelope``: thrust in ``thrust_range``, tilt
-            at most ``tilt_max``); the start inside a barrier (moving ones where they are at
-            ``t = 0``); or no backup option of ``certificate`` certified at the start (against
-            the static barriers and the envelopes of the moving ones, with its margin).
+            at most ``tilt_max``, ``cos(beta) > 0``); the start inside a barrier (moving ones
+            where they are at ``t = 0``); or no backup option of ``certificate`` certified at
+            the start (against the static barriers and the envelopes of the moving ones, with
+            its margin).
     """
     x0 = scene.x0
     if not flight_envelope(model, x0):
         raise InvalidArgumentError(
             f"QuadrotorScene: the start must lie in the flight envelope (thrust x0[8] in "
-            f"{model.thrust_range} m/s^2, tilt at most {model.tilt_max:.6g} rad), got thrust "
+            f"{model.thrust_range} m/s^2, tilt at most {model.tilt_max:.6g} rad, "
+            f"cos(x0[7]) > 0), got thrust "
             f"{x0[8]:.6g} and attitude (alpha, beta) = ({x0[6]:.6g}, {x0[7]:.6g})"
         )
     common.check_start_barriers(

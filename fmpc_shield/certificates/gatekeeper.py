@@ -199,10 +199,14 @@ class Gatekeeper:
 
         Validates its arguments (``x`` and ``u_candidate`` finite of the model's shapes,
         ``barriers`` a sequence of ``Barrier``), clips the candidate into the input box and
-        calls ``step_unchecked``; ``GateResult.candidate_u`` is the candidate as given.
+        calls ``step_unchecked``; ``GateResult.candidate_u`` is the candidate as given. ``x``
+        must lie in the model's state range, which ``backup.step_deviation`` assumes (the car's
+        speed in ``state_speed_range``, the quadrotor in its flight envelope; else
+        ``ValueError`` stating the range and why), and its angles are wrapped into one period
+        first (``FlatSystem.checked_state``; the result is that of the wrapped state).
         """
         model = self._model
-        x = finite_array(x, "x", shape=(model.state_dim,))
+        x = model.checked_state(finite_array(x, "x", shape=(model.state_dim,)))
         candidate = finite_array(u_candidate, "u_candidate", shape=(model.input_dim,))
         res = self.step_unchecked(x, model.clip_input(candidate), barrier_tuple(barriers))
         return replace(res, candidate_u=candidate)

@@ -38,7 +38,7 @@ from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
-from fmpc_shield.qp.backends import QPBackend, StandardQP, backend_from
+from fmpc_shield.qp.backends import QPBackend, StandardQP, backend_from, solve_qp_checked
 
 __all__ = ["ECBF", "ECBFTerms"]
 
@@ -91,8 +91,10 @@ class ECBF:
     (kept only when feasibility and nonnegative KKT multipliers certify it), so a bound that is
     active is met exactly.
 
-    When the QP is infeasible, or the solver fails, the paper's fallback ``u = [0, 0]`` is
-    applied (outside the input box on purpose, to show the failure) with status
+    When the QP is infeasible, or the solver fails (also a backend's fault: it raised, or its
+    answer is malformed or breaks the QP's rows; ``FilterResult.solver_fault``,
+    ``fmpc_shield.qp.backends.boundary``), the paper's fallback ``u = [0, 0]`` is applied
+    (outside the input box on purpose, to show the failure) with status
     ``FilterStatus.INFEASIBLE_ZERO``.
 
     Barriers may be any ``Barrier`` whose value depends on the position ``z[:2]`` only
@@ -243,7 +245,8 @@ class ECBF:
         self, ubar: Array, G: Array, g: Array, lo: Array, hi: Array
     ) -> tuple[Array | None, str]:
         """Solve ``min |u - ubar|^2 s.t. G u <= g, lo <= u <= hi``; ``(u or None, status)``."""
-        outcome = self.backend.solve_qp(StandardQP(2.0 * np.eye(2), -2.0 * ubar, G, g, lo, hi))
+        qp = StandardQP(2.0 * np.eye(2), -2.0 * ubar, G, g, lo, hi)
+        outcome = solve_qp_checked(self.backend, qp)  # the boundary check: a fault is unsolved
         if outcome.x is None:
             return None, outcome.status
         A = np.vstack([G, np.eye(2), -np.eye(2)])

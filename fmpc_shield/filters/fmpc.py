@@ -11,11 +11,11 @@ of stages, each an object of its own module:
     approximate_safe_set(z_t, ..., reach)   fmpc_shield.safe_set.approximation     Section III
     RowPruner.prune                         fmpc_shield.qp.pruning      rows that can bind
     objective.linear -> MPCProblem          fmpc_shield.qp.objective, fmpc_shield.qp.problem
-    backend.solve_mpc                       fmpc_shield.qp.backends     its own QP form
+    solve_mpc_checked(backend, problem)     fmpc_shield.qp.backends     its form; checked
     u = psi^-1(z_t, v_0*)  or  Fallback     fmpc_shield.filters.fallback
 
-An unsolved QP (infeasible, iteration limit, solver error, a non-finite or constraint-
-violating answer) is a normal event: nothing is raised and the raw nominal is never applied.
+An unsolved QP (infeasible, iteration limit, solver error, a fault the boundary check found)
+is a normal event: nothing is raised and the raw nominal is never applied.
 Determinism: ``reset()`` forgets the stored plan and resets the backend, so the same calls
 after a reset give bit-identical results; pickling drops native solvers (set up again).
 """
@@ -38,7 +38,7 @@ from fmpc_shield.errors import ArgumentTypeError, NoSafeSetError
 from fmpc_shield.filters.fallback import Fallback, violates
 from fmpc_shield.filters.result import FilterResult, FilterStatus, Laps, StepTiming
 from fmpc_shield.models.flat import FlatSystem, StateConstraints
-from fmpc_shield.qp.backends import QPBackend, QPOutcome, backend_from
+from fmpc_shield.qp.backends import QPBackend, QPOutcome, backend_from, solve_mpc_checked
 from fmpc_shield.qp.input_set import InputSet
 from fmpc_shield.qp.objective import CLFObjective, TrackingObjective
 from fmpc_shield.qp.params import FILTER_WEIGHTS, MPCParams
@@ -156,7 +156,7 @@ class _FMPCBase:
         prune_ms = clock.lap()
         problem = MPCProblem(self.structure, z, rows, inputs, self.objective.linear(z, vbar), state)
         build_ms = clock.lap()
-        outcome = self.backend.solve_mpc(problem)
+        outcome = solve_mpc_checked(self.backend, problem)
         solve_ms = clock.lap()
         u, status = self._input(x, z, outcome, barriers, u_nominal)
         self.last_timing = StepTiming(
@@ -174,14 +174,15 @@ class _FMPCBase:
         the clearance."""
         if not barriers:  # nothing to avoid: no CBF rows
             return self._no_rows
-        m, speed = self.model.output_dim, state and state.speed
+        m, speed, c = self.model.output_dim, state and state.speed, self.params.clearance
         near = None if speed is None else self.pruner.position_reach(z, inputs, speed)
+        reach = self.pruner.reach(z, inputs)
+        # a row tightened by c binds c sooner: keep the rows within the reach plus c
         polytope = approximate_safe_set_unchecked(
-            z, barriers, self.params.beta, reach=self.pruner.reach(z, inputs), output_dim=m,
-            position_reach=near,
+            z, barriers, self.params.beta, reach=None if reach is None else reach + c,
+            output_dim=m, position_reach=None if near is None else near + c,
         )  # fmt: skip
-        clearance = self.params.clearance
-        return polytope.tightened(clearance) if clearance else polytope
+        return polytope.tightened(c) if c else polytope
 
     def _hint(self, u_nominal: Array) -> Array | None:
         """The backup maneuver's hint: the nominal clipped into the box (None without one)."""
@@ -257,7 +258,7 @@ class FMPCCBF(_FMPCBase):
     with some ``h_j(z_t) < 0`` gets the backup maneuver with ``UNSAFE_STATE``.
     ``FilterResult.solver_status`` records the solver's outcome (with the default backend,
     ``"infeasible (daqp)"`` is DAQP's trusted verdict and a ``" (piqp)"`` suffix marks a QP its
-    PIQP fallback answered; ``backend.counts`` counts them).
+    PIQP fallback answered; ``backend.counts`` counts them; ``"fault: ..."``: ``solver_fault``).
 
     Args:
         model: the flat plant.

@@ -11,17 +11,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fmpc_shield.qp.backends.boundary import FAULT_PREFIX
+
 if TYPE_CHECKING:
     from fmpc_shield.safe_set.approximation import Polytope
 
-__all__ = ["FilterResult", "FilterStatus", "Laps", "StepTiming", "qp_solved"]
+__all__ = ["FilterResult", "FilterStatus", "Laps", "StepTiming", "qp_solved", "solver_fault"]
 
 
 class FilterStatus(str, Enum):
     """Which input a filter applied.
 
     ``OPTIMAL``: the QP was solved and its first input applied. The others are backups, used
-    when the QP could not be solved (infeasible, iteration limit, solver error):
+    when the QP could not be solved (infeasible, iteration limit, solver error, a backend's
+    fault: ``FilterResult.solver_fault``):
 
     * ``BACKUP_PLAN_TAIL``: the next input of the last feasible plan (the last trajectory
       certified safe), mapped at the current state and clipped into the input box.
@@ -56,8 +59,9 @@ class FilterResult:
         status: which input was applied (see ``FilterStatus``).
         solver_status: the QP solver's own outcome, ``"<outcome>"`` or ``"<outcome> (<solver>)"``
             when a fallback solver or a backend's own verdict answered: the outcome is
-            ``"solved"``, ``"infeasible"``, ``"max_iter"``, ``"error: ..."``, or ``"skipped"``
-            when no QP was attempted.
+            ``"solved"``, ``"infeasible"``, ``"max_iter"``, ``"error: ..."``, ``"skipped"``
+            when no QP was attempted, or ``"fault: <backend>: <what>"`` when the filters'
+            boundary check rejected the backend's call (``solver_fault``).
         xi: the CBF slack ``xi`` at the optimum (nan when the QP was not solved).
         objective: the QP's optimal objective (nan when not solved).
         z_plan: predicted flat states ``z_0..z_N``, shape ``(N + 1, n)``, or None.
@@ -92,6 +96,13 @@ class FilterResult:
         """True when a QP was solved (its input may still have been overridden)."""
         return qp_solved(self.solver_status)
 
+    @property
+    def solver_fault(self) -> bool:
+        """True when the backend faulted: it raised, or its "solved" answer was malformed or
+        broke the QP's rows (``fmpc_shield.qp.backends.boundary``); the step was then handled
+        as an unsolved QP."""
+        return solver_fault(self.solver_status)
+
 
 class _Deferred:
     """A dataclass field whose value may be given as a callable of no arguments, called on the
@@ -119,6 +130,11 @@ FilterResult.v = _Deferred("v")  # type: ignore[assignment]
 def qp_solved(solver_status: str) -> bool:
     """Whether a ``FilterResult.solver_status`` says a QP was solved (by any solver)."""
     return solver_status.partition(" ")[0] == "solved"
+
+
+def solver_fault(solver_status: str) -> bool:
+    """Whether a ``FilterResult.solver_status`` records a backend's fault (``FAULT_PREFIX``)."""
+    return solver_status.startswith(FAULT_PREFIX)
 
 
 class Laps:

@@ -34,6 +34,9 @@ Array = NDArray[np.float64]
 
 #: ``np.sinc``'s stand-in for a zero argument (``np.finfo(float).eps``).
 _EPS = float(np.finfo(float).eps)
+#: Relative rounding forgiven on ``state_speed_range`` (``state_range_violation``): the exact
+#: step keeps the speed in the range up to rounding; the between-samples bound moves by as much.
+SPEED_TOL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,37 @@ class Ackermann(FlatSystem):
         gain = -self.b_s / self.a_s
         s_lo, s_hi = self.speed_range
         return min(s_lo, gain * s_lo), max(s_hi, gain * s_hi)
+
+    def normalized_state(self, x: Array) -> Array:
+        """``x`` with its heading ``x[2]`` wrapped into ``[-pi, pi]`` (``FlatSystem``: why, and
+        where it is applied): a heading already there is returned as it is (the same array);
+        another becomes ``atan2(sin(theta), cos(theta))``, the heading the maps' exact sine and
+        cosine see. ``math.remainder(theta, 2 pi)`` would reduce by the float ``2 pi``, off by
+        ``n (2 pi - fl(2 pi))``: 0.04 rad at 1e15 rad."""
+        theta = float(x[2])
+        if -math.pi <= theta <= math.pi:
+            return x
+        out = x.copy()
+        out[2] = math.atan2(math.sin(theta), math.cos(theta))
+        return out
+
+    def state_range_violation(self, x: Array) -> str | None:
+        """None when the speed ``x[3]`` lies in ``state_speed_range`` (up to ``SPEED_TOL``
+        relative), else why not: the range every input keeps the car in, and the one the
+        backup circles' between-samples bound assumes (``BackupCircles.step_deviation`` takes
+        the longest step arc from it: a faster car strays farther between samples than the
+        margin covers)."""
+        s = float(x[3])
+        lo, hi = self.state_speed_range
+        if lo * (1.0 - SPEED_TOL) <= s <= hi * (1.0 + SPEED_TOL):
+            return None
+        return (
+            f"the speed x[3] = {s!r} m/s lies outside the car's state speed range [{lo}, {hi}] "
+            "m/s (Ackermann.state_speed_range, the speeds every input in the box keeps it in): "
+            "the between-samples bound of its certificate (BackupCircles.step_deviation, which "
+            "the margin must cover) takes the longest step arc from those speeds, so a car "
+            "outside them can leave the certified rings between samples by more than the margin"
+        )
 
     def arc_length(self, speed: ArrayLike, speed_command: ArrayLike, dt: float) -> Array:
         """Distance (m) driven in ``dt`` from ``speed`` with ``speed_command`` held (math.md

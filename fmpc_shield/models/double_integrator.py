@@ -27,6 +27,9 @@ class DoubleIntegrator(FlatSystem):
 
     State ``x = [px, py, vx, vy]`` (m, m/s); input ``u = [ax, ay]`` (m/s^2) with
     ``|a_i| <= accel_max``. Flat output ``y = p`` (``q = 2``): ``z = x`` and ``v = u``.
+    No angle and no state range: the braking bound (``BrakingBackup.step_deviation``) holds
+    from every state, so ``normalized_state`` and ``state_range_violation`` are
+    ``FlatSystem``'s defaults (the identity, no range).
 
     Attributes:
         accel_max: the acceleration bound per axis (m/s^2), ``> 0``.

@@ -153,6 +153,38 @@ class FlatSystem(ABC):
     def input_polytope(self, z: ArrayLike) -> tuple[Array, Array]:
         """``V(z) = {v : H v <= g}``, the image of the input box at flat state ``z``."""
 
+    def normalized_state(self, x: Array) -> Array:
+        """``x`` with every angle that accumulates wrapped into one period: the same physical
+        state. The public entries apply it once (``Shield.step``, ``Gatekeeper.step``, the
+        env's reset), never the maps: a state already in range comes back bit for bit (the
+        same array), so rollouts keep their bits. Why: at a heading of 1e15 rad the float
+        spacing (0.125 rad) exceeds one step's turn, so the plant cannot turn while the
+        certificate (exact sine and cosine) certifies turns. The default is the identity (a
+        model without such an angle). Trusts ``x``: a finite float64 ``(state_dim,)``."""
+        return x
+
+    def state_range_violation(self, x: Array) -> str | None:
+        """None when ``x`` lies in the range of states this model's certificates and their
+        between-samples bounds assume; else a sentence naming the entry, its value, the
+        range and why it is needed (``checked_state`` raises it). The default has no range
+        (None). Trusts ``x``: a finite float64 ``(state_dim,)``."""
+        return None
+
+    def checked_state(self, x: Array, name: str = "x") -> Array:
+        """``normalized_state(x)``, refused unless it lies in the model's range: what a public
+        entry takes as its state (``Shield.step``, ``Gatekeeper.step``), once, at the front
+        door; the trusted inner paths skip it. Trusts ``x``: a finite float64 ``(state_dim,)``.
+
+        Raises:
+            InvalidArgumentError: ``state_range_violation`` names a violation (the message
+                names ``name``, the rule and the allowed range).
+        """
+        x = self.normalized_state(x)
+        problem = self.state_range_violation(x)
+        if problem is not None:
+            raise InvalidArgumentError(f"{name}: {problem}")
+        return x
+
     def state_constraints(self, z: Array) -> StateConstraints | None:
         """Limits on the flat state, imposed on every predicted state from the current flat
         state ``z`` (trusted: shape ``(n,)``); None (the default) when there are none."""

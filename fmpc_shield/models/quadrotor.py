@@ -53,7 +53,7 @@ from fmpc_shield.models.quadrotor_maps import (
     to_flat_batch,
 )
 
-__all__ = ["Quadrotor"]
+__all__ = ["ENVELOPE_TOL", "Quadrotor"]
 
 Array = NDArray[np.float64]
 
@@ -61,6 +61,10 @@ _SINGULAR = (
     "{what}: the flat map is singular where the thrust a + g e3 is zero or along e1 (free "
     "fall, or a tilt of 90 degrees about y)"
 )
+#: Relative rounding forgiven on the thrust and tilt limits of the flight envelope
+#: (``Quadrotor.in_flight_envelope``): far above the certificate's own
+#: (``hover_braking.ACCEL_TOL``, 1e-9), far below anything physical.
+ENVELOPE_TOL = 1e-6
 #: Signs of the rows of ``input_polytope``: ``tau <= tau_max`` is ``b3 . j``, ``wx <= w_max`` is
 #: ``-b2 . j``, ``wy <= w_max`` is ``b1 . j``; then the lower bounds.
 _ROW_SIGNS = np.array([[1.0], [-1.0], [1.0], [-1.0], [1.0], [-1.0]])
@@ -220,6 +224,45 @@ class Quadrotor(FlatSystem):
         """The state at rest at ``position``: ``v = 0``, level (``alpha = beta = 0``), ``c = g``."""
         p = finite_array(position, "position", shape=(3,))
         return np.concatenate([p, np.zeros(5), [self.gravity]])
+
+    # ------------------------------------------------------------------ the flight envelope
+
+    def in_flight_envelope(self, x: Array) -> bool:
+        """Whether ``x`` has its thrust ``x[8]`` in ``thrust_range``, its tilt (of the thrust
+        axis from vertical, ``acos(cos(alpha) cos(beta))``) at most ``tilt_max``, both up to
+        ``ENVELOPE_TOL`` relative, and ``cos(beta) > 0``. Every state the certificate certifies
+        is inside, and every state ``step`` returns has ``cos(beta) > 0`` (``from_flat``)."""
+        c_lo, c_hi = self.thrust_range
+        c, cos_beta = float(x[8]), math.cos(float(x[7]))
+        cos_tilt = math.cos(float(x[6])) * cos_beta
+        thrust_ok = c_lo * (1.0 - ENVELOPE_TOL) <= c <= c_hi * (1.0 + ENVELOPE_TOL)
+        tilt_ok = cos_tilt >= math.cos(self.tilt_max * (1.0 + ENVELOPE_TOL))
+        return thrust_ok and tilt_ok and cos_beta > 0.0
+
+    def state_range_violation(self, x: Array) -> str | None:
+        """None inside the flight envelope (``in_flight_envelope``), else why not. The
+        certificate and its bounds assume it: braking to hover certifies only states with
+        ``|a_i| <= A``, inside the thrust and tilt limits (quadrotor.md section 5); the
+        between-samples bound takes the thrust of such a state (section 8); and the flat maps
+        rebuild the body frame with ``cos(beta) > 0`` (``thrust_frame``), so at ``cos(beta) <
+        0`` the same thrust axis belongs to a frame yawed by 180 degrees, in which the
+        certified body rates turn the other way. The speed is not limited: ``speed_max``
+        bounds the filters' plans, not the plant, and the braking box grows with the speed.
+        The attitude angles need no normalising: they enter through sine and cosine only,
+        and ``step`` rebuilds them from the flat state."""
+        if self.in_flight_envelope(x):
+            return None
+        c, alpha, beta = float(x[8]), float(x[6]), float(x[7])
+        tilt = math.acos(min(1.0, max(-1.0, math.cos(alpha) * math.cos(beta))))
+        return (
+            f"the state lies outside the quadrotor's flight envelope (thrust x[8] in "
+            f"thrust_range {self.thrust_range} m/s^2, tilt acos(cos(x[6]) cos(x[7])) at most "
+            f"tilt_max = {self.tilt_max!r} rad, both up to {ENVELOPE_TOL:g} relative, and "
+            f"cos(x[7]) > 0), got thrust {c!r}, tilt {tilt:.6g} rad, cos(x[7]) = "
+            f"{math.cos(beta)!r}: braking to hover certifies no state outside it and its "
+            "between-samples bound assumes the thrust of one inside (docs/design/quadrotor.md "
+            "sections 5 and 8), and the flat maps rebuild the body frame with cos(beta) > 0"
+        )
 
     # ---------------------------------------------------------------------------- flat maps
 

@@ -74,3 +74,29 @@ def test_repeat_is_validated():
         ActionRepeat(base, 2.5)
     assert ActionRepeat(base, 1).repeat == 1
     base.close()
+
+
+CONSTRAINED = "fmpc_shield/AckermannBarriersConstrained-v0"
+
+
+def test_a_held_action_costs_the_sum_of_its_steps_on_the_constrained_view():
+    """On the constrained view a violation is a cost and ends nothing: full throttle straight
+    ahead takes the car out of its arena after about 70 steps and keeps it out, so many held
+    actions violate on several of their steps. Each is charged the sum of its steps' costs
+    (the steps taken by hand), not the last step's: what PPO-Lagrangian's penalty charges."""
+    actions = [np.array([1.0, 0.0])] * 30
+    expected = _by_hand(CONSTRAINED, 3, actions, 4)
+    assert len(expected) == len(actions) and all(len(g) == 4 for g in expected)  # none ended
+    env = make_env(CONSTRAINED, action_repeat=4)
+    env.reset(seed=3)
+    charged = []
+    for a, group in zip(actions, expected, strict=True):
+        obs, _, _, _, info = env.step(a)
+        costs = [g[4]["cost"] for g in group]
+        np.testing.assert_array_equal(obs, group[-1][0])
+        assert [step["cost"] for step in info["substeps"]] == costs
+        assert info["cost"] == sum(costs)
+        charged.append((info["cost"], costs[-1]))
+    env.close()
+    assert sum(cost > last for cost, last in charged) >= 5  # earlier held steps cost too
+    assert sum(cost for cost, _ in charged) >= 40

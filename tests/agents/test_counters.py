@@ -160,3 +160,20 @@ def test_counts_are_tallies_of_the_flags_and_add_up(steps: list[dict], cut: int)
     for name in sums:
         assert getattr(total, name) == pytest.approx(getattr(whole, name))
     assert sum([head, tail], SafetyCounters()) == total
+
+
+def test_solver_faults_are_counted_from_the_shield_flag() -> None:
+    """``info["shield"]["solver_fault"]`` (a backend's fault, ``fmpc_shield.qp.backends.
+    boundary``) counts in ``solver_faults``; an info written without the flag counts 0."""
+    faulted = {**_shield(1, 0, 1, 1, 0.5), "solver_fault": True}
+    clean = {**_shield(0, 0, 0, 1, 0.0), "solver_fault": False}
+    counters = SafetyCounters()
+    for shield in (faulted, clean, faulted, _shield(0, 0, 1, 1, 0.0)):
+        counters = counters.record({"cost": 0.0, "shield": shield})
+    counters = counters.end_episode({})
+    assert (counters.steps, counters.infeasible, counters.solver_faults) == (4, 3, 2)
+    summary = counters.summary()
+    assert summary["solver_fault_step_rate"] == 0.5
+    assert summary["solver_faults_per_episode"] == 2.0
+    assert SafetyCounters().summary()["solver_fault_step_rate"] is None
+    assert "solver_faults" in COUNTER_FIELDS

@@ -102,4 +102,31 @@ def test_the_summary_reports_sample_violations_apart(stress, tmp_path):
     for bucket in (*summary["by_scene"].values(), *summary["by_policy"].values()):
         assert "sample_violation_steps" in bucket and "violation_steps" in bucket
     assert summary["scene_types"]["small_margin"]["margin"] < 0.01
+    for key in ("stacks_refused", "stacks_accepted", "huge_heading_starts", "solver_faults"):
+        assert summary[key] == 0  # one sparse episode: none of these
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # FMPC-CBF inside, then ECBF
+def test_a_stacked_shield_is_refused(stress, seed):
+    assert stress.try_stack(seed) is None
+    record = stress.run_one((seed, "stacked_shield", "random"))
+    assert record["stack_refused"] is True and "exception" not in record
+
+
+def test_a_huge_heading_start_is_wrapped_and_kept_safe(stress):
+    env = stress.make_env("huge_heading", max_episode_steps=40)
+    _, info = env.reset(seed=4)
+    plant = env.unwrapped
+    wrapped = {float(np.arctan2(np.sin(h), np.cos(h))) for h in stress.HUGE_HEADINGS}
+    assert env.huge == 1 and float(plant.state[2]) in wrapped  # the env wrapped the start
+    assert info["shield"]["certified"]
+    episode = run_episode(env, make_policy("adversarial"), seed=4)
+    assert episode.counters.violation_steps == 0 and episode.counters.uncertified == 0
+
+
+def test_injected_solver_faults_are_caught_and_counted(stress):
+    record = stress.run_one((2, "solver_faults", "bang_bang"))
+    counters = record["episode"].counters
+    assert "exception" not in record and counters.solver_faults > 0
+    assert counters.violation_steps == 0 and counters.sample_violation_steps == 0

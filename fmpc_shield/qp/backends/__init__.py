@@ -15,6 +15,11 @@ raises an ``ImportError`` naming the package to install.
 * ``"qpsolvers"``: any ``qpsolvers`` solver on the row form (``fmpc_shield.qp.sparse``), named
   by the option ``solver`` (default ``"piqp"``), e.g. ``make_backend("qpsolvers",
   solver="clarabel")``.
+
+The filters call every backend, registered or a user's ``QPBackend``, through
+``solve_mpc_checked`` / ``solve_qp_checked`` (``boundary``): an exception, or a "solved" answer
+that is malformed or breaks the QP's rows, becomes an unsolved step with status
+``"fault: ..."``.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import Any
 
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.qp.backends.base import QPBackend, QPOutcome, StandardQP
+from fmpc_shield.qp.backends.boundary import solve_mpc_checked, solve_qp_checked
 
 __all__ = [
     "BACKENDS",
@@ -38,6 +44,8 @@ __all__ = [
     "available_backends",
     "backend_from",
     "make_backend",
+    "solve_mpc_checked",
+    "solve_qp_checked",
 ]
 
 

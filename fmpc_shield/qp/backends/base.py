@@ -3,7 +3,8 @@
 A backend solves the FMPC filters' QPs (``solve_mpc``, one ``MPCProblem`` a step, in a form of
 its own choosing) and small general QPs (``solve_qp``, the ECBF baseline's). It never raises
 on a failed solve: an infeasible QP, an iteration limit, a solver error or an answer that is
-not finite or violates its constraints is an outcome with a status, and no solution.
+not finite or violates its constraints is an outcome with a status, and no solution. The
+filters hold every backend to that at their boundary (``fmpc_shield.qp.backends.boundary``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import ClassVar, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fmpc_shield.errors import SolverError
 from fmpc_shield.qp.problem import MPCPlan, MPCProblem
 
 __all__ = [
@@ -39,12 +41,16 @@ class QPOutcome:
     """One solve.
 
     Attributes:
-        status: ``"solved"``, ``"infeasible"``, ``"max_iter"`` or ``"error: ..."``.
+        status: ``"solved"``, ``"infeasible"``, ``"max_iter"`` or ``"error: ..."`` (and
+            ``"fault: ..."`` from the boundary check, below).
         x: the solution in the solved form's variables (None unless solved).
         plan: the solution unpacked into the horizon (``solve_mpc`` only; None unless solved).
         objective: the QP's objective at ``x`` with its constant (nan unless solved).
         iterations: solver iterations (-1 when unknown).
         setup: True when a persistent solver was set up (not updated) for this solve.
+        fault: what was wrong when the filters' boundary check rejected the backend's call
+            (``fmpc_shield.qp.backends.boundary``: it raised, or its answer was malformed or
+            broke the QP's rows; status ``"fault: ..."``), else None. A backend sets none.
     """
 
     status: str
@@ -53,6 +59,7 @@ class QPOutcome:
     objective: float = float("nan")
     iterations: int = -1
     setup: bool = False
+    fault: SolverError | None = None
 
     @property
     def solved(self) -> bool:
