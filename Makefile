@@ -12,7 +12,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# CPU build of torch first: an unpinned torch pulls a multi-gigabyte CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[rl,dev,cluster,docs]"
+	# rllib, torchrl and video: the integration examples that tests/examples/ runs
+	$(BIN)/python -m pip install -q -e ".[rl,dev,cluster,docs,rllib,torchrl,video]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -23,6 +23,7 @@ nav:
       - Quadrotor: envs/quadrotor.md
   - The shield: shield.md
   - Safe RL: safe-rl.md
+  - "Use it with ...": use-with.md
   - Results:
       - results/index.md
       - Paper reproduction: results/paper.md
@@ -62,6 +63,9 @@ theme:
 
 hooks:
   - docs/hooks/fmpc_docs.py
+
+extra_css:
+  - stylesheets/extra.css  # wide tables and code blocks scroll inside the page
 
 extra_javascript:
   - assets/mathjax-config.js

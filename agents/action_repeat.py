@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import positive_int
@@ -48,6 +49,7 @@ class ActionRepeat(gym.Wrapper, RecordConstructorArgs):
             if terminated or truncated:
                 break
         info = dict(infos[-1])
-        info["cost"] = float(sum(float(i.get("cost", 0.0)) for i in infos))
+        # the cost convention's dtype (fmpc_shield.envs.cmdp), as the held steps report it
+        info["cost"] = np.float32(sum(float(i.get("cost", 0.0)) for i in infos))
         info["substeps"] = infos
         return obs, total, terminated, truncated, info

@@ -86,7 +86,8 @@ class SafetyCallback(BaseCallback):
         self.logger.record("safety/cumulative_cost", self.totals.cost)
         costs = [e["episode_cost"] for e in self.model.ep_info_buffer if "episode_cost" in e]
         if costs:
-            self.logger.record("rollout/ep_cost_mean", float(np.mean(costs)))
+            # in float64: Monitor keeps the np.float32 of info["episode_cost"] as it is
+            self.logger.record("rollout/ep_cost_mean", float(np.mean(costs, dtype=np.float64)))
 
 
 class EvaluationCallback(BaseCallback):

@@ -6,16 +6,26 @@ Each ``add_*`` function adds one group of options whose defaults are ``TrainConf
 build their configs from the same parsing. One ``--shield`` vocabulary (``SHIELDS``: ``off``,
 ``fmpc_cbf``, ``ecbf``) and one default for the FMPC-CBF objective weights (``minimal``; the
 paper's tables pass ``--filter-weights paper``) hold in every script and in ``TrainConfig``.
+
+A bad value is refused before any run starts, with a message that names it and what is
+allowed (the scripts turn the ``ValueError``/``TypeError`` into argparse's ``error:`` and exit
+status 2): ``parse_env_config`` names a missing file or bad JSON, ``TrainConfig`` its fields,
+``fmpc_shield.agents.variants.parse_variants`` the variants, and ``check_envs`` makes and
+resets each environment the runs will train and be evaluated on, so that a config key or value
+the environment refuses is reported here and not in a worker minutes later.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from fmpc_shield.agents.config import SHIELDS, TrainConfig
+from fmpc_shield.agents.evaluate import make_env
+from fmpc_shield.agents.train import env_spec
 from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.filters.fmpc import FILTER_WEIGHTS
 
@@ -29,6 +39,7 @@ __all__ = [
     "add_ppo_arguments",
     "add_shield_arguments",
     "add_shield_choice",
+    "check_envs",
     "config_fields",
     "lagrangian_options",
     "parse_env_config",
@@ -161,15 +172,76 @@ def add_env_config_argument(p: argparse.ArgumentParser) -> None:
     )
 
 
+#: What ``--env-config`` takes, for its messages.
+_ENV_CONFIG_RULE = (
+    "give a JSON object inline (e.g. '{\"moving\": true}') or the path of a JSON file holding one"
+)
+
+
 def parse_env_config(text: str | None) -> dict[str, Any]:
-    """``--env-config``: inline JSON or a path to a JSON file holding an object."""
+    """``--env-config``: inline JSON or a path to a JSON file holding an object.
+
+    Raises:
+        InvalidArgumentError: a path that is no file (and no JSON either), a file or text that
+            is not valid JSON, or JSON that is not an object; the message names the value.
+    """
     if text is None:
         return {}
     path = Path(text)
-    data = json.loads(path.read_text()) if path.is_file() else json.loads(text)
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InvalidArgumentError(
+                f"--env-config {text}: the file is not readable JSON ({exc}); {_ENV_CONFIG_RULE}"
+            ) from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            if text.lstrip()[:1] in ("{", "["):
+                raise InvalidArgumentError(
+                    f"--env-config {text!r} is not valid JSON ({exc}); {_ENV_CONFIG_RULE}"
+                ) from None
+            what = "a directory" if path.exists() else "no such file"
+            raise InvalidArgumentError(
+                f"--env-config {text!r}: {what}, and not inline JSON either; {_ENV_CONFIG_RULE}"
+            ) from None
     if not isinstance(data, dict):
-        raise InvalidArgumentError(f"--env-config must be a JSON object, got {type(data).__name__}")
+        raise InvalidArgumentError(
+            f"--env-config {text!r} must be a JSON object (the environment's config keys), got "
+            f"{type(data).__name__}"
+        )
     return data
+
+
+def check_envs(configs: Iterable[TrainConfig], *, train: bool = True) -> None:
+    """Make and reset (then close) every distinct environment that ``configs`` train (unless
+    not ``train``) and are evaluated on (``env_spec``), so that what an environment refuses (an
+    unknown config key, a value out of range, a shield option) is reported before any run
+    starts.
+
+    Raises:
+        InvalidArgumentError: an environment refused its settings; the message names the id and
+            the environment's own message (the key or value, and what is allowed).
+    """
+    seen: set[str] = set()
+    for config in configs:
+        uses = ((False, config.seed), (True, config.eval_seed))
+        for evaluation, seed in uses if train else uses[1:]:
+            env_id, kwargs = env_spec(config, evaluation=evaluation)
+            key = json.dumps([env_id, kwargs], sort_keys=True, default=repr)
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                env = make_env(env_id, kwargs, config.observe_correction, config.action_repeat)
+                try:
+                    env.reset(seed=seed)
+                finally:
+                    env.close()
+            except (TypeError, ValueError) as exc:
+                raise InvalidArgumentError(f"{env_id} refuses these settings: {exc}") from exc
 
 
 def config_fields(args: argparse.Namespace) -> dict[str, Any]:

@@ -292,20 +292,21 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         return bool(success or (violation and self.env_config.terminate_on_violation))
 
     def _info(self, violation: bool, sampled: bool, h_min: float, success: bool) -> dict[str, Any]:
-        """The per-step info (the platform's Info table): ``violation`` of the step,
-        ``sampled`` at the state; ``_state_info`` adds the platform's own entries."""
+        """The per-step info (the platform's Info table; each number of one numpy dtype at
+        reset and every step, ``spec.InfoEntry``): ``violation`` of the step, ``sampled`` at
+        the state; ``_state_info`` adds the platform's own entries."""
         world = self._world
         return {
-            "cost": 1.0 if violation else 0.0,
-            "sample_cost": 1.0 if sampled else 0.0,
-            "min_barrier": float(h_min),
+            "cost": np.float32(1.0 if violation else 0.0),
+            "sample_cost": np.float32(1.0 if sampled else 0.0),
+            "min_barrier": np.float64(h_min),
             **self._state_info(),
             "is_success": bool(success),
-            "distance_to_goal": float(self._distance),
-            "appear_skipped": int(world.skipped),
-            "not_viable_events": int(world.not_viable),
+            "distance_to_goal": np.float64(self._distance),
+            "appear_skipped": np.int64(world.skipped),
+            "not_viable_events": np.int64(world.not_viable),
             "uncertified": not world.certified,
-            "uncertified_steps": int(world.uncertified),
+            "uncertified_steps": np.int64(world.uncertified),
         }
 
     def _state_info(self) -> dict[str, Any]:

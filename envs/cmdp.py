@@ -2,9 +2,13 @@
 
 ## The cost convention
 
-Every step of every environment of this package reports its cost in ``info["cost"]``: a
-float ``>= 0`` that is ``> 0`` exactly on a step that violated a barrier (what it measures
-within the step: ``AckermannBarrierEnv``'s Info table). The constrained problem is the CMDP
+Every step of every environment of this package reports its cost in ``info["cost"]``: an
+``np.float32`` ``>= 0`` that is ``> 0`` exactly on a step that violated a barrier (what it
+measures within the step: ``AckermannBarrierEnv``'s Info table), of that one dtype at reset
+too (0), so that readers which take a dtype from the first value (TorchRL's info readers) see
+the same one on every step; the wrappers here write their costs (``info["cost"]``,
+``episode_cost``, ``intervention_cost``) as ``np.float32`` too. The constrained problem is the
+CMDP
 
     max_pi  E[sum_t r_t]   subject to   E[sum_t c_t] <= d
 
@@ -17,7 +21,8 @@ registered constrained ids (``fmpc_shield/AckermannBarriersConstrained-v0``,
 ``fmpc_shield/QuadrotorBarriersConstrained-v0`` and their shielded twins; their entry points
 are each platform's ``ids`` module, ``fmpc_shield.envs.car.ids`` and
 ``fmpc_shield.envs.quadrotor.ids``) apply it, ``constrained_config``, under any ``config`` the
-caller passes.
+caller passes; they take every keyword of the unconstrained id, except that the keys the view
+fixes may only be given with its values (any other value is refused, with the rule).
 
 ## Wrappers
 
@@ -42,10 +47,11 @@ from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import positive_int
-from fmpc_shield.errors import ArgumentTypeError
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = [
     "CONSTRAINED_CONFIG",
@@ -71,11 +77,45 @@ def _cost(info: Mapping[str, Any], key: str, who: str) -> float:
         ) from None
 
 
-def constrained_config(config: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """``CONSTRAINED_CONFIG`` updated by ``config`` (a key given there wins)."""
+def constrained_config(
+    config: Mapping[str, Any] | None = None,
+    keywords: Mapping[str, Any] | None = None,
+    *,
+    owner: str = "the constrained view",
+) -> dict[str, Any]:
+    """``CONSTRAINED_CONFIG`` updated by ``config``, whose other keys are kept.
+
+    The keys the view fixes may be given, in ``config`` or in ``keywords`` (the env keywords a
+    constrained id received, passed on to the env as they are), only with the view's values.
+
+    Raises:
+        InvalidArgumentError: a key of ``CONSTRAINED_CONFIG`` with another value; ``owner``
+            (the id) heads the message, which states the rule.
+        ArgumentTypeError: ``config`` is not a mapping.
+    """
     if config is not None and not isinstance(config, Mapping):
         raise ArgumentTypeError(f"config must be a mapping or None, got {type(config).__name__}")
+    for where, given in (("config", config or {}), ("keyword", keywords or {})):
+        for key, fixed in CONSTRAINED_CONFIG.items():
+            if key in given and not _keeps(given[key], fixed):
+                fixes = ", ".join(f"{k}={v!r}" for k, v in CONSTRAINED_CONFIG.items())
+                raise InvalidArgumentError(
+                    f"{owner}: {where} {key}={given[key]!r} is refused: the constrained view "
+                    f"fixes {fixes}, so that a violation is a cost only (info['cost']), never "
+                    "an episode end or a reward penalty (fmpc_shield.envs.cmdp."
+                    "CONSTRAINED_CONFIG); for other values make the unconstrained id (the same "
+                    "id without 'Constrained') with the keys you want"
+                )
     return {**CONSTRAINED_CONFIG, **(config or {})}
+
+
+def _keeps(value: object, fixed: object) -> bool:
+    """``value`` is the view's ``fixed`` value (a bool for a bool, a number for a number)."""
+    if isinstance(fixed, bool):
+        return isinstance(value, (bool, np.bool_)) and bool(value) is fixed
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    return isinstance(value, (int, float, np.integer, np.floating)) and value == fixed
 
 
 class Gymnasium2SafetyGymnasium(gym.Wrapper, RecordConstructorArgs):
@@ -107,7 +147,8 @@ class Gymnasium2SafetyGymnasium(gym.Wrapper, RecordConstructorArgs):
 class SafetyGymnasium2Gymnasium(gym.Wrapper, RecordConstructorArgs):
     """Turn an environment whose ``step`` returns the 6-tuple ``(obs, reward, cost,
     terminated, truncated, info)`` back into a Gymnasium one: ``(obs, reward, terminated,
-    truncated, info)`` with ``info["cost"] = float(cost)`` (a copy of ``info``)."""
+    truncated, info)`` with ``info["cost"] = np.float32(cost)`` (a copy of ``info``; the cost
+    convention's dtype)."""
 
     def __init__(self, env: gym.Env) -> None:
         RecordConstructorArgs.__init__(self)
@@ -116,7 +157,7 @@ class SafetyGymnasium2Gymnasium(gym.Wrapper, RecordConstructorArgs):
     def step(self, action):
         obs, reward, cost, terminated, truncated, info = self.env.step(action)
         info = dict(info)
-        info["cost"] = float(cost)
+        info["cost"] = np.float32(cost)
         return obs, reward, terminated, truncated, info
 
 
@@ -124,9 +165,10 @@ class EpisodeCostStatistics(gym.Wrapper, RecordConstructorArgs):
     """Sum ``info["cost"]`` over each episode, as ``RecordEpisodeStatistics`` sums the reward.
 
     On the step that ends an episode (terminated or truncated) ``info["episode_cost"]`` holds
-    the episode's total cost; ``cost_queue`` keeps the last ``buffer_length`` totals and
-    ``episode_count`` counts the episodes. SB3's ``Monitor(info_keywords=("episode_cost",))``
-    outside it writes the total to its CSV and to ``model.ep_info_buffer``.
+    the episode's total cost (an ``np.float32``, the cost convention's dtype); ``cost_queue``
+    keeps the last ``buffer_length`` totals and ``episode_count`` counts the episodes. SB3's
+    ``Monitor(info_keywords=("episode_cost",))`` outside it writes the total to its CSV and to
+    ``model.ep_info_buffer``.
 
     Args:
         env: an environment following the cost convention.
@@ -155,7 +197,7 @@ class EpisodeCostStatistics(gym.Wrapper, RecordConstructorArgs):
         self._cost += _cost(info, "cost", type(self).__name__)
         if terminated or truncated:
             info = dict(info)
-            info["episode_cost"] = self._cost
+            info["episode_cost"] = np.float32(self._cost)
             self.cost_queue.append(self._cost)
             self.episode_count += 1
         return obs, reward, terminated, truncated, info
@@ -181,5 +223,5 @@ class InterventionCost(gym.Wrapper, RecordConstructorArgs):
                 "environment); found none"
             )
         info = dict(info)
-        info["intervention_cost"] = float(bool(info["shield"]["intervened"]))
+        info["intervention_cost"] = np.float32(bool(info["shield"]["intervened"]))
         return obs, reward, terminated, truncated, info

@@ -6,8 +6,9 @@ read them over time the same way (``SceneLayout``). Both generators place obstac
 rejection, each held in a capsule (``Footprint``, ``clear_of``: the dimension enters only
 through the segment distance), and validate their arguments alike (``generator_arguments``).
 A scene given from outside is checked at the start of an episode by the same rules
-(``check_start_barriers``): start and goal inside the arena, the start outside every barrier
-and certified by the certificate in use.
+(``check_start_barriers``): start and goal inside the arena, the start outside every barrier,
+every barrier meeting the arena (a moving one: the region it sweeps), the goal outside every
+barrier, and the start certified by the certificate in use.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
-from fmpc_shield.barriers import Barrier, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Capsule, MovingBarrier, QuadraticKeepOut
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
@@ -28,6 +29,7 @@ __all__ = [
     "Footprint",
     "SceneLayout",
     "appear_events",
+    "capsule_meets",
     "certified_start",
     "check_start_barriers",
     "clear_of",
@@ -251,6 +253,75 @@ def _article(cls: type) -> str:
     return f"{'an' if name[0] in 'AEIOU' else 'a'} {name}"
 
 
+def capsule_meets(distance: Callable[[Array], Array], capsule: Capsule, n: int = 33) -> bool:
+    """Whether ``capsule`` comes closer than its radius to a convex set whose distance function
+    (0 inside, over leading axes) is ``distance``. Along the segment the distance is convex, so
+    its minimum lies within a step of the least of ``n`` samples: four grids, each over the two
+    steps about the last one's least, bracket it to ``length / 2e5``; a sample within the
+    radius says True, the least minus half a step times the length beyond it False (the
+    distance is 1-Lipschitz), and what the last grid cannot tell is taken to meet."""
+    a, seg, r = capsule.start, capsule.end - capsule.start, capsule.radius
+    length, lo, hi = float(np.linalg.norm(seg)), 0.0, 1.0
+    for _ in range(4):
+        t = np.linspace(lo, hi, n)
+        d = distance(a + t[:, None] * seg)
+        k = int(np.argmin(d))
+        step = (hi - lo) / (n - 1)
+        if d[k] < r:
+            return True
+        if d[k] - 0.5 * step * length >= r:
+            return False
+        lo, hi = float(t[max(k - 1, 0)]), float(t[min(k + 1, n - 1)])
+    return True
+
+
+def _regions(scene: Any) -> list[tuple[str, str, Barrier]]:
+    """``(field, what, region)`` of every keep-out barrier of ``scene``: ``static[i]``,
+    ``moving[i]`` (the region it sweeps, its envelope) and ``appear[i]``."""
+    out: list[tuple[str, str, Barrier]] = [
+        (f"static[{i}]", type(b).__name__, b) for i, b in enumerate(scene.static)
+    ]
+    for i, m in enumerate(scene.moving):
+        e = m.envelope()
+        what = (
+            f"a moving {type(m.base).__name__}: the region it sweeps, its envelope, the "
+            f"Capsule from {e.start.tolist()} to {e.end.tolist()} of radius {e.radius:g} m"
+        )
+        out.append((f"moving[{i}]", what, e))
+    for i, (time, b) in enumerate(scene.appear):
+        out.append((f"appear[{i}]", f"a {type(b).__name__} appearing at t = {time:g} s", b))
+    return out
+
+
+def check_scene_regions(
+    scene: Any, meets_arena: Callable[[Barrier], bool], *, owner: str, plant: str
+) -> None:
+    """Check the barriers of ``scene`` against its arena and its goal; ``meets_arena(region)``
+    says whether a keep-out region has a point inside the arena (the platform's geometry).
+
+    Raises:
+        InvalidArgumentError: naming the field: a barrier (static, a moving one's envelope, an
+            appearing one) wholly outside the arena, or the goal inside one of them.
+    """
+    regions = _regions(scene)
+    for field, what, region in regions:
+        if not meets_arena(region):
+            raise InvalidArgumentError(
+                f"{owner}: {field} ({what}) lies wholly outside the arena: every barrier must "
+                f"intersect the arena, the only place the {plant} can be (check its "
+                "coordinates against the arena's)"
+            )
+    goal = scene.goal
+    for field, what, region in regions:
+        if not float(region.h(goal)) > 0.0:
+            raise InvalidArgumentError(
+                f"{owner}: the goal {goal.tolist()} lies inside {field} ({what}): the goal "
+                "must lie outside every barrier, static, moving (anywhere in the region it "
+                "sweeps) or appearing, as a drawn scene's goal does, so that the "
+                f"{plant} can reach it without a violation"
+            )
+
+
 def check_start_barriers(
     scene: Any,
     position: Array,
@@ -260,6 +331,7 @@ def check_start_barriers(
     owner: str,
     where: str,
     plant: str,
+    meets_arena: Callable[[Barrier], bool],
 ) -> None:
     """Check the start of ``scene`` against its barriers (``check_start``'s shared rules).
 
@@ -270,11 +342,12 @@ def check_start_barriers(
         certificate: the backup policy that must certify the start.
         owner: the scene type's name, heading each message.
         plant: what the certificate keeps safe (``"car"``), for the message.
+        meets_arena: ``check_scene_regions``'s.
 
     Raises:
         ValueError: the start or the goal outside the arena, the start inside a barrier
-            (moving ones where they are at ``t = 0``), or no backup option of
-            ``certificate`` certified at the start.
+            (moving ones where they are at ``t = 0``), ``check_scene_regions``'s rules, or no
+            backup option of ``certificate`` certified at the start.
     """
     for what, point in ((f"start {where}", position), ("goal", scene.goal)):
         if not float(scene.arena.h(point)) > 0.0:
@@ -287,6 +360,7 @@ def check_start_barriers(
                 f"{owner}: the start {where} = {position.tolist()} lies inside barrier {i} "
                 f"({type(b).__name__}) of the static and moving ones at t = 0"
             )
+    check_scene_regions(scene, meets_arena, owner=owner, plant=plant)
     x0 = scene.x0
     if not np.any(certificate.certify(x0, scene.certification_barriers(0.0, ()))):
         raise InvalidArgumentError(

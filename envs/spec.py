@@ -24,6 +24,8 @@ import re
 from dataclasses import MISSING, dataclass, fields
 from typing import Any
 
+import numpy as np
+
 from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.registration import MAX_EPISODE_STEPS
 
@@ -121,7 +123,12 @@ class EndCondition:
 
 @dataclass(frozen=True)
 class InfoEntry:
-    """An ``info`` key, the type of its value, its meaning (and its value at reset, if fixed)."""
+    """An ``info`` key, the type of its value, its meaning (and its value at reset, if fixed).
+
+    ``type`` is the value's exact type at reset and on every step: a number has one numpy
+    dtype (``np.float32`` for a cost, ``np.float64`` for a measurement, ``np.int64`` for a
+    counter), a flag is a Python ``bool``; the table shows its ``__name__``.
+    """
 
     key: str
     type: type
@@ -278,11 +285,11 @@ TIME_LIMIT_END = EndCondition(
 )
 #: ``info["appear_skipped"]`` (``BarrierTimeline.skipped``).
 APPEAR_SKIPPED_INFO = InfoEntry(
-    "appear_skipped", int, "appear events dropped so far (not admissible within their delay)"
+    "appear_skipped", np.int64, "appear events dropped so far (not admissible within their delay)"
 )
 #: ``info["uncertified_steps"]`` (``BarrierTimeline.uncertified``).
 UNCERTIFIED_STEPS_INFO = InfoEntry(
-    "uncertified_steps", int, "steps this episode that ended uncertified, whatever came before"
+    "uncertified_steps", np.int64, "steps this episode that ended uncertified, whatever came before"
 )
 
 
@@ -292,9 +299,14 @@ SHIELD_INFO = (
         "intervened", bool, "the applied action differs from the agent's (clipped) one", "False"
     ),
     InfoEntry(
-        "correction", float, "`|a_applied - a_agent|` in action units (the agent's clipped)", "0.0"
+        "correction",
+        np.float64,
+        "`|a_applied - a_agent|` in action units (the agent's clipped)",
+        "0.0",
     ),
-    InfoEntry("xi", float, "the FMPC-CBF slack at the optimum (nan when no QP was solved)", "nan"),
+    InfoEntry(
+        "xi", np.float64, "the FMPC-CBF slack at the optimum (nan when no QP was solved)", "nan"
+    ),
     InfoEntry("status", str, 'the filter\'s `FilterStatus` value, e.g. `"optimal"`', '"reset"'),
     InfoEntry(
         "infeasible", bool, "the filter's QP was not solved (a filter backup was used)", "False"

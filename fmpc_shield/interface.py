@@ -19,6 +19,13 @@ actions alone (observation, reward, time-limit wrappers, Gymnasium's checker) ke
 underneath. A second shield below the shield changes actions too: one plant takes one shield
 (``InputSlot`` refuses a second).
 
+**A step with no handoff.** The shield steps the chain inside ``shield_step(handoff)``, so the
+plant tells the two ways of being stepped with nothing pending apart: from inside the step of
+the shield that handed it its last input (a wrapper between them stepped it again on its own,
+e.g. frame skipping), or directly, outside any step of its shield (``env.unwrapped.step(a)``,
+``check_env(env.unwrapped)`` on a shielded id). Both raise ``ShieldBypassError``, each saying
+which it was.
+
 **The action, checked once.** ``FMPCShield`` checks the agent's action where it enters (real,
 finite, the action space's shape) and clips it into the space's bounds, once. A plant that also
 implements ``UncheckedActionMaps`` (both of the package's environments do) maps that action
@@ -30,6 +37,7 @@ nominal input on unchecked (``Shield.step_nominal_unchecked``); otherwise it cal
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextvars import ContextVar, Token
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -43,7 +51,7 @@ from fmpc_shield.models.flat import FlatSystem
 if TYPE_CHECKING:
     from fmpc_shield.certificates.backup import BackupPolicy
 
-__all__ = ["InputHandoff", "InputSlot", "ShieldableEnv", "UncheckedActionMaps"]
+__all__ = ["InputHandoff", "InputSlot", "ShieldableEnv", "UncheckedActionMaps", "shield_step"]
 
 Array = NDArray[np.float64]
 
@@ -75,6 +83,28 @@ class InputHandoff:
     next_certified: bool | None = None
 
 
+#: The handoffs whose shield's step is in progress in this thread or task, innermost last.
+_IN_STEP: ContextVar[tuple[InputHandoff, ...]] = ContextVar("fmpc_shield_in_step", default=())
+
+
+class shield_step:  # a context manager, named as the function it reads as
+    """``with shield_step(handoff): env.step(action)``: the step of the shield that handed
+    over ``handoff`` is in progress (module docstring, "A step with no handoff")."""
+
+    __slots__ = ("_handoff", "_token")
+
+    def __init__(self, handoff: InputHandoff) -> None:
+        self._handoff = handoff
+        self._token: Token[tuple[InputHandoff, ...]] | None = None
+
+    def __enter__(self) -> InputHandoff:
+        self._token = _IN_STEP.set((*_IN_STEP.get(), self._handoff))
+        return self._handoff
+
+    def __exit__(self, *exc: object) -> None:
+        _IN_STEP.reset(self._token)  # type: ignore[arg-type]
+
+
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
@@ -101,6 +131,7 @@ class InputSlot:
         self._attached = False
         self._owner = ""
         self._pending: InputHandoff | None = None
+        self._last: InputHandoff | None = None  # the last handoff put (whose step may run)
 
     @property
     def attached(self) -> bool:
@@ -146,30 +177,46 @@ class InputSlot:
                 "reset() the env)"
             )
         self._attached = True
-        self._pending = handoff
+        self._pending = self._last = handoff
 
     def clear(self) -> None:
         """Drop a pending handoff (at reset)."""
-        self._pending = None
+        self._pending = self._last = None
 
     def take(self, action: ArrayLike, state: Array) -> InputHandoff | None:
         """The pending handoff, checked against the ``action`` the plant received and its
         ``state`` now; None when no shield is attached.
 
         Raises:
-            ShieldBypassError: a shield is attached and there is no pending handoff (a wrapper
-                below the shield stepped the plant on its own), or the action or state differs
-                from what the shield certified (a wrapper below it changed the action, or
-                moved the plant's state between the handoff and the step).
+            ShieldBypassError: a shield is attached and there is no pending handoff: inside
+                the step of the shield that handed over the last one, a wrapper below the
+                shield stepped the plant on its own; outside it, the plant was stepped
+                directly (each has its message). Or the action or state differs from what the
+                shield certified (a wrapper below it changed the action, or moved the plant's
+                state between the handoff and the step).
         """
         if not self._attached:
             return None
         handoff, self._pending = self._pending, None
         if handoff is None:
+            last = self._last
+            if last is not None and any(h is last for h in _IN_STEP.get()):
+                raise ShieldBypassError(
+                    "the plant was stepped without an input certified by the shield on top of "
+                    "it: a wrapper between the shield and the plant stepped it on its own (e.g. "
+                    "frame skipping). Put such wrappers outside the shield: "
+                    "Wrapper(FMPCShield(env))"
+                )
             raise ShieldBypassError(
-                "the plant was stepped without an input certified by the shield on top of it: "
-                "a wrapper between the shield and the plant stepped it on its own (e.g. frame "
-                "skipping). Put such wrappers outside the shield: Wrapper(FMPCShield(env))"
+                "the plant was stepped without an input certified by the shield on top of it, "
+                "and not from inside a step of that shield: it was stepped directly (e.g. "
+                "env.unwrapped.step(action), or check_env(env.unwrapped), on a shielded env). "
+                "This is the plant of a shielded env (a shielded id, or an env an FMPCShield "
+                "wraps), and it steps only through its shield, which certifies each input. "
+                "Step and check the env as made: check_env(gym.make(id)) checks a shielded id "
+                "with its shield; check_env(env.unwrapped) is for the bare ids only "
+                "(fmpc_shield/AckermannBarriers-v0, fmpc_shield/QuadrotorBarriers-v0 and their "
+                "Constrained-v0 ids), whose plants no shield wraps"
             )
         received = np.asarray(action)
         if not _same_bits(received, handoff.action):

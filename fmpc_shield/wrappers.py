@@ -18,7 +18,7 @@ plant applies the handed-over input as it is. A plant with only ``ShieldableEnv`
 
 The keyword arguments are ``Shield``'s options (``fmpc_shield.shield.SHIELD_OPTIONS``, declared
 once by its signature) and the wrapper's own ``correction_penalty``; the registered shielded
-ids forward theirs here (``shielded_entry_point``).
+ids forward theirs here, and the bare id's keywords to the plant (``shielded_entry_point``).
 
 ``info["shield"]`` on every step, and at reset (the neutral values in the last column):
 
@@ -32,6 +32,9 @@ ids forward theirs here (``shielded_entry_point``).
 | `solver_fault`| of those, the backend faulted (`FilterResult.solver_fault`)  | False       |
 | `backup_used` | the gatekeeper flew a backup instead of the filter's input   | False       |
 | `certified`   | the state had a certified backup (True with `certify=False`) | the start's |
+
+The flags are Python ``bool``, ``correction`` and ``xi`` ``np.float64`` (``status`` a ``str``),
+at reset and on every step (``fmpc_shield.envs.spec.SHIELD_INFO``).
 
 Wall-clock timings are kept out of ``info`` (Gymnasium's checker compares infos of same-seed
 runs); they are on ``FMPCShield.last_step_ms`` and ``FMPCShield.step_times_ms``.
@@ -50,7 +53,12 @@ from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import finite_array, nonnegative_float
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError, ShieldBypassError
-from fmpc_shield.interface import InputHandoff, ShieldableEnv, UncheckedActionMaps
+from fmpc_shield.interface import (
+    InputHandoff,
+    ShieldableEnv,
+    UncheckedActionMaps,
+    shield_step,
+)
 from fmpc_shield.shield import SHIELD_OPTIONS, Shield, ShieldResult, shield_options
 
 __all__ = ["INTERVENTION_TOL", "FMPCShield", "shielded_entry_point"]
@@ -133,10 +141,10 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             cert = self.shield.backup.certify(plant.state, plant.certification_barriers)
             certified = bool(np.any(cert))
         info = dict(info)
-        info["shield"] = {
+        info["shield"] = {  # the numbers np.float64 and the flags bool, as at every step
             "intervened": False,
-            "correction": 0.0,
-            "xi": float("nan"),
+            "correction": np.float64(0.0),
+            "xi": np.float64(np.nan),
             "status": "reset",
             "infeasible": False,
             "solver_fault": False,
@@ -159,10 +167,10 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
             result = self.shield.step(x, plant.action_to_input(agent_action), barriers, cert)
             safe_action = np.asarray(plant.input_to_action(result.u), dtype=np.float64)
         known = None if result.next_state is None else result.gate.next_certified  # type: ignore[union-attr]
-        plant.hand_over(
-            InputHandoff(result.u, safe_action, x, result.next_state, self._route, known)
-        )
-        obs, reward, terminated, truncated, info = self.env.step(safe_action)
+        handoff = InputHandoff(result.u, safe_action, x, result.next_state, self._route, known)
+        plant.hand_over(handoff)
+        with shield_step(handoff):  # the plant tells a wrapper's extra step from a direct one
+            obs, reward, terminated, truncated, info = self.env.step(safe_action)
 
         d = safe_action - agent_action
         correction = math.sqrt(float(d.dot(d)))  # np.linalg.norm's sum, without its calls
@@ -173,13 +181,13 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         info = dict(info)
         info["shield"] = {
             "intervened": correction > self._intervention_tol,
-            "correction": correction,
-            "xi": float(result.filter_result.xi),
+            "correction": np.float64(correction),
+            "xi": np.float64(result.filter_result.xi),
             "status": result.status.value,
-            "infeasible": result.status.is_backup,
-            "solver_fault": result.filter_result.solver_fault,
-            "backup_used": result.backup_used,
-            "certified": result.certified,
+            "infeasible": bool(result.status.is_backup),
+            "solver_fault": bool(result.filter_result.solver_fault),
+            "backup_used": bool(result.backup_used),
+            "certified": bool(result.certified),
         }
         reward = float(reward) - self.correction_penalty * correction
         return obs, reward, terminated, truncated, info
@@ -261,23 +269,65 @@ FMPCShield.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
 )
 
 
+#: ``view(config, env_keywords)``: the plant's config from the caller's (a constrained id's rule).
+ConfigView = Callable[[Mapping[str, Any] | None, Mapping[str, Any]], Mapping[str, Any] | None]
+
+
 def shielded_entry_point(
-    plant: Callable[..., gym.Env], name: str, module: str, doc: str
+    plant: Callable[..., gym.Env],
+    name: str,
+    module: str,
+    doc: str,
+    view: ConfigView | None = None,
 ) -> Callable[..., FMPCShield]:
-    """The entry point of a registered shielded id: ``plant(config=..., render_mode=...)``
-    inside ``FMPCShield``, the other keyword arguments being ``FMPCShield``'s (forwarded).
+    """The entry point of a registered shielded id: ``plant(config=..., render_mode=..., **env)``
+    inside ``FMPCShield(..., **shield)``.
+
+    One keyword vocabulary: the keys of ``plant.default_config()`` (the bare id's keywords) go
+    to the plant, ``FMPCShield``'s (``SHIELD_OPTIONS``, ``correction_penalty``) to the shield;
+    a key of both (``margin``: the certificate's, the shield's once it attaches) goes to both
+    (to the shield alone when None, the shield's default). Any other keyword raises
+    ``ArgumentTypeError`` naming it and listing both vocabularies. ``view``, if given, makes
+    the plant's config from the caller's and the env keywords (``constrained_config``).
 
     One signature serves every platform's id (``fmpc_shield.envs.car.ids.make_shielded_env``,
     ``fmpc_shield.envs.quadrotor.ids.make_shielded_quadrotor_env``); the function is named
     ``module.name`` so that Gymnasium's entry point string and pickling find it there.
     """
+    defaults: dict[str, Any] = plant.default_config()  # type: ignore[attr-defined]
+    shield_keys = (*SHIELD_OPTIONS, "correction_penalty")
 
     def entry_point(
-        config: Mapping[str, Any] | None = None, render_mode: str | None = None, **shield: Any
+        config: Mapping[str, Any] | None = None, render_mode: str | None = None, **keywords: Any
     ) -> FMPCShield:
-        shield_options(shield, name, also=("config", "render_mode", "correction_penalty"))
-        return FMPCShield(plant(config=config, render_mode=render_mode), **shield)
+        unknown = [k for k in keywords if k not in defaults and k not in shield_keys]
+        if unknown:
+            # Python's own words first: TorchRL's GymEnv passes frameskip=1 and drops it when
+            # the error says "unexpected keyword argument 'frameskip'"
+            raise ArgumentTypeError(
+                f"{name}() got an unexpected keyword argument {unknown[0]!r} (unknown: "
+                f"{unknown}); allowed: config, "
+                f"render_mode; the shield's: {', '.join(shield_keys)}; the environment's "
+                f"({getattr(plant, '__name__', plant)}.default_config() keys, as the bare id "
+                f"takes them): {', '.join(defaults)}"
+            )
+        env = {
+            k: v
+            for k, v in keywords.items()
+            if k in defaults and not (k in shield_keys and v is None)
+        }
+        shield = {k: v for k, v in keywords.items() if k in shield_keys}
+        if view is not None:
+            config = view(config, env)
+        return FMPCShield(plant(config=config, render_mode=render_mode, **env), **shield)
 
+    own = [p.name for p in _keywords()]
+    shown = {**defaults, **((view(None, {}) or {}) if view is not None else {})}
+    env_parameters = [
+        inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
+        for k, v in shown.items()
+        if k not in own
+    ]
     entry_point.__name__ = entry_point.__qualname__ = name
     entry_point.__module__ = module
     entry_point.__doc__ = doc
@@ -286,6 +336,7 @@ def shielded_entry_point(
             inspect.Parameter("config", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),
             inspect.Parameter("render_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),
             *_keywords(),
+            *env_parameters,
         ]
     )
     return entry_point

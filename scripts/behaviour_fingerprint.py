@@ -15,8 +15,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
 
 import numpy as np
+from cli_checks import InputError, input_file, nonnegative_float, output_file, positive_int
 
 EXACT = ("action", "state", "reward", "cost", "terminated", "truncated")
 
@@ -85,23 +89,42 @@ def compare(before: dict[str, np.ndarray], after: dict[str, np.ndarray], obs_tol
     return bad
 
 
+def load_recording(path: Path) -> dict[str, np.ndarray]:
+    """A recording ``record`` wrote; ``InputError`` naming the file unless it is one."""
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{str(path)!r} is not a .npz recording of this script ({exc})") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy: one array
+        raise InputError(f"{str(path)!r} is one array (.npy), not a .npz recording")
+    with data:
+        arrays = dict(data)
+    if not arrays or not all("|" in key for key in arrays):
+        raise InputError(f"{str(path)!r} is not a recording of this script (keys 'id|field')")
+    return arrays
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     rec = sub.add_parser("record", help="record every id's seeded rollouts")
-    rec.add_argument("--out", required=True, help="the .npz to write")
-    rec.add_argument("--seeds", type=int, default=3)
-    rec.add_argument("--steps", type=int, default=200)
+    rec.add_argument("--out", type=output_file(".npz"), required=True, help="the .npz to write")
+    rec.add_argument("--seeds", type=positive_int, default=3, help="episodes per id")
+    rec.add_argument("--steps", type=positive_int, default=200, help="steps per episode, at most")
     cmp = sub.add_parser("compare", help="compare two recordings")
-    cmp.add_argument("before")
-    cmp.add_argument("after")
-    cmp.add_argument("--obs-tol", type=float, default=1e-12)
+    cmp.add_argument("before", type=input_file, help="the recording before the change")
+    cmp.add_argument("after", type=input_file, help="the recording after it")
+    cmp.add_argument("--obs-tol", type=nonnegative_float, default=1e-12,
+                     help="largest observation difference that counts as equal")  # fmt: skip
     args = parser.parse_args(argv)
     if args.command == "record":
         np.savez_compressed(args.out, **record(args.seeds, args.steps))
         return 0
-    with np.load(args.before) as a, np.load(args.after) as b:
-        return 1 if compare(dict(a), dict(b), args.obs_tol) else 0
+    try:
+        before, after = load_recording(args.before), load_recording(args.after)
+    except InputError as exc:
+        cmp.error(str(exc))
+    return 1 if compare(before, after, args.obs_tol) else 0
 
 
 if __name__ == "__main__":

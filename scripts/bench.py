@@ -45,6 +45,7 @@ import bench_steps
 import bench_throughput
 import compare_solvers
 import numpy as np
+from cli_checks import output_dir
 
 #: Appended to ``bench.md``: what bounds each target and what would move it.
 ANALYSIS = Path(__file__).resolve().parents[1] / "docs" / "bench" / "analysis.md"
@@ -300,7 +301,7 @@ def markdown(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path("docs/bench"), help="output directory")
+    p.add_argument("--out", type=output_dir, default=Path("docs/bench"), help="output directory")
     p.add_argument("--quick", action="store_true", help="a few steps of everything (seconds)")
     p.add_argument("--no-jit", action="store_true", help="skip the empty-cache compile")
     args = p.parse_args(argv)

@@ -13,17 +13,28 @@ Two workloads, each recorded once from a closed loop of ``Shield.step`` (``recor
 so every pass takes the same decisions) and keeps, per step, the median of the passes: wall
 time, and the thread's CPU time beside it (``step_cpu_ms``: what a loaded machine's other
 processes inflate less, as they take the core away rather than slow the step).
+
+Run alone, it records one workload and prints its breakdown as JSON::
+
+    python scripts/bench_steps.py [--workload paper|env|quadrotor] [--steps 200] [--passes 2]
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
 import numpy as np
+from cli_checks import positive_int
 from qpsolvers import Problem, solve_problem
 
 from fmpc_shield.barriers import Barrier, Circle
@@ -308,3 +319,23 @@ def scaling(horizons: Iterable[int], circles: Iterable[int], steps: int) -> list
                 }
             )
     return rows
+
+
+#: The workloads ``main`` records, by name.
+RECORDERS = {"paper": record_paper, "env": record_env, "quadrotor": record_quadrotor}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--workload", choices=tuple(RECORDERS), default="env", help="what to record")
+    p.add_argument("--steps", type=positive_int, default=200, help="shield steps to record")
+    p.add_argument("--passes", type=positive_int, default=2, help="replays of every step")
+    args = p.parse_args(argv)
+    report = breakdown(RECORDERS[args.workload](args.steps), args.passes)
+    report.pop("step_ms_all")
+    print(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -14,15 +14,20 @@ pair interleaved in one process; and the compiled kernels' import and first-call
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
 import numpy as np
+from cli_checks import positive_int
 
 from fmpc_shield.envs.car.env import AckermannBarrierEnv
 from fmpc_shield.wrappers import FMPCShield
@@ -139,5 +144,15 @@ def jit_times(cold: bool) -> dict[str, Any]:
     return out
 
 
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Alone: the env throughput and the warm-cache import times, printed as JSON."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=positive_int, default=300, help="env steps, bare and shielded")
+    args = p.parse_args(argv)
+    report = {"env": env_throughput(args.steps), "jit": jit_times(cold=False)}
+    print(json.dumps(report, indent=2))
+    return report
+
+
 if __name__ == "__main__":
-    print(json.dumps({"env": env_throughput(300), "jit": jit_times(cold=False)}, indent=2))
+    main()

@@ -16,7 +16,6 @@ violation rate, and interventions per episode). Reads summaries only, so it runs
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,10 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
 import matplotlib.pyplot as plt
+from cli_checks import InputError, output_dir, read_json, usage_error
 
 
 @dataclass(frozen=True)
@@ -44,13 +46,20 @@ def load_entry(label: str, directory: str | Path, variant: str) -> Entry:
     path = Path(directory) / "summary.json"
     if not path.is_file():
         raise FileNotFoundError(f"--entry {label!r}: no summary.json in {directory}")
-    summary = json.loads(path.read_text())
-    variants = summary.get("variants", {})
-    if variant not in variants:
+    try:
+        summary = read_json(path, "the summary", keys=("variants",))
+    except InputError as exc:
+        raise InputError(f"--entry {label!r}: {exc} (compare_shield.py writes it)") from None
+    variants = summary["variants"]
+    if not isinstance(variants, dict) or variant not in variants:
         raise ValueError(
-            f"--entry {label!r}: {path} has no variant {variant!r}; it has {sorted(variants)}"
+            f"--entry {label!r}: {path} has no variant {variant!r}; it has "
+            f"{sorted(variants) if isinstance(variants, dict) else 'none'}"
         )
-    return Entry(label, path, variant, summary.get("settings", {}), variants[variant])
+    data = variants[variant]
+    if not isinstance(data, dict) or not isinstance(data.get("eval"), dict):
+        raise ValueError(f"--entry {label!r}: variant {variant!r} of {path} has no 'eval' object")
+    return Entry(label, path, variant, summary.get("settings", {}), data)
 
 
 def _describe(entry: Entry) -> str:
@@ -134,17 +143,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("LABEL", "DIR", "VARIANT"),
         help="a variant of DIR/summary.json, shown as LABEL (repeat, in display order)",
     )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         entries = [load_entry(*triple) for triple in args.entry]
     except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return usage_error(parser, str(exc))
     args.out.mkdir(parents=True, exist_ok=True)
     print(write_table(entries, args.out / "table.md"), end="")
     plot(entries, args.out / "summary.png")

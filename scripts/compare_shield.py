@@ -57,12 +57,17 @@ from pathlib import Path
 from time import perf_counter
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
+from cli_checks import output_dir, positive_int
+
 from fmpc_shield.agents.cli import (
     add_env_config_argument,
     add_eval_arguments,
     add_lagrangian_arguments,
     add_ppo_arguments,
     add_shield_arguments,
+    check_envs,
     config_fields,
 )
 from fmpc_shield.agents.compare import random_reference, run_comparison, summarise, write_table
@@ -84,9 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--timesteps", type=int, default=d.total_timesteps, help="env steps per run")
-    p.add_argument("--seeds", type=int, default=3, help="number of seeds (first-seed, ...)")
+    p.add_argument(
+        "--seeds", type=positive_int, default=3, help="number of seeds (first-seed, ...)"
+    )
     p.add_argument("--first-seed", type=int, default=0, help="seed of the first run")
-    p.add_argument("--out", type=str, required=True, help="output directory")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.add_argument(
         "--variants",
         type=str,
@@ -99,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=d.n_envs, help="training envs per run")
     p.add_argument(
         "--jobs",
-        type=int,
+        type=positive_int,
         default=1,
         help="runs in parallel processes (the machine has 2 cores: use at most 2 with n-envs 1)",
     )
@@ -210,7 +217,11 @@ def settings_of(
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    configs = make_configs(args)
+    try:  # every input checked before any run starts (fmpc_shield.agents.cli)
+        configs = make_configs(args)
+        check_envs(configs)
+    except (TypeError, ValueError) as exc:
+        parser.error(str(exc))
     out = Path(args.out)
     if not args.resume and (problem := refuse_existing_runs(configs, out)) is not None:
         parser.error(problem)

@@ -27,17 +27,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one process, as one env of an RL run
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts beside this one
 
 import daqp
 import numpy as np
 import qpsolvers
 import quadprog
+from cli_checks import positive_int
 
 from fmpc_shield.qp.backends import QPBackend, QPOutcome
 from fmpc_shield.qp.backends.daqp import DAQPBackend
@@ -205,9 +209,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import bench_steps
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--steps", type=int, default=300, help="paper closed-loop steps")
-    p.add_argument("--env-steps", type=int, default=600, help="env steps, random actions")
-    p.add_argument("--passes", type=int, default=3)
+    p.add_argument("--steps", type=positive_int, default=300, help="paper closed-loop steps")
+    p.add_argument("--env-steps", type=positive_int, default=600, help="env steps, random actions")
+    p.add_argument("--passes", type=positive_int, default=3, help="solves of every QP per backend")
     args = p.parse_args(argv)
     report = {"load_average_start": list(os.getloadavg())}
     for work in (bench_steps.record_paper(args.steps), bench_steps.record_env(args.env_steps)):

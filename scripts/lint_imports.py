@@ -29,11 +29,16 @@ else:  # pragma: no cover
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _package_dir() -> dict[str, str]:
+    """``[tool.setuptools] package-dir``: each package's folder in the repository."""
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return tomllib.load(f)["tool"]["setuptools"]["package-dir"]
+
+
 def installed_copy(target: Path) -> None:
     """Lay the package out in ``target`` as an install does: each folder of
     ``[tool.setuptools] package-dir`` copied to where its package name puts it."""
-    with open(ROOT / "pyproject.toml", "rb") as f:
-        package_dir = tomllib.load(f)["tool"]["setuptools"]["package-dir"]
+    package_dir = _package_dir()
     for package, folder in sorted(package_dir.items()):  # parents before their children
         shutil.copytree(
             ROOT / folder,
@@ -41,6 +46,32 @@ def installed_copy(target: Path) -> None:
             ignore=shutil.ignore_patterns("__pycache__"),
             dirs_exist_ok=True,
         )
+
+
+def plant_source(plant: str) -> tuple[Path, str]:
+    """``--plant FILE:LINE`` as (FILE relative to the installed copy, LINE), checked before
+    anything is copied: FILE must be a ``.py`` file of the package, named as it installs
+    (``fmpc_shield/envs/...`` for ``envs/...``), inside the copy (no absolute path, no ``..``).
+
+    Raises:
+        ValueError: the message names the value and the rule.
+    """
+    name, sep, line = plant.partition(":")
+    rule = (
+        f"--plant {plant!r}: expected FILE:LINE, FILE a .py file of the package as it installs "
+        "(e.g. fmpc_shield/models/flat.py:import fmpc_shield.shield)"
+    )
+    rel = Path(name)
+    if not sep or not line or rel.is_absolute() or ".." in rel.parts or rel.suffix != ".py":
+        raise ValueError(rule)
+    folders = {
+        tuple(package.split(".")): Path(folder) for package, folder in _package_dir().items()
+    }
+    parts = rel.parts[:-1]
+    owner = max((k for k in folders if parts[: len(k)] == k), key=len, default=None)
+    if owner is None or not (ROOT / folders[owner] / Path(*rel.parts[len(owner) :])).is_file():
+        raise ValueError(f"{rule}; there is no {name}")
+    return rel, line
 
 
 def lint(copy: Path) -> subprocess.CompletedProcess[str]:
@@ -63,14 +94,15 @@ def main(argv: list[str] | None = None) -> int:
         help="append LINE to FILE (relative to the installed copy) before linting",
     )
     args = parser.parse_args(argv)
+    try:
+        plants = [plant_source(plant) for plant in args.plant]
+    except ValueError as exc:
+        parser.error(str(exc))
     with tempfile.TemporaryDirectory(prefix="fmpc-layers-") as tmp:
         copy = Path(tmp)
         installed_copy(copy)
-        for plant in args.plant:
-            name, sep, line = plant.partition(":")
-            path = copy / name
-            if not sep or not path.is_file():
-                parser.error(f"--plant {plant!r}: expected FILE:LINE with FILE in the package")
+        for rel, line in plants:
+            path = copy / rel
             path.write_text(path.read_text() + f"\n{line}\n")
         result = lint(copy)
     print(result.stdout, end="")

@@ -10,17 +10,34 @@ Each summary becomes one bar group, labelled by its shield setting and scene
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
 import matplotlib.pyplot as plt
 import numpy as np
+from cli_checks import InputError, input_file, output_file, read_json
 
 #: Readable shield names (``on``: the FMPC-CBF shield in summaries written before).
 SHIELD_LABELS = {"off": "no shield", "fmpc_cbf": "FMPC-CBF", "on": "FMPC-CBF", "ecbf": "ECBF"}
+#: The keys of a ``shield_rollouts.py`` summary that the chart reads.
+KEYS = ("shield", "certify", "moving", "appear", "episodes", "violation_rate",
+        "backup_step_fraction")  # fmt: skip
+
+
+def read_summary(path: Path) -> dict:
+    """A ``shield_rollouts.py`` summary, ``InputError`` naming the file unless it is one."""
+    summary = read_json(path, "the summary", keys=KEYS)
+    if summary["shield"] not in SHIELD_LABELS:
+        raise InputError(
+            f"the summary {str(path)!r} names the shield {summary['shield']!r}; the chart knows "
+            f"{sorted(SHIELD_LABELS)}"
+        )
+    return summary
 
 
 def label(summary: dict) -> str:
@@ -35,10 +52,17 @@ def label(summary: dict) -> str:
 
 def main(argv: list[str] | None = None) -> Path:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("summaries", type=Path, nargs="+")
+    p.add_argument(
+        "--out", type=output_file(".png", ".svg", ".pdf"), required=True, help="the figure to write"
+    )  # fmt: skip)
+    p.add_argument(
+        "summaries", type=input_file, nargs="+", help="shield_rollouts.py's summary.json files"
+    )
     args = p.parse_args(argv)
-    runs = [json.loads(path.read_text()) for path in args.summaries]
+    try:
+        runs = [read_summary(path) for path in args.summaries]
+    except InputError as exc:
+        p.error(str(exc))
     x = np.arange(len(runs))
     fig, ax = plt.subplots(figsize=(max(9.0, 1.5 * len(runs)), 3.9), dpi=100)
     viol = [100 * r["violation_rate"] for r in runs]

@@ -60,9 +60,11 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
 
 import matplotlib.pyplot as plt
 import numpy as np
+from cli_checks import nonnegative_float, output_dir
 from matplotlib import patches
 from numpy.typing import NDArray
 
@@ -407,17 +409,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description="Quadrotor FMPC-CBF demo at a wall of spheres: summary.json and 3 PNGs."
     )
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--duration", type=float, default=DURATION_S,
+    parser.add_argument("--out", type=output_dir, required=True, help="output directory")
+    parser.add_argument("--duration", type=nonnegative_float, default=DURATION_S,
                         help=f"simulated time (s, default {DURATION_S:g}; dt = {DT})")  # fmt: skip
-    parser.add_argument("--clearance", type=float, default=None,
+    parser.add_argument("--clearance", type=nonnegative_float, default=None,
                         help="the filters' clearance (m) from the spheres (default: the "
                         "shield's for the quadrotor, 0.3; 0: plan to the surfaces)")  # fmt: skip
     parser.add_argument("--save-trajectories", action="store_true",
                         help="also write DIR/trajectories.npz (about 100 kB)")  # fmt: skip
     args = parser.parse_args(argv)
-    if not (args.duration >= DT and (args.clearance is None or args.clearance >= 0.0)):
-        parser.error(f"need --duration >= {DT} and --clearance >= 0")
+    if args.duration < DT:
+        parser.error(f"argument --duration: must be >= dt = {DT} s, got {args.duration:g}")
     return args
 
 

@@ -9,16 +9,20 @@ Drives the nominal goal-seeking policy through ``FMPCShield`` for ``--steps`` st
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
 import matplotlib.pyplot as plt
 import numpy as np
+from cli_checks import nonnegative_int, output_file
 
-from fmpc_shield.agents.heuristics import make_policy
+from fmpc_shield.agents.heuristics import POLICIES, make_policy
 from fmpc_shield.envs import AckermannBarrierEnv
 from fmpc_shield.wrappers import FMPCShield
 
@@ -26,9 +30,9 @@ from fmpc_shield.wrappers import FMPCShield
 def frame_parser(doc: str, *, seed: int, steps: int) -> argparse.ArgumentParser:
     """The options every frame script takes: ``--out``, ``--seed``, ``--steps``, ``--moving``."""
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
-    p.add_argument("--out", type=Path, required=True, help="PNG path")
-    p.add_argument("--seed", type=int, default=seed)
-    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--out", type=output_file(".png"), required=True, help="PNG path")
+    p.add_argument("--seed", type=nonnegative_int, default=seed, help="the episode's seed")
+    p.add_argument("--steps", type=nonnegative_int, default=steps, help="steps before the frame")
     p.add_argument("--moving", action="store_true")
     return p
 
@@ -53,7 +57,8 @@ def save_frame(
 
 def main(argv: list[str] | None = None) -> Path:
     p = frame_parser(__doc__, seed=4, steps=60)
-    p.add_argument("--policy", default="nominal")
+    p.add_argument("--policy", choices=sorted(POLICIES), default="nominal",
+                   help="the driving policy (fmpc_shield.agents.heuristics)")  # fmt: skip
     args = p.parse_args(argv)
     env = FMPCShield(AckermannBarrierEnv(config={"moving": args.moving}, render_mode="rgb_array"))
     policy = make_policy(args.policy)

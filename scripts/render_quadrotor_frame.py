@@ -11,10 +11,13 @@ for ``--steps`` steps, then saves ``env.render()`` as a PNG. This made the frame
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # render_frame, beside this script
+
 import numpy as np
-from render_frame import frame_parser, save_frame  # the script beside this one
+from render_frame import frame_parser, save_frame
 
 from fmpc_shield.envs import QuadrotorBarrierEnv
 from fmpc_shield.wrappers import FMPCShield

@@ -22,9 +22,11 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
 
 import matplotlib.pyplot as plt
 import numpy as np
+from cli_checks import output_dir, positive_int
 from matplotlib.patches import Circle as CirclePatch
 from matplotlib.patches import Polygon as PolygonPatch
 from scipy.optimize import linprog
@@ -56,6 +58,13 @@ def solver_arguments(solver: str | None) -> dict[str, Any]:
     if solver in BACKENDS.names:
         return {"solver": solver}
     return {"solver": "qpsolvers", "solver_options": {"solver": solver}}
+
+
+def solver_names() -> list[str]:
+    """What ``--solver`` accepts here: the installed backends and ``qpsolvers`` solvers."""
+    import qpsolvers
+
+    return sorted(set(BACKENDS.available()) | set(qpsolvers.available_solvers))
 
 
 def run_controllers(
@@ -328,9 +337,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             "scenario): writes summary.json and fig1/4/5/6 PNGs into --out."
         )
     )
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--out", type=output_dir, required=True, help="output directory")
     parser.add_argument(
-        "--steps", type=int, default=500, help="control steps of 0.05 s (default 500 = 25 s)"
+        "--steps",
+        type=positive_int,
+        default=500,
+        help="control steps of 0.05 s (default 500 = 25 s)",
     )
     parser.add_argument(
         "--solver",
@@ -340,8 +352,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        parser.error(f"--steps must be >= 1, got {args.steps}")
+    if args.solver is not None and args.solver not in (names := solver_names()):
+        parser.error(f"argument --solver: must be one of {names} (installed), got {args.solver!r}")
     return args
 
 

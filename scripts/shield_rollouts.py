@@ -42,6 +42,10 @@ import multiprocessing as mp
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
+from cli_checks import nonnegative_int, output_dir, positive_int
+
 from fmpc_shield.agents.cli import add_filter_weights_argument, add_shield_choice
 from fmpc_shield.agents.config import PLATFORMS, TrainConfig
 from fmpc_shield.agents.counters import SafetyCounters
@@ -106,21 +110,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--platform", "--env", choices=PLATFORMS, default="car", help="the env")
-    p.add_argument("--episodes", type=int, default=100, help="number of episodes (seeds)")
+    p.add_argument("--episodes", type=positive_int, default=100, help="number of episodes (seeds)")
     p.add_argument("--policy", choices=sorted(POLICIES), default="random", help="policy")
     add_shield_choice(p, default="fmpc_cbf")
-    p.add_argument("--seed", type=int, default=0, help="first seed")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="first seed")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.add_argument("--moving", action="store_true", help="barriers move along segments")
     p.add_argument("--appear", action="store_true", help="barriers appear during episodes")
     p.add_argument("--no-certify", action="store_true", help="filter alone, no gatekeeper")
     add_filter_weights_argument(p)
-    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes")
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error("--episodes must be >= 1")
-    if args.jobs < 1:
-        p.error("--jobs must be >= 1")
     if args.platform != "car" and args.policy in CAR_POLICIES:
         p.error(f"--policy {args.policy} steers the car; with --platform {args.platform} use "
                 f"one of {sorted(set(POLICIES) - set(CAR_POLICIES))}")  # fmt: skip

@@ -35,6 +35,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
+from cli_checks import output_dir, positive_int, usage_error
+
+from fmpc_shield.agents.cli import check_envs
 from fmpc_shield.agents.runner import LocalExecutor, stage_package
 from fmpc_shield.agents.store import SUMMARY_FILE
 from fmpc_shield.agents.sweep import SweepSpec, expand_grid, run_sweep
@@ -49,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--spec", type=str, required=True, help="sweep spec (YAML)")
-    p.add_argument("--out", type=str, required=True, help="sweep directory DIR")
+    p.add_argument("--out", type=output_dir, required=True, help="sweep directory DIR")
     p.add_argument(
         "--executor",
         choices=EXECUTORS,
@@ -57,7 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="ray: one Ray task per run (the cluster extra); local: this machine, no Ray",
     )
     p.add_argument(
-        "--jobs", type=int, default=1, help="with --executor local: runs in parallel processes"
+        "--jobs",
+        type=positive_int,
+        default=1,
+        help="with --executor local: runs in parallel processes",
     )
     p.add_argument(
         "--address",
@@ -68,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--num-cpus",
-        type=int,
+        type=positive_int,
         default=None,
         help="CPUs of the local Ray cluster (default: all of this machine's)",
     )
@@ -112,17 +120,16 @@ def _check_options(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     problem = _check_options(args)
     if problem is not None:
-        print(problem, file=sys.stderr)
-        return 2
-    try:
+        return usage_error(parser, problem)
+    try:  # the spec, its configs and the environments they make, before any run starts
         spec = SweepSpec.from_yaml(args.spec)
-        expand_grid(spec)
+        check_envs(point.config for point in expand_grid(spec))
     except (TypeError, ValueError, FileNotFoundError) as exc:
-        print(f"bad spec {args.spec}: {exc}", file=sys.stderr)
-        return 2
+        return usage_error(parser, f"bad spec {args.spec}: {exc}")
     out = Path(args.out)
     if args.dry_run:
         return dry_run(spec, out)

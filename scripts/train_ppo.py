@@ -23,6 +23,10 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+
+from cli_checks import output_dir
+
 from fmpc_shield.agents.cli import (
     add_env_config_argument,
     add_eval_arguments,
@@ -30,6 +34,7 @@ from fmpc_shield.agents.cli import (
     add_ppo_arguments,
     add_shield_arguments,
     add_shield_choice,
+    check_envs,
     config_fields,
 )
 from fmpc_shield.agents.config import PLATFORMS, VEC_ENVS, TrainConfig
@@ -54,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=defaults.seed, help="training seed")
     p.add_argument("--n-envs", type=int, default=defaults.n_envs, help="parallel envs")
     p.add_argument("--vec-env", choices=VEC_ENVS, default=defaults.vec_env, help="VecEnv kind")
-    p.add_argument("--out", type=str, default=defaults.out, help="output directory")
+    p.add_argument("--out", type=output_dir, default=defaults.out, help="output directory")
     p.add_argument(
         "--overwrite", action="store_true", help="replace the run --out holds (else refused)"
     )
@@ -91,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             cost_limit=args.cost_limit,
             **config_fields(args),
         )
+        check_envs([config])  # what the environment refuses, before training starts
     except (TypeError, ValueError) as exc:
         parser.error(str(exc))
     existing = run_files(config.out)

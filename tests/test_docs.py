@@ -6,8 +6,10 @@ environment does (its ids, action map, observation bounds, reward recomputed fro
 terms over real episodes, episode end, info keys and types, config keys and defaults); and
 Debian's headless Chromium, driven by selenium, renders the index and the environment page
 from a server on 127.0.0.1 with no console error, no request leaving the machine, the frame
-image loaded and the maths typeset (screenshots in ``out/docs/``). The build itself, the
-shield's table, the API reference and the pages' examples: ``test_docs_build.py``.
+image loaded and the maths typeset, and shows the learning and shield pages at 1280 and 800 px
+with nothing wider than the window (their wide tables and code blocks scroll in their own
+boxes; screenshots in ``out/docs/``). The build itself, the shield's table, the API reference
+and the pages' examples: ``test_docs_build.py``.
 
 Without the ``docs`` extra, or without ``/usr/bin/chromium`` and ``/usr/bin/chromedriver``,
 the tests that need them are skipped and say why; ``FMPC_DOCS_REQUIRED=1`` (``.ci/run``) turns
@@ -308,7 +310,11 @@ def _network(url: str) -> bool:
     return url.split(":", 1)[0] in {"http", "https", "ws", "wss", "ftp"}
 
 
-def test_site_renders_in_a_real_browser(site: Path, tmp_path: Path) -> None:
+@contextmanager
+def _browser(site: Path, tmp_path: Path):
+    """``(driver, base URL)``: headless Chromium (selenium) on the site served from 127.0.0.1,
+    logging the console and the network; skipped (failed with ``FMPC_DOCS_REQUIRED=1``)
+    without Chromium, its driver or selenium."""
     _need(
         CHROMIUM.exists() and CHROMEDRIVER.exists(),
         f"Debian's chromium and chromium-driver are not installed ({CHROMIUM}, {CHROMEDRIVER}: "
@@ -317,8 +323,6 @@ def test_site_renders_in_a_real_browser(site: Path, tmp_path: Path) -> None:
     _need(importlib.util.find_spec("selenium"), "selenium is not installed (the docs extra)")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
-    from selenium.webdriver.common.by import By
-    from selenium.webdriver.support.ui import WebDriverWait
 
     options = webdriver.ChromeOptions()
     options.binary_location = str(CHROMIUM)
@@ -326,47 +330,139 @@ def test_site_renders_in_a_real_browser(site: Path, tmp_path: Path) -> None:
         options.add_argument(flag)
     options.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    with _serve(site) as base:
+        driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+        try:
+            driver.set_page_load_timeout(30)
+            yield driver, base
+        finally:
+            driver.quit()
+
+
+def _load(driver, url: str, maths: bool = False) -> None:
+    """Open ``url``; wait for the page to load and, with ``maths``, every formula's typesetting."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver.get(url)
+    wait = WebDriverWait(driver, 20)
+    wait.until(lambda d: d.execute_script("return document.readyState") == "complete")
+    if maths:
+        count = "return document.querySelectorAll(arguments[0]).length"
+        formulas = driver.execute_script(count, ".arithmatex")
+        assert formulas > 0, f"{url}: no maths on the page"
+        wait.until(
+            lambda d: d.execute_script(count, ".arithmatex mjx-container") == formulas,
+            f"{url}: maths not typeset",
+        )
+
+
+def test_site_renders_in_a_real_browser(site: Path, tmp_path: Path) -> None:
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
     pages = [  # (path, title, image, typeset maths)
         ("", "fmpc-shield", "fig4_trajectories.png", False),
         ("envs/ackermann/", "Ackermann car - fmpc-shield", "shielded_frame.png", True),
         ("shield/", "The shield - fmpc-shield", None, True),
         ("safe-rl/", "Safe RL - fmpc-shield", None, True),
     ]
-    with _serve(site) as base:
-        driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
-        try:
-            driver.set_page_load_timeout(30)
-            for path, title, image, maths in pages:
-                driver.get(base + path)
-                wait = WebDriverWait(driver, 20)
-                wait.until(lambda d: d.execute_script("return document.readyState") == "complete")
-                assert driver.title == title
-                assert driver.find_element(By.CSS_SELECTOR, "article h1").text.strip()
-                if image is not None:
-                    img = driver.find_element(By.CSS_SELECTOR, f'img[src$="{image}"]')
-                    loaded = "return arguments[0].complete && arguments[0].naturalWidth > 0"
-                    wait.until(lambda d: d.execute_script(loaded, img), f"{image} did not load")
-                if maths:  # every formula typeset, none a TeX error (MathJax shows it in red)
-                    count = "return document.querySelectorAll(arguments[0]).length"
-                    formulas = driver.execute_script(count, ".arithmatex")
-                    assert formulas > 0, f"{path}: no maths on the page"
-                    wait.until(
-                        lambda d: d.execute_script(count, ".arithmatex mjx-container") == formulas,
-                        f"{path}: maths not typeset",
-                    )
-                    errors = driver.execute_script(count, MATH_ERRORS)
-                    assert errors == 0, f"{path}: {errors} TeX errors"
-                shot = SCREENSHOTS / f"{path.strip('/').replace('/', '-') or 'index'}.png"
-                assert driver.save_screenshot(str(shot))
-                severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
-                assert not severe, f"{path or 'index'}: console errors {severe}"
-                requests = [
-                    json.loads(e["message"])["message"]["params"]["request"]["url"]
-                    for e in driver.get_log("performance")
-                    if '"Network.requestWillBeSent"' in e["message"]
-                ]
-                assert requests
-                away = [u for u in requests if _network(u) and not u.startswith(base)]
-                assert not away, f"{path or 'index'}: requests off the machine {away}"
-        finally:
-            driver.quit()
+    with _browser(site, tmp_path) as (driver, base):
+        for path, title, image, maths in pages:
+            _load(driver, base + path, maths)
+            assert driver.title == title
+            assert driver.find_element(By.CSS_SELECTOR, "article h1").text.strip()
+            if image is not None:
+                img = driver.find_element(By.CSS_SELECTOR, f'img[src$="{image}"]')
+                loaded = "return arguments[0].complete && arguments[0].naturalWidth > 0"
+                WebDriverWait(driver, 20).until(
+                    lambda d: d.execute_script(loaded, img), f"{image} did not load"
+                )
+            if maths:  # every formula typeset (_load), none a TeX error (MathJax shows it in red)
+                errors = driver.execute_script(
+                    "return document.querySelectorAll(arguments[0]).length", MATH_ERRORS
+                )
+                assert errors == 0, f"{path}: {errors} TeX errors"
+            shot = SCREENSHOTS / f"{path.strip('/').replace('/', '-') or 'index'}.png"
+            assert driver.save_screenshot(str(shot))
+            severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+            assert not severe, f"{path or 'index'}: console errors {severe}"
+            requests = [
+                json.loads(e["message"])["message"]["params"]["request"]["url"]
+                for e in driver.get_log("performance")
+                if '"Network.requestWillBeSent"' in e["message"]
+            ]
+            assert requests
+            away = [u for u in requests if _network(u) and not u.startswith(base)]
+            assert not away, f"{path or 'index'}: requests off the machine {away}"
+
+
+#: The page's scroll width, and every visible element whose right edge lies beyond the window,
+#: unless an ancestor that scrolls sideways fits in the window (the page itself does not count:
+#: the theme gives ``html`` ``overflow-x: hidden``, so what sticks out of it is cut off, not
+#: scrolled to; nor does a box that clips without scrolling). An element is visible when it has
+#: an area and no ancestor hides it.
+OVERFLOW_JS = """
+const view = window.innerWidth, root = document.documentElement;
+const style = (el) => getComputedStyle(el);
+const scrolls = (el) => el !== root && el !== document.body
+    && ["auto", "scroll"].includes(style(el).overflowX);
+const hidden = (el) => {
+  for (let p = el; p; p = p.parentElement) {
+    const s = style(p);
+    if (s.visibility === "hidden" || s.display === "none" || s.opacity === "0") return true;
+  }
+  return false;
+};
+const out = [];
+for (const el of document.body.querySelectorAll("*")) {
+  const r = el.getBoundingClientRect();
+  if (r.right <= view + 0.5 || r.width === 0 || r.height === 0 || hidden(el)) continue;
+  let box = el.parentElement;
+  while (box && !(scrolls(box) && box.getBoundingClientRect().right <= view + 0.5)) {
+    box = box.parentElement;
+  }
+  if (box) continue;
+  const name = el.tagName.toLowerCase() + (el.className ? "." + el.className : "");
+  out.push(`${name} (right edge ${Math.round(r.right)} px)`);
+}
+return {width: view, scrollWidth: root.scrollWidth, beyond: out.slice(0, 10)};
+"""
+#: How many tables and code blocks are wider than the article's column (what would stick out).
+WIDE_JS = """
+const column = document.querySelector("article").clientWidth;
+return [...document.querySelectorAll("article table, article pre > code")]
+    .filter((el) => el.scrollWidth > column).length;
+"""
+#: A paragraph 3000 px wide with nothing to scroll it: what the check must find.
+PLANT_JS = """
+const p = document.createElement("p");
+p.id = "planted-overflow";
+p.style.width = "3000px";
+p.textContent = "wide";
+document.querySelector("article").appendChild(p);
+"""
+
+
+@pytest.mark.parametrize("width", [1280, 800])
+def test_wide_tables_and_code_scroll_inside_the_page(site: Path, tmp_path: Path, width) -> None:
+    """The learning and shield pages hold tables and code blocks wider than their column: at
+    both widths every one scrolls in its own box, nothing sticks out of the window."""
+    with _browser(site, tmp_path) as (driver, base):
+        driver.set_window_size(width, 1000)
+        inner = driver.execute_script("return window.innerWidth")
+        if inner != width:  # the window's frame, if any, outside the page
+            driver.set_window_size(2 * width - inner, 1000)
+        wide = 0
+        for path in ("results/learning/", "shield/"):
+            _load(driver, base + path, maths=path == "shield/")
+            found = driver.execute_script(OVERFLOW_JS)
+            assert found["width"] == width, found
+            assert found["scrollWidth"] <= width, (path, found)
+            assert not found["beyond"], (path, width, found["beyond"])
+            wide += driver.execute_script(WIDE_JS)
+            name = f"{path.strip('/').replace('/', '-')}-{width}.png"
+            assert driver.save_screenshot(str(SCREENSHOTS / name))
+        assert wide > 0, f"no table or code block wider than its column at {width} px to check"
+        driver.execute_script(PLANT_JS)  # the check sees what sticks out
+        planted = driver.execute_script(OVERFLOW_JS)["beyond"]
+        assert any(entry.startswith("p (") for entry in planted), planted

@@ -27,7 +27,8 @@ from fmpc_shield.wrappers import FMPCShield
 
 
 def test_strict_build_has_every_page(site: Path) -> None:
-    for page in ("", "getting-started", "envs", "envs/ackermann", "shield", "safe-rl", "api"):
+    pages = ("", "getting-started", "envs", "envs/ackermann", "shield", "safe-rl", "use-with")
+    for page in (*pages, "api"):
         assert (site / page / "index.html").is_file(), page
     for page in ("index", "paper", "safety", "stress", "speed", "learning"):
         assert (site / "results" / ("" if page == "index" else page) / "index.html").is_file()
@@ -103,11 +104,20 @@ def test_api_reference_documents_every_public_name(site: Path) -> None:
     assert not missing, missing
 
 
-@pytest.mark.parametrize("page", ["getting-started.md", "shield.md", "safe-rl.md"])
+#: The title that marks a page's Python block as one that does not run here (it needs an extra
+#: that the test environment need not have), shown above the block.
+ILLUSTRATIVE = 'title="Illustrative: needs the '
+
+
+@pytest.mark.parametrize("page", ["getting-started.md", "shield.md", "safe-rl.md", "use-with.md"])
 def test_page_examples_run(page: str) -> None:
+    """Every Python block of the page runs, but those titled as illustrative (each names the
+    extra it needs) and PPO training."""
     text = (ROOT / "docs" / page).read_text()
-    blocks = re.findall(r"^```python\n(.*?)^```", text, re.MULTILINE | re.DOTALL)
+    fences = re.findall(r"^```python([^\n]*)\n(.*?)^```", text, re.MULTILINE | re.DOTALL)
+    blocks = [code for info, code in fences if not info.strip()]
     assert blocks
+    assert all(not info.strip() or info.strip().startswith(ILLUSTRATIVE) for info, _ in fences)
     for block in blocks:
         if "train(" in block:  # minutes of PPO: tests/agents/test_agents.py trains
             continue

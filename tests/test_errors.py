@@ -23,7 +23,7 @@ from fmpc_shield.errors import (
     SolverError,
     UnsupportedBarrierError,
 )
-from fmpc_shield.interface import InputHandoff, InputSlot
+from fmpc_shield.interface import InputHandoff, InputSlot, shield_step
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.qp.backends import backend_from
 from fmpc_shield.safe_set.approximation import approximate_safe_set, contact_points
@@ -128,10 +128,19 @@ def _attached_slot() -> InputSlot:
 
 
 def test_a_step_without_a_handoff_is_a_shield_bypass_error():
-    """A wrapper below the shield stepping the plant on its own (e.g. frame skipping)."""
+    """A wrapper below the shield stepping the plant on its own (e.g. frame skipping), inside
+    the shield's step; outside it, a plant stepped directly."""
     slot = _attached_slot()
-    with pytest.raises(ShieldBypassError, match="stepped it on its own") as caught:
-        slot.take(np.zeros(2), np.zeros(4))
+    x, action = np.zeros(4), np.zeros(2)
+    handoff = InputHandoff(action, action, x, None)
+    slot.put(handoff)
+    with shield_step(handoff):
+        slot.take(action, x)
+        with pytest.raises(ShieldBypassError, match="stepped it on its own") as caught:
+            slot.take(action, x)
+    assert isinstance(caught.value, TypeError)
+    with pytest.raises(ShieldBypassError, match="it was stepped directly") as caught:
+        slot.take(action, x)
     assert isinstance(caught.value, TypeError)
 
 

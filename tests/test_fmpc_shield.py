@@ -360,9 +360,13 @@ def test_the_keywords_are_declared_once_by_shield():
     assert list(wrapper) == ["env", *options, "correction_penalty"]
     assert all(wrapper[k].default == params[k].default for k in options)
     assert all(f"``{k}``" in FMPCShield.__doc__ for k in options)  # its docs name them all
-    for entry in (make_shielded_env, make_shielded_quadrotor_env):
+    from fmpc_shield.envs.quadrotor.env import QuadrotorBarrierEnv
+
+    for entry, plant in ((make_shielded_env, AckermannBarrierEnv),
+                         (make_shielded_quadrotor_env, QuadrotorBarrierEnv)):  # fmt: skip
+        env_keys = [k for k in plant.default_config() if k not in options]  # then the env's
         assert list(inspect.signature(entry).parameters) == [
-            "config", "render_mode", *options, "correction_penalty"
+            "config", "render_mode", *options, "correction_penalty", *env_keys
         ]  # fmt: skip
 
 
@@ -408,5 +412,7 @@ def test_an_unknown_keyword_is_named_with_the_allowed_ones():
         (SHIELDED_ENV_ID, "make_shielded_env"),
         (QUADROTOR_SHIELDED_ENV_ID, "make_shielded_quadrotor_env"),
     ]:
-        with pytest.raises(TypeError, match=rf"{name} got unknown .*'confg'.*allowed: config, "):
+        # Python's own words (TorchRL's GymEnv reads them to drop its frameskip keyword)
+        unexpected = rf"{name}\(\) got an unexpected keyword argument 'confg'.*allowed: config, "
+        with pytest.raises(TypeError, match=unexpected):
             gym.make(env_id, confg={"moving": 1})

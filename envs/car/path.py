@@ -155,11 +155,11 @@ class StepArc:
         cy = rel[:, 1] * c - rel[:, 0] * s
         k, L = self.kappa, self.length
         phi = np.arctan2(k * cx, 1.0 - k * cy)
-        if k == 0.0:
-            candidates = cx[:, None]
-        else:  # a tiny kappa overflows the k = +-1 candidates to +-inf: clipped to an end
+        candidates = cx[:, None]  # the segment's nearest point: exact where k * cx is subnormal
+        if k != 0.0:  # a tiny kappa overflows the k = +-1 candidates to +-inf: clipped to an end
             with np.errstate(over="ignore"):
-                candidates = (phi[:, None] + 2.0 * np.pi * np.array([-1.0, 0.0, 1.0])) / k
+                turns = (phi[:, None] + 2.0 * np.pi * np.array([-1.0, 0.0, 1.0])) / k
+            candidates = np.concatenate([turns, candidates], 1)
         sigma = np.concatenate(
             [np.clip(candidates, 0.0, L), np.zeros((len(cx), 1)), np.full((len(cx), 1), L)], 1
         )

@@ -25,12 +25,14 @@ time (it must not revoke the car's certificate), not here.
 ``Scene`` checks each ellipse's conditioning (``MIN_AXIS_RATIO``) where a scene enters;
 ``check_start`` checks, where an episode starts on a given scene, what ``generate_scene``
 guarantees by construction: the start speed in the car's range, the start and goal inside the
-arena, the start outside every barrier and certified by the certificate in use.
+arena, the start outside every barrier, every barrier meeting the arena, the goal outside every
+barrier, and the start certified by the certificate in use.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -38,6 +40,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import (
+    Capsule,
     Circle,
     Ellipse,
     KeepInEllipse,
@@ -319,13 +322,38 @@ def _try_scene(
     return Scene(arena, tuple(static), tuple(moving), start[1], goal, tuple(events))
 
 
+def _outside_distance(arena: KeepInEllipse, p: Array) -> Array:
+    """Distance (m) from each point ``p (..., 2)`` to the arena, 0 inside."""
+    d = distance_to_ellipse(p, arena.center, arena.semi_axes, arena.angle)
+    return np.where(arena.h(p) > 0.0, 0.0, d)
+
+
+def _meets_arena(arena: KeepInEllipse, region: Any) -> bool:
+    """Whether the keep-out ``region`` (a ``QuadraticKeepOut``, or a ``Capsule``: a moving
+    barrier's envelope) has a point inside ``arena``. An ellipse is judged in the arena's frame,
+    ``p = c + M q`` with ``M = R diag(a, b)``, where the arena is the unit disc and the barrier
+    the ellipse ``(q - q_b)^T M^T E M (q - q_b) <= 1``: they meet iff it comes closer than 1 to
+    the origin (rounding taken to meet)."""
+    if isinstance(region, Capsule):
+        return common.capsule_meets(lambda p: _outside_distance(arena, p), region)
+    M = rotation(arena.angle) * arena.semi_axes
+    q = np.linalg.solve(M, region.center - arena.center)
+    shape = M.T @ region.E @ M
+    if float(q @ q) < 1.0 or float(q @ shape @ q) <= 1.0:  # a centre inside the other
+        return True
+    lam, vectors = np.linalg.eigh(shape)
+    angle = float(np.arctan2(vectors[1, 0], vectors[0, 0]))
+    return float(distance_to_ellipse(np.zeros(2), q, 1.0 / np.sqrt(lam), angle)) < 1.0 + 1e-9
+
+
 def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> None:
     """Check that an episode can start on ``scene`` (a scene given from outside).
 
     Raises:
         ValueError: naming the rule broken: the start speed ``x0[3]`` outside the car's
             ``speed_range``; the start or the goal outside the arena; the start inside a
-            barrier (moving ones where they are at ``t = 0``); or no backup option of
+            barrier (moving ones where they are at ``t = 0``); a barrier wholly outside the
+            arena or the goal inside one (``check_scene_regions``); or no backup option of
             ``certificate`` certified at the start (against the static barriers and the
             envelopes of the moving ones, with the certificate's margin).
     """
@@ -336,6 +364,14 @@ def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> No
             f"Scene: the start speed x0[3] must lie in the car's speed range [{s_lo}, {s_hi}] "
             f"m/s, got {x0[3]}"
         )
+    meets = partial(_meets_arena, scene.arena)
     common.check_start_barriers(
-        scene, x0[:2], x0, certificate, owner="Scene", where="x0[:2]", plant="car"
+        scene,
+        x0[:2],
+        x0,
+        certificate,
+        owner="Scene",
+        where="x0[:2]",
+        plant="car",
+        meets_arena=meets,
     )

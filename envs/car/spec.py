@@ -7,6 +7,8 @@ behaviour.
 
 from __future__ import annotations
 
+import numpy as np
+
 from fmpc_shield.envs.car.config import EnvConfig, SceneConfig
 from fmpc_shield.envs.spec import (
     APPEAR_SKIPPED_INFO,
@@ -83,26 +85,26 @@ ACKERMANN = EnvSpec(
     info=(
         InfoEntry(
             "cost",
-            float,
+            np.float32,
             "1.0 on a step whose path entered a barrier, else 0.0: the arc driven against the "
             "barriers during it (moving ones where they are at each instant; exact for static "
             "discs, else any entry deeper than 1 mm) or the state after it",
         ),
         InfoEntry(
-            "sample_cost", float, "1.0 on a step whose state (the sample) violates a barrier"
+            "sample_cost", np.float32, "1.0 on a step whose state (the sample) violates a barrier"
         ),
         InfoEntry(
             "min_barrier",
-            float,
+            np.float64,
             "smallest `h` over the current barriers at the state; < 0 means violated (each `h` "
             "in its own units, e.g. m^2 for a circle)",
         ),
         InfoEntry("is_success", bool, "the car is within `goal_radius` of the goal"),
-        InfoEntry("distance_to_goal", float, "distance (m) from the car to the goal"),
+        InfoEntry("distance_to_goal", np.float64, "distance (m) from the car to the goal"),
         APPEAR_SKIPPED_INFO,
         InfoEntry(
             "not_viable_events",
-            int,
+            np.int64,
             "barrier changes that left a certified state with no certified backup circle (only "
             "possible with `appear_guard=False`)",
         ),

@@ -19,12 +19,15 @@ and a goal. ``generate_quadrotor_scene`` draws one from a ``QuadrotorSceneConfig
 
 Whether an appearing barrier may actually appear is decided by the environment at the event
 time (``fmpc_shield.envs.quadrotor.events``), not here. ``check_quadrotor_start`` checks, where
-an episode starts on a given scene, what the generator guarantees by construction.
+an episode starts on a given scene, what the generator guarantees by construction (its barriers
+meeting the arena and its goal outside them included).
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -32,6 +35,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import (
+    Capsule,
     Ellipsoid,
     KeepInBox,
     MovingBarrier,
@@ -297,6 +301,36 @@ def _try_scene(
     return QuadrotorScene(arena, tuple(static), tuple(moving), start[1], goal, events)
 
 
+def _meets_box(arena: KeepInBox, region: Any) -> bool:
+    """Whether the keep-out ``region`` (a ``QuadraticKeepOut``, or a ``Capsule``: a moving
+    barrier's envelope) has a point inside ``arena``. An ellipsoid meets the box iff the least
+    of ``(p - c)^T E (p - c)`` over the box is below 1 (rounding taken to meet): the least lies
+    inside one face (the box's interior, a facet, an edge or a corner), where it is the minimum
+    over the face's span with the fixed coordinates at their bounds, so the least over the
+    3^3 faces of those minima that fall inside the box is exact."""
+    lo, hi = arena.lower, arena.upper
+    if isinstance(region, Capsule):
+        return common.capsule_meets(
+            lambda p: np.linalg.norm(p - np.clip(p, lo, hi), axis=-1), region
+        )
+    c, E = region.center, region.E
+    if np.all((lo < c) & (c < hi)):
+        return True
+    best = np.inf
+    for face in itertools.product((None, 0, 1), repeat=3):
+        fixed = [i for i, f in enumerate(face) if f is not None]
+        free = [i for i, f in enumerate(face) if f is None]
+        p = c.copy()
+        p[fixed] = [(lo, hi)[face[i]][i] for i in fixed]
+        if free:  # the free coordinates minimise the form given the fixed ones
+            d = p[fixed] - c[fixed]
+            p[free] = c[free] - np.linalg.solve(E[np.ix_(free, free)], E[np.ix_(free, fixed)] @ d)
+            if np.any(p[free] < lo[free]) or np.any(p[free] > hi[free]):
+                continue
+        best = min(best, float((p - c) @ E @ (p - c)))
+    return best < 1.0 + 1e-9
+
+
 def check_quadrotor_start(
     scene: QuadrotorScene, model: Quadrotor, certificate: BackupPolicy
 ) -> None:
@@ -306,9 +340,10 @@ def check_quadrotor_start(
         ValueError: naming the rule broken: the start or the goal outside the arena; the start
             outside the flight envelope (``flight_envelope``: thrust in ``thrust_range``, tilt
             at most ``tilt_max``, ``cos(beta) > 0``); the start inside a barrier (moving ones
-            where they are at ``t = 0``); or no backup option of ``certificate`` certified at
-            the start (against the static barriers and the envelopes of the moving ones, with
-            its margin).
+            where they are at ``t = 0``); a barrier wholly outside the arena or the goal
+            inside one (``check_scene_regions``); or no backup option of ``certificate``
+            certified at the start (against the static barriers and the envelopes of the
+            moving ones, with its margin).
     """
     x0 = scene.x0
     if not flight_envelope(model, x0):
@@ -326,4 +361,5 @@ def check_quadrotor_start(
         owner="QuadrotorScene",
         where="x0[:3]",
         plant="quadrotor",
+        meets_arena=partial(_meets_box, scene.arena),
     )

@@ -7,6 +7,8 @@ behaviour (and ``tests/envs/quadrotor/test_quadrotor_env.py`` its reward and epi
 
 from __future__ import annotations
 
+import numpy as np
+
 from fmpc_shield.envs.quadrotor.config import QuadrotorEnvConfig, QuadrotorSceneConfig
 from fmpc_shield.envs.spec import (
     APPEAR_SKIPPED_INFO,
@@ -92,19 +94,19 @@ QUADROTOR = EnvSpec(
     info=(
         InfoEntry(
             "cost",
-            float,
+            np.float32,
             "1.0 on a violating step, else 0.0: its path entered a barrier (moving ones where "
             "they are at each instant; any entry deeper than 1 mm) or its state violates (a "
             "barrier, or the flight envelope)",
         ),
         InfoEntry(
             "sample_cost",
-            float,
+            np.float32,
             "1.0 on a step whose state (the sample) violates a barrier or the flight envelope",
         ),
         InfoEntry(
             "min_barrier",
-            float,
+            np.float64,
             "smallest `h` over the current barriers at the state; < 0 means violated (each `h` "
             "in its own units, e.g. m^2 for a sphere)",
         ),
@@ -112,11 +114,11 @@ QUADROTOR = EnvSpec(
             "out_of_envelope", bool, "the state's thrust or tilt is outside the model's limits"
         ),
         InfoEntry("is_success", bool, "the quadrotor is within `goal_radius` of the goal"),
-        InfoEntry("distance_to_goal", float, "distance (m) from the quadrotor to the goal"),
+        InfoEntry("distance_to_goal", np.float64, "distance (m) from the quadrotor to the goal"),
         APPEAR_SKIPPED_INFO,
         InfoEntry(
             "not_viable_events",
-            int,
+            np.int64,
             "barrier changes that left a certified state with no certified backup (only "
             "possible with `appear_guard=False`)",
         ),

@@ -194,9 +194,11 @@ def test_constrained_view_differs_from_the_default_by_penalty_and_termination() 
 def test_constrained_config_keeps_the_callers_keys() -> None:
     assert constrained_config() == CONSTRAINED_CONFIG
     assert constrained_config({"n_rays": 8}) == {**CONSTRAINED_CONFIG, "n_rays": 8}
-    env = gym.make(CONSTRAINED_ENV_ID, config={"n_rays": 8, "terminate_on_violation": True})
-    assert env.unwrapped.env_config.terminate_on_violation  # a key given explicitly wins
+    env = gym.make(CONSTRAINED_ENV_ID, config={"n_rays": 8, "terminate_on_violation": False})
+    assert not env.unwrapped.env_config.terminate_on_violation  # the view's value: accepted
     assert env.unwrapped.env_config.n_rays == 8 and env.unwrapped.env_config.violation_penalty == 0
+    with pytest.raises(ValueError, match="the constrained view fixes terminate_on_violation"):
+        gym.make(CONSTRAINED_ENV_ID, config={"terminate_on_violation": True})  # another: refused
     with pytest.raises(TypeError, match="config"):
         constrained_config([("n_rays", 8)])  # type: ignore[arg-type]
 

@@ -242,7 +242,7 @@ def test_compare_shield_trains_on_the_quadrotor(tmp_path: Path) -> None:
     assert ablation["fmpc_cbf"]["no_moving"]["violation_rate"] == 0.0
 
 
-def test_compare_shield_parallel_jobs(tmp_path: Path) -> None:
+def test_compare_shield_parallel_jobs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     script = _script("compare_shield.py")
     argv = ["--timesteps", "128", "--seeds", "2", "--out", str(tmp_path), "--variants", "off"]
     argv += ["--n-steps", "128", "--n-epochs", "1", "--eval-freq", "0", "--eval-episodes", "1"]
@@ -267,10 +267,13 @@ def test_compare_shield_parallel_jobs(tmp_path: Path) -> None:
     assert off["eval"]["return_mean_per_seed"][1] == pytest.approx(
         sequential.final_eval.return_mean
     )
-    with pytest.raises(ValueError, match="--variants"):
-        script.main(["--out", str(tmp_path), "--variants", "off,sac"])
-    with pytest.raises(ValueError, match="repeat"):
-        script.main(["--out", str(tmp_path), "--variants", "lagrangian,lagrangian_0"])
+    capsys.readouterr()
+    for variants, named in (("off,sac", "got 'sac'"), ("lagrangian,lagrangian_0", "repeat")):
+        with pytest.raises(SystemExit) as exit_info:  # argparse's usage error, no traceback
+            script.main(["--out", str(tmp_path), "--variants", variants])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "error: --variants" in err and named in err
 
 
 def test_compare_shield_resume_reuses_finished_runs_only(tmp_path: Path) -> None:
@@ -302,14 +305,23 @@ def test_compare_shield_resume_reuses_finished_runs_only(tmp_path: Path) -> None
     assert seed_0.stat().st_mtime_ns == before
 
 
-def test_compare_shield_reports_failed_runs_after_the_others(tmp_path: Path) -> None:
+def test_compare_shield_reports_failed_runs_after_the_others(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     script = _script("compare_shield.py")
     argv = ["--timesteps", "128", "--seeds", "1", "--out", str(tmp_path), "--variants", "off"]
-    argv += ["--n-steps", "128", "--eval-freq", "0", "--no-progress"]
+    argv += ["--n-steps", "128", "--eval-freq", "0", "--no-progress", "--env-config"]
+    # A key the env refuses is a usage error before any run starts (nothing written) ...
+    with pytest.raises(SystemExit) as exit_info:
+        script.main([*argv, '{"bogus": 1}'])
+    assert exit_info.value.code == 2 and "unknown config keys ['bogus']" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+    # ... so a run that raises is made here by skipping that check: it fails inside the run.
+    monkeypatch.setattr(script, "check_envs", lambda configs: None)
     with pytest.raises(
         RuntimeError, match=r"1 of 1 runs failed:\n.*error\.json: InvalidArgumentError"
     ):
-        script.main([*argv, "--env-config", '{"bogus": 1}'])
+        script.main([*argv, '{"bogus": 1}'])
     error = json.loads((tmp_path / "off" / "seed_0" / "error.json").read_text())
     assert error["error_type"] == "InvalidArgumentError" and "bogus" in error["message"]
     assert "Traceback" in error["traceback"]

@@ -159,10 +159,11 @@ def test_observations_stay_in_the_space_and_types():
             assert obs.dtype == np.float32 and env.observation_space.contains(obs)
             if reward is not None:
                 assert type(reward) is float
-            assert type(info["min_barrier"]) is float and type(info["cost"]) is float
+            assert type(info["min_barrier"]) is np.float64 and type(info["cost"]) is np.float32
             assert info["sample_cost"] == (1.0 if info["min_barrier"] < 0.0 else 0.0)
             assert info["cost"] >= info["sample_cost"]  # the path includes the sample
-            assert type(info["uncertified"]) is bool and type(info["uncertified_steps"]) is int
+            assert type(info["uncertified"]) is bool
+            assert type(info["uncertified_steps"]) is np.int64
 
 
 def test_observation_entries_match_their_definitions():
