@@ -221,9 +221,10 @@ def split_config(
     an unknown key.
 
     Raises:
-        ValueError: an unknown key (``max_steps`` with where the episode limit is), or an
-            invalid value.
-        TypeError: ``config`` is not a mapping, or a value is of the wrong type.
+        ValueError: an unknown key of ``config`` (``max_steps`` with where the episode limit
+            is), or an invalid value.
+        TypeError: an unknown keyword (in Python's wording for one), ``config`` is not a
+            mapping, or a value is of the wrong type.
     """
     if config is not None and not isinstance(config, Mapping):
         raise ArgumentTypeError(f"config must be a mapping or None, got {type(config).__name__}")
@@ -237,6 +238,12 @@ def split_config(
             "gymnasium.wrappers.TimeLimit(env, N)"
         )
     unknown = sorted(set(requested) - set(cfg))
+    keywords = [key for key in unknown if key in (overrides or {})]
+    if keywords:  # Python's own wording, which callers such as TorchRL's GymEnv recognise
+        raise ArgumentTypeError(
+            f"{owner}() got an unexpected keyword argument {keywords[0]!r} (unknown: "
+            f"{unknown}); valid keys are {sorted(cfg)}"
+        )
     if unknown:
         raise InvalidArgumentError(
             f"{owner}: unknown config keys {unknown}; valid keys are {sorted(cfg)}"

@@ -98,3 +98,10 @@ def test_the_bare_and_shielded_ids_of_a_platform_agree():
         a = gym.make(bare, moving=True, dt=0.04).unwrapped.config
         b = gym.make(shielded, moving=True, dt=0.04).unwrapped.config
         assert a == b
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_an_unknown_keyword_is_refused_in_pythons_wording(env_id):
+    # TorchRL's GymEnv passes frameskip=1 and drops it only on Python's own message for it
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'"):
+        gym.make(env_id, frameskip=1)
