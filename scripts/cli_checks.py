@@ -64,26 +64,24 @@ def nonnegative_int(text: str) -> int:
     return _integer(text, 0)
 
 
-def finite_float(text: str) -> float:
-    """A finite number (no ``nan``, no ``inf``)."""
+def _number(text: str, rule: str, low: float = -math.inf) -> float:
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    if not (math.isfinite(value) and value >= low):
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
     return value
+
+
+def finite_float(text: str) -> float:
+    """A finite number (no ``nan``, no ``inf``)."""
+    return _number(text, "a finite number")
 
 
 def nonnegative_float(text: str) -> float:
     """A finite number ``>= 0``."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
+    return _number(text, "a finite number >= 0", 0.0)
 
 
 def _writable(text: str, start: Path) -> None:
