@@ -105,6 +105,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self.render_overlay: dict[str, Any] = {"polytope": None, "plan": None}
         self._renderer: Any = None
         self._slot = InputSlot()
+        self._handoff: InputHandoff | None = None  # the last step's (None: unshielded)
         self._reset_called = False
         # The episode, set by _start (at reset, or a placeholder before it): None until then.
         self._world: BarrierTimeline = None  # type: ignore[assignment]
@@ -187,6 +188,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         angles wrapped, ``model.normalized_state``, then checked by ``_check_start``)."""
         super().reset(seed=seed)
         self._slot.clear()
+        self._handoff = None
         scene = requested_scene(options, self._fixed_scene, self._scene_type)
         if scene is None:  # drawn scenes are certified by construction, their angles in range
             scene = self._draw_scene(self.np_random)
@@ -211,6 +213,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         x = self._x
         handoff = self._slot.take(action, x)  # taken first: a refused step leaves none pending
         self._check_steppable()
+        self._handoff = handoff  # what the shield certified this step (None: unshielded)
         if handoff is None:
             a = np.clip(finite_array(action, "action", shape=self.action_space.shape), -1.0, 1.0)
             u, nxt, known = self._input(a), None, None
@@ -225,7 +228,8 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self._prev_action = a
         if self.render_mode is not None:  # the trail is drawn only
             self._trail.append(self._x[: self._position_dim].copy())
-        self._world.advance(self.time, self._x, self._certificate, known)
+        committed = None if handoff is None else handoff.committed
+        self._world.advance(self.time, self._x, self._certificate, known, committed)
 
         previous = self._distance
         self._distance = self._goal_distance()

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.certificates.committed import CommittedPath
 from fmpc_shield.envs.path import FiledBarriers
 from fmpc_shield.envs.scenes import SceneLayout
 
@@ -99,7 +100,12 @@ class BarrierTimeline:
         return tuple(self._appeared)
 
     def advance(
-        self, time: float, x: Array, certificate: BackupPolicy, known: bool | None = None
+        self,
+        time: float,
+        x: Array,
+        certificate: BackupPolicy,
+        known: bool | None = None,
+        committed: CommittedPath | None = None,
     ) -> None:
         """Move to ``time`` (s), the plant at state ``x``: admit, postpone or drop the events due
         by then, ``certificate`` the backup policy whose certified options must survive; then

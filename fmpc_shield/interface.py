@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.certificates.committed import CommittedPath
 from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.models.flat import FlatSystem
 
@@ -72,7 +73,14 @@ class InputHandoff:
             (for the error message).
         next_certified: whether ``next_state`` has a certified backup option against the
             certification barriers the shield read (None: not known). A plant whose barriers
-            did not change during the step can take it instead of certifying again.
+            did not change during the step can take it instead of certifying again. With
+            committed trajectories: whether the plant still holds a certified trajectory.
+        committed: what remains of the committed trajectory from ``next_state``
+            (``fmpc_shield.certificates.CommittedPath``; None without committed trajectories
+            or when none is certified): a plant admits an appearing barrier only where it
+            stays clear (``CommittedPath.clearance``).
+        committed_clearance: the committed trajectory's least clearance (m) when it was
+            committed (None without one).
     """
 
     u: Array
@@ -81,6 +89,8 @@ class InputHandoff:
     next_state: Array | None
     route: tuple[str, ...] = ()
     next_certified: bool | None = None
+    committed: CommittedPath | None = None
+    committed_clearance: float | None = None
 
 
 #: The handoffs whose shield's step is in progress in this thread or task, innermost last.

@@ -349,8 +349,10 @@ class Shield:
             if cert is None or cert is barriers:
                 cert = barriers
             else:
-                cert = barrier_tuple(cert, "certification_barriers")
-            gate = self.gatekeeper.step_unchecked(x, u, cert)
+                cert = barrier_tuple(cert, "certification_barriers", allow_timed=True)
+            fresh = result.status is FilterStatus.OPTIMAL and result.v_plan is not None
+            plan = (result.z_plan, result.v_plan) if fresh else None
+            gate = self.gatekeeper.step_unchecked(x, u, cert, plan)  # type: ignore[arg-type]
             u = gate.u
         d = u - u_nom
         return ShieldResult(

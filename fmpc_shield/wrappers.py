@@ -52,6 +52,8 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from fmpc_shield._validate import finite_array, nonnegative_float
+from fmpc_shield.certificates.committed import CommittedPath
+from fmpc_shield.certificates.gatekeeper import GateResult
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError, ShieldBypassError
 from fmpc_shield.interface import (
     InputHandoff,
@@ -166,8 +168,13 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         else:
             result = self.shield.step(x, plant.action_to_input(agent_action), barriers, cert)
             safe_action = np.asarray(plant.input_to_action(result.u), dtype=np.float64)
-        known = None if result.next_state is None else result.gate.next_certified  # type: ignore[union-attr]
-        handoff = InputHandoff(result.u, safe_action, x, result.next_state, self._route, known)
+        gate = result.gate
+        known = None if result.next_state is None else gate.next_certified  # type: ignore[union-attr]
+        committed, committed_clearance = self._committed(gate, result.next_state)
+        handoff = InputHandoff(
+            result.u, safe_action, x, result.next_state, self._route, known, committed,
+            committed_clearance,
+        )  # fmt: skip
         plant.hand_over(handoff)
         with shield_step(handoff):  # the plant tells a wrapper's extra step from a direct one
             obs, reward, terminated, truncated, info = self.env.step(safe_action)
@@ -191,6 +198,20 @@ class FMPCShield(gym.Wrapper, RecordConstructorArgs):
         }
         reward = float(reward) - self.correction_penalty * correction
         return obs, reward, terminated, truncated, info
+
+    def _committed(
+        self, gate: GateResult | None, next_state: np.ndarray | None
+    ) -> tuple[CommittedPath | None, float | None]:
+        """What remains of the committed trajectory from the next state, and its clearance."""
+        keeper = self.shield.gatekeeper
+        pending = None if keeper is None or gate is None else keeper.pending()
+        if pending is None or gate.trajectory is None:  # type: ignore[union-attr]
+            return None, None
+        if next_state is None:
+            return None, None
+        inputs, tail = pending
+        path = CommittedPath(self.shield.backup, next_state, inputs, tail, self.shield.dt)  # type: ignore[arg-type]
+        return path, gate.trajectory.clearance  # type: ignore[union-attr]
 
     def _check_start(self, x: np.ndarray) -> None:
         """The plant's start, checked once an episode where ``Shield.step`` would check every

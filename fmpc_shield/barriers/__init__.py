@@ -6,6 +6,7 @@
 | `planar`           | `Circle`, `Ellipse`, `KeepInEllipse`                               |
 | `spatial`          | `Sphere`, `Ellipsoid`, `KeepInBox`, `rotation_zyx`                 |
 | `moving`           | `MovingBarrier` and its `envelope()`                               |
+| `timed`            | `KnownMotion`, `SpeedBoundedBarrier`: what a mover occupies in time |
 | `checks`           | `barrier_tuple`, the one check of a barrier list                   |
 | `dispatch`         | `barrier_capability`: one registry per capability of the kinds     |
 | `fingerprint`      | a hashable key of a barrier's geometry                             |
@@ -27,6 +28,7 @@ from fmpc_shield.barriers.base import (
 from fmpc_shield.barriers.moving import MovingBarrier
 from fmpc_shield.barriers.planar import Circle, Ellipse, KeepInEllipse
 from fmpc_shield.barriers.spatial import Ellipsoid, KeepInBox, Sphere, rotation_zyx
+from fmpc_shield.barriers.timed import KnownMotion, SpeedBoundedBarrier, TimedBarrier
 
 __all__ = [
     "Barrier",
@@ -38,9 +40,12 @@ __all__ = [
     "KeepInEllipse",
     "KeepInEllipsoid",
     "KeepOut",
+    "KnownMotion",
     "MovingBarrier",
     "QuadraticKeepOut",
+    "SpeedBoundedBarrier",
     "Sphere",
+    "TimedBarrier",
     "rotation",
     "rotation_zyx",
 ]

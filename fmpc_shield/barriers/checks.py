@@ -7,13 +7,18 @@ from functools import lru_cache
 
 from fmpc_shield.barriers.base import Barrier
 from fmpc_shield.barriers.moving import MovingBarrier
+from fmpc_shield.barriers.timed import TimedBarrier
 from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["barrier_tuple"]
 
 
 def barrier_tuple(
-    barriers: object, name: str = "barriers", *, allow_moving: bool = False
+    barriers: object,
+    name: str = "barriers",
+    *,
+    allow_moving: bool = False,
+    allow_timed: bool = False,
 ) -> tuple[Barrier, ...]:
     """``barriers`` as a tuple, checked to be a sequence of ``Barrier`` (the one check of a
     barrier list, for every entry point).
@@ -29,7 +34,7 @@ def barrier_tuple(
             a ``Barrier``; a ``MovingBarrier`` is named with what to pass instead.
     """
     if type(barriers) is not tuple and (
-        isinstance(barriers, (Barrier, MovingBarrier, str, bytes))
+        isinstance(barriers, (Barrier, MovingBarrier, TimedBarrier, str, bytes))
         or not isinstance(barriers, Sequence)
     ):
         raise ArgumentTypeError(
@@ -39,10 +44,19 @@ def barrier_tuple(
         kind = _kind(type(b))
         if kind == "barrier" or (kind == "moving" and allow_moving):
             continue
+        if kind == "timed" and allow_timed:
+            continue
         if kind == "moving":
             raise ArgumentTypeError(
                 f"{name}[{i}] is a MovingBarrier: pass .at(t), where it is now, to a filter, "
-                "and the region it can occupy, its envelope(), to a certificate"
+                "and to a certificate what it can occupy: KnownMotion(barrier, now=t) (its law "
+                "is known), or its envelope(); a mover known by neither its law nor a segment "
+                "and a speed bound (SpeedBoundedBarrier) cannot be certified for ever"
+            )
+        if kind == "timed":
+            raise ArgumentTypeError(
+                f"{name}[{i}] is a {type(b).__name__} (a barrier in time): pass .current, "
+                "where it is now, to a filter; certificates take it as it is"
             )
         raise ArgumentTypeError(f"{name}[{i}] must be a Barrier, got {type(b).__name__}")
     return tuple(barriers)
@@ -50,9 +64,11 @@ def barrier_tuple(
 
 @lru_cache(maxsize=256)
 def _kind(cls: type) -> str:
-    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``) or ``"other"``: what instances of
+    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``), ``"timed"`` or ``"other"``: what instances of
     ``cls`` are (a pure function of the class: the barrier classes register no virtual
     subclasses)."""
     if issubclass(cls, MovingBarrier):
         return "moving"
+    if issubclass(cls, TimedBarrier):
+        return "timed"
     return "barrier" if issubclass(cls, Barrier) else "other"

@@ -37,6 +37,7 @@ from fmpc_shield.models.flat import FlatSystem
 __all__ = [
     "BackupPolicy",
     "PeriodicBackupPolicy",
+    "TrajectoryCertificate",
     "check_option",
     "default_backup",
     "default_clearance",
@@ -95,6 +96,44 @@ class PeriodicBackupPolicy(BackupPolicy, Protocol):
     """
 
     dt: float
+
+
+@runtime_checkable
+class TrajectoryCertificate(BackupPolicy, Protocol):
+    """A backup policy that also certifies committed trajectories: a prefix of held inputs,
+    each step's continuous path checked exactly, then one of its options from the prefix's
+    end (``fmpc_shield.certificates.gatekeeper``; the recursion: ``docs/design/safety.md``).
+
+    Times count in seconds from now: a barrier in time (``fmpc_shield.barriers.timed``) is
+    cleared by each piece only where it can be during that piece's interval, and by the part
+    flown for ever by its whole envelope. Nothing strays between samples (every held step is
+    checked as the path it is), so a gatekeeper asks no ``step_deviation`` of the margin.
+    """
+
+    def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
+        """The states ``(k + 1, n)`` of holding each of ``inputs (k, m)`` for ``dt`` from
+        ``x``, with the plant's exact step (row 0 is ``x``)."""
+        ...
+
+    def step_clearance(
+        self, states: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], t0: float
+    ) -> Array:
+        """The clearance (m, margin subtracted; ``>= 0`` certified) of the continuous path of
+        each step, ``states[i]`` holding ``inputs[i]`` for ``dt`` during ``[t0 + i dt, t0 + (i
+        + 1) dt]``, shape ``(k,)``; entries after the first negative one may be ``-inf``."""
+        ...
+
+    def switch_clearance(self, states: Array, times: Array, barriers: Sequence[Barrier]) -> Array:
+        """The clearance ``(j, num_options)`` of each option flown from ``states[i]`` starting
+        ``times[i]`` seconds from now (its finite part against what the barriers occupy then,
+        the part flown for ever against their envelopes)."""
+        ...
+
+    def expand(self, x: Array, option: int, dt: float) -> tuple[Array, int]:
+        """Option ``option`` from ``x`` as the inputs ``(n, m)`` its finite part holds, one per
+        step of ``dt``, and the option flown for ever after them (``command`` each step; it
+        holds no finite part)."""
+        ...
 
 
 def check_option(option: object, num_options: int) -> int:

@@ -51,6 +51,7 @@ from fmpc_shield.barriers import (
     KeepInEllipse,
     KeepInEllipsoid,
     QuadraticKeepOut,
+    TimedBarrier,
 )
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
@@ -110,6 +111,13 @@ def _(barrier: Capsule, parts: _Parts, where: str) -> None:
     parts.add("capsule", where, barrier.start, barrier.end - barrier.start, barrier.radius)
 
 
+@_add_barrier.register(TimedBarrier)
+def _(barrier: TimedBarrier, parts: _Parts, where: str) -> None:
+    # braking is judged as one box over its whole duration: the envelope
+    env = barrier.envelope()
+    parts.add("capsule", where, env.start, env.end - env.start, env.radius)
+
+
 @_add_barrier.register(KeepInBox)
 def _(barrier: KeepInBox, parts: _Parts, where: str) -> None:
     parts.add("box", where, barrier.lower, barrier.upper)
@@ -154,7 +162,7 @@ def compile_scene(barriers: Sequence[Barrier], flat_dim: int) -> Scene3D:
     """The barriers checked and stacked by kind. Raises ``UnsupportedBarrierError`` for a kind
     with no clearance, ``TypeError``/``ValueError`` for a keep-in ellipsoid that does not act
     on the position."""
-    return _compile(barrier_tuple(barriers), flat_dim)
+    return _compile(barrier_tuple(barriers, allow_timed=True), flat_dim)
 
 
 # --------------------------------------------------------------------------------------------

@@ -52,6 +52,7 @@ from fmpc_shield.barriers import (
     KeepInEllipse,
     KeepInEllipsoid,
     QuadraticKeepOut,
+    TimedBarrier,
 )
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
@@ -142,6 +143,12 @@ def _keep_in_depth(center: Array, E: Array, lo: Array, hi: Array, what: str) -> 
     return np.where(rho < 1.0, depth, outside).min(-1)
 
 
+@_box_clearance.register(TimedBarrier)
+def _(barrier: TimedBarrier, lo: Array, hi: Array, flat_dim: int, where: str) -> Array:
+    # braking is judged as one box over its whole duration: the envelope
+    return _box_clearance(barrier.envelope(), lo, hi, flat_dim, where)
+
+
 @_box_clearance.register(KeepInEllipse)
 def _(barrier: KeepInEllipse, lo: Array, hi: Array, flat_dim: int, where: str) -> Array:
     what = f"BrakingBackup cannot certify {where} (KeepInEllipse)"
@@ -204,7 +211,7 @@ class BrakingBackup:
         lo, hi = self.box(x)
         out = np.full(lo.shape[:-1], np.inf)
         n = self.model.flat_dim
-        for i, b in enumerate(barrier_tuple(barriers)):
+        for i, b in enumerate(barrier_tuple(barriers, allow_timed=True)):
             out = np.minimum(out, _box_clearance(b, lo, hi, n, f"barriers[{i}]"))
         return (out - self.margin)[..., None]
 

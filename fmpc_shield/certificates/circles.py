@@ -56,24 +56,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
-from fmpc_shield.barriers import (
-    Barrier,
-    Capsule,
-    Circle,
-    KeepInEllipse,
-    KeepInEllipsoid,
-    QuadraticKeepOut,
-)
+from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.barriers.dispatch import barrier_capability
-from fmpc_shield.barriers.ellipse_distance import (
-    MIN_EIGENVALUE_RATIO,
-    NUDGE,
-    check_axes,
-    dual_bound,
-    ellipse_axes,
-)
-from fmpc_shield.certificates.backup import BackupPolicy, check_option, default_backup
+from fmpc_shield.certificates.backup import check_option
+from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
+from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -82,171 +69,29 @@ __all__ = ["BackupCircles"]
 Array = NDArray[np.float64]
 
 
-class _Parts:
-    """The barriers of a scene being compiled, per kind the numbers of each barrier in one
-    flat list: circles ``(cx, cy, r)``, capsules ``(ax, ay, bx, by, r)``, ellipses ``(cx, cy,
-    E00, E01, E10, E11, keep_in)`` (``ellipse_where``: the list index and barrier, for
-    errors)."""
-
-    __slots__ = ("capsules", "circles", "ellipse_where", "ellipses", "flat_dim")
-
-    def __init__(self, flat_dim: int) -> None:
-        self.flat_dim = flat_dim
-        self.circles: list[float] = []
-        self.capsules: list[float] = []
-        self.ellipses: list[float] = []
-        self.ellipse_where: list[tuple[int, Barrier]] = []
-
-    def ellipse(self, center: Array, E: Array, keep_in: bool, i: int, bar: Barrier) -> None:
-        self.ellipses += [*center.tolist(), *E.ravel().tolist(), float(keep_in)]
-        self.ellipse_where.append((i, bar))
-
-    def arrays(self) -> tuple[Array, Array, Array]:
-        """The rows stacked, ``(nc, 3)``, ``(nk, 5)``, ``(ne, 7)``."""
-        return _rows(self.circles, 3), _rows(self.capsules, 5), _rows(self.ellipses, 7)
-
-
-def _rows(flat: list[float], width: int) -> Array:
-    return np.array(flat).reshape(-1, width) if flat else np.empty((0, width))
-
-
-def _planar(barrier: Barrier, points: Array, i: int) -> None:
-    if points.shape[-1] != 2:
-        raise ArgumentTypeError(
-            f"BackupCircles cannot certify barriers[{i}] ({type(barrier).__name__}): it lives in "
-            f"{points.shape[-1]} dimensions and the backup circles are planar"
-        )
-
-
-@barrier_capability("ring clearance")
-def _add_barrier(barrier: Barrier, parts: _Parts, i: int) -> None:
-    """Add ``barrier`` (``barriers[i]``, for errors) to the scene's parts."""
-
-
-@_add_barrier.register(Circle)
-def _(barrier: Circle, parts: _Parts, i: int) -> None:
-    parts.circles += [*barrier.center.tolist(), barrier.radius]
-
-
-@_add_barrier.register(QuadraticKeepOut)
-def _(barrier: QuadraticKeepOut, parts: _Parts, i: int) -> None:
-    _planar(barrier, barrier.center, i)
-    parts.ellipse(barrier.center, barrier.E, False, i, barrier)
-
-
-@_add_barrier.register(Capsule)
-def _(barrier: Capsule, parts: _Parts, i: int) -> None:
-    _planar(barrier, barrier.start, i)
-    parts.capsules += [*barrier.start.tolist(), *barrier.end.tolist(), barrier.radius]
-
-
-@_add_barrier.register(KeepInEllipse)
-def _(barrier: KeepInEllipse, parts: _Parts, i: int) -> None:
-    parts.ellipse(barrier.center, barrier.E, True, i, barrier)
-
-
-@_add_barrier.register(KeepInEllipsoid)
-def _(barrier: KeepInEllipsoid, parts: _Parts, i: int) -> None:
-    # the speed is not fixed along a backup circle: only keep-in sets of the position qualify
-    center, E = barrier.position_block(
-        parts.flat_dim, 2, f"BackupCircles cannot certify barriers[{i}]"
-    )
-    parts.ellipse(center, E, True, i, barrier)
-
-
-def _compile(barriers: tuple[Barrier, ...], flat_dim: int) -> _Parts:
-    """Group the barriers by kind, rejecting the kinds the certificate cannot handle."""
-    parts = _Parts(flat_dim)
-    for i, b in enumerate(barriers):
-        _add_barrier(b, parts, i)
-    return parts
-
-
 @kernel
 def _ring_clearance(
-    X: Array,
-    inv_curvature: Array,
-    radius: Array,
-    margin: float,
-    circles: Array,
-    capsules: Array,
-    ellipses: Array,
-) -> tuple[Array, int]:
+    X: Array, curvature: Array, margin: float, circles: Array, capsules: Array,
+    ellipses: Array, timed: Array,
+) -> tuple[Array, int]:  # fmt: skip
     """The clearance ``(M, 2)`` of each option at the states ``X (M, 4)`` (module docstring)
-    from the rows of ``_Parts``; the second output is the first ellipse ``ellipse_axes``
+    from the rows of ``PlanarParts``; the second output is the first ellipse ``ellipse_axes``
     refuses (``-1``: none; the clearance is then meaningless)."""
-    ne = ellipses.shape[0]
-    consts = np.empty((ne, 6))  # 1/a_maj^2, 1/a_min^2, a_maj^2, a_min^2, rot (re, im)
-    for j in range(ne):
-        e = ellipses[j]
-        lam_lo, lam_hi, phi = ellipse_axes(e[2], e[3], e[4], e[5])
-        if not (lam_hi > 0.0 and lam_lo > MIN_EIGENVALUE_RATIO * lam_hi):
-            return np.empty((0, 2)), j
-        consts[j, 0], consts[j, 1] = lam_lo, lam_hi
-        consts[j, 2], consts[j, 3] = 1.0 / lam_lo, 1.0 / lam_hi
-        consts[j, 4], consts[j, 5] = -math.sin(phi), -math.cos(phi)  # the major axis, conjugated
+    consts, bad = ellipse_consts(ellipses)
+    if bad >= 0:
+        return np.empty((0, 2)), bad
     M = X.shape[0]
     out = np.empty((M, 2))
     for i in range(M):
         sin_t, cos_t = math.sin(X[i, 2]), math.cos(X[i, 2])
         for o in range(2):
             # the ring's centre p + n / kappa, n = (-sin theta, cos theta)
-            ox = X[i, 0] - sin_t * inv_curvature[o]
-            oy = X[i, 1] + cos_t * inv_curvature[o]
-            R = radius[o]
-            r_out, r_in = R + margin, R - margin
-            best = math.inf
-            for j in range(circles.shape[0]):
-                d = math.hypot(ox - circles[j, 0], oy - circles[j, 1])
-                best = min(best, abs(d - R) - (circles[j, 2] + margin))
-            for j in range(capsules.shape[0]):
-                ax, ay, bx, by, kr = (
-                    capsules[j, 0],
-                    capsules[j, 1],
-                    capsules[j, 2],
-                    capsules[j, 3],
-                    capsules[j, 4],
-                )
-                rx, ry = ox - ax, oy - ay
-                sx, sy = bx - ax, by - ay
-                len2 = sx * sx + sy * sy
-                t = (rx * sx + ry * sy) * (1.0 / len2 if len2 > 0.0 else 0.0)
-                t = min(max(t, 0.0), 1.0)
-                d_seg = math.hypot(rx - t * sx, ry - t * sy)
-                d_far = max(math.hypot(rx, ry), math.hypot(ox - bx, oy - by))
-                best = min(best, max(d_seg - kr - r_out, r_in - kr - d_far))
-            for j in range(ne):
-                inv_maj2, inv_min2, a_maj2, a_min2 = (
-                    consts[j, 0],
-                    consts[j, 1],
-                    consts[j, 2],
-                    consts[j, 3],
-                )
-                rot_re, rot_im = consts[j, 4], consts[j, 5]
-                rx, ry = ox - ellipses[j, 0], oy - ellipses[j, 1]
-                keep_in = ellipses[j, 6] > 0.5
-                q0 = abs(rx * rot_re - ry * rot_im)  # q = (O - c) * rot in the ellipse's frame
-                q1 = abs(rx * rot_im + ry * rot_re)
-                rho2 = q0 * q0 * inv_maj2 + q1 * q1 * inv_min2
-                inside = rho2 < 1.0
-                a_maj, a_min = math.sqrt(a_maj2), math.sqrt(a_min2)
-                if keep_in:  # depth bound (1 - rho) a_minor inside, (1 - rho) a_major outside
-                    low = (1.0 - math.sqrt(rho2)) * (a_min if inside else a_maj) - r_out
-                else:  # the circumscribed disc
-                    low = abs(math.hypot(rx, ry) - R) - (a_maj + margin)
-                if low >= best:  # this ellipse cannot lower the minimum: no solve
-                    continue
-                lo0 = -a_min2 * (1.0 - NUDGE)
-                d0 = dual_bound(q0, q1, a_maj, a_min, a_maj2, a_min2, lo0, 1.0)
-                sd = -d0 if inside else d0  # signed distance to the boundary
-                if keep_in:
-                    clr = -sd - r_out  # depth of the ring inside the boundary
-                else:
-                    lo1 = a_maj2 * (1.0 + NUDGE)
-                    d1 = dual_bound(q0, q1, a_maj, a_min, -a_maj2, -a_min2, lo1, -1.0)
-                    clr = max(sd - r_out, r_in - d1)  # passes outside, or encloses it
-                best = min(best, clr)
-            out[i, o] = best
+            inv = 1.0 / curvature[o]
+            ox, oy = X[i, 0] - sin_t * inv, X[i, 1] + cos_t * inv
+            R = abs(inv)
+            out[i, o] = ring_one(
+                ox, oy, R, margin, circles, capsules, ellipses, consts, timed, math.inf
+            )
     return out, -1
 
 
@@ -330,17 +175,13 @@ class BackupCircles:
                 (unbounded) or thinner than ``ellipse_distance.MIN_EIGENVALUE_RATIO``.
         """
         x = finite_array(x, "x", last_dim=4)
-        parts = _compile(barrier_tuple(barriers), self.model.flat_dim)
-        X = np.ascontiguousarray(x.reshape(-1, 4))
-        out, bad = _ring_clearance(
-            X, self._inv_curvature, self._radius, self.margin, *parts.arrays()
+        parts = compile_planar(
+            barrier_tuple(barriers, allow_timed=True), self.model.flat_dim, "BackupCircles"
         )
+        X = np.ascontiguousarray(x.reshape(-1, 4))
+        out, bad = _ring_clearance(X, self._curvature, self.margin, *parts.arrays())
         if bad >= 0:
-            i, bar = parts.ellipse_where[bad]
-            e = parts.ellipses[7 * bad : 7 * bad + 7]
-            lam_lo, lam_hi, _ = ellipse_axes(e[2], e[3], e[4], e[5])
-            check_axes(lam_lo, lam_hi, f"BackupCircles cannot certify barriers[{i}] "
-                       f"({type(bar).__name__})")  # fmt: skip
+            refuse_ellipse(parts, bad)
         return out.reshape(*x.shape[:-1], 2)
 
     def step_deviation(self, dt: float) -> float:
@@ -371,8 +212,3 @@ class BackupCircles:
             speed = float(finite_array(u_hint, "u_hint", shape=(2,))[0])
         # the curvature is a bound of the box already: only the speed moves
         return self.model.clip_input(np.array([speed, self._curvature[option]]))
-
-
-@default_backup.register(Ackermann)
-def _(model: Ackermann, *, dt: float, margin: float = 0.2) -> BackupPolicy:
-    return BackupCircles(model, margin=margin)  # continuous rings: independent of dt

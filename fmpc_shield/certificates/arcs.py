@@ -1,0 +1,235 @@
+"""Compiled clearance of a path of constant curvature: a held step of the car, or a hold.
+
+With ``kappa_c`` held, the car's path curvature is exactly ``kappa_c`` whatever its speed does
+(``theta' = s kappa_c``): the path of a step, or of a backup's hold, is the arc of curvature
+``kappa`` and length ``L`` from the pose ``(p, theta)``, a segment for ``kappa = 0``. Its
+clearance from a scene (``planar_scene`` rows) is a lower bound of the least signed distance of
+its points from the barriers, less the margin (``docs/design/safety.md``, "Committed arcs"):
+
+* disc ``(c, r)``: ``dist(c, arc) - r``, exact: ``| |c - O| - R |`` when the direction of ``c``
+  from the arc's centre ``O`` lies in the swept angles, else the nearer end point;
+* capsule ``[a, b]``, radius ``r`` (a moving barrier: the sub-capsule of the centres it can
+  reach during the arc's time interval, ``barriers.timed.segment_range``): ``dist([a, b], arc)
+  - r``, exact: zero when they cross; else the least of the four end-point distances and of the
+  two arc points whose tangent is parallel to the segment (the only interior pairs with a
+  common normal);
+* ellipses (keep-out and the keep-in arena): the signed distance is 1-Lipschitz along the arc
+  (``|p(s) - p(s')| <= |s - s'|``), so a piece of half-length ``h`` whose midpoint has
+  clearance ``f`` keeps ``f - h`` everywhere: pieces are halved until ``f >= 2 h`` (then the
+  piece keeps at least ``f / 2 >= 0``) or a midpoint is closer than the margin (a point of the
+  arc is: not certified), down to ``MIN_PIECE``. The midpoint values are the dual bounds of
+  ``ellipse_distance`` (safe side).
+
+Nearly straight arcs (sagitta ``|kappa| L^2 / 8 < STRAIGHT``) are taken as their chord, less the
+sagitta (every point of the arc is within it of the chord): the arc's centre would be too far
+for the rounding of ``|q - O| - R``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield.barriers.timed import segment_range
+from fmpc_shield.certificates.ring_kernels import point_ellipse
+
+__all__ = ["MIN_PIECE", "STRAIGHT", "arc_clearance", "arc_point", "point_arc", "segment_arc"]
+
+Array = NDArray[np.float64]
+
+#: Sagitta (m) below which an arc is taken as its chord less the sagitta.
+STRAIGHT = 1e-6
+#: Shortest half-piece (m) the ellipse bisection splits to (then the piece's bound stands).
+MIN_PIECE = 5e-4
+_TWO_PI = 2.0 * math.pi
+
+
+@kernel
+def arc_point(px: float, py: float, th: float, kappa: float, s: float) -> tuple[float, float]:
+    """The point at arc length ``s`` from the pose ``(p, th)`` along curvature ``kappa``: the
+    chord ``2 sin(kappa s / 2) / kappa`` at the mean heading (``Ackermann.step``'s)."""
+    turn = kappa * s
+    half = 0.5 * turn
+    chord = s * (math.sin(half) / half) if half != 0.0 else s
+    mid = th + half
+    return px + chord * math.cos(mid), py + chord * math.sin(mid)
+
+
+@kernel
+def _point_segment(qx: float, qy: float, ax: float, ay: float, bx: float, by: float) -> float:
+    sx, sy = bx - ax, by - ay
+    len2 = sx * sx + sy * sy
+    t = ((qx - ax) * sx + (qy - ay) * sy) / len2 if len2 > 0.0 else 0.0
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(qx - ax - t * sx, qy - ay - t * sy)
+
+
+@kernel
+def _in_sweep(qx: float, qy: float, ox: float, oy: float, phi0: float, sgn: float, sweep: float):
+    """Whether the direction of ``q`` from ``O`` lies in the arc's swept angles."""
+    delta = ((math.atan2(qy - oy, qx - ox) - phi0) * sgn) % _TWO_PI
+    return delta <= sweep
+
+
+@kernel
+def point_arc(
+    qx: float, qy: float, px: float, py: float, th: float, kappa: float, L: float
+) -> float:
+    """Distance (m) from ``q`` to the arc (module docstring), exact up to rounding (a nearly
+    straight arc: a lower bound)."""
+    sag = abs(kappa) * L * L / 8.0
+    ex, ey = arc_point(px, py, th, kappa, L)
+    if sag < STRAIGHT:
+        return _point_segment(qx, qy, px, py, ex, ey) - sag
+    R = 1.0 / abs(kappa)
+    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+    sweep = abs(kappa) * L
+    ring = abs(math.hypot(qx - ox, qy - oy) - R) - 4e-16 * R  # rounding of |q - O| - R
+    if sweep >= _TWO_PI:
+        return ring
+    phi0 = math.atan2(py - oy, px - ox)
+    if _in_sweep(qx, qy, ox, oy, phi0, 1.0 if kappa > 0.0 else -1.0, sweep):
+        return ring
+    return min(math.hypot(qx - px, qy - py), math.hypot(qx - ex, qy - ey))
+
+
+@kernel
+def _segments(
+    ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float
+) -> float:
+    """Distance between the segments ``[a, b]`` and ``[c, d]`` (zero when they cross)."""
+    ux, uy, wx, wy = bx - ax, by - ay, dx - cx, dy - cy
+    den = ux * wy - uy * wx
+    if den != 0.0:
+        s = ((cx - ax) * wy - (cy - ay) * wx) / den
+        t = ((cx - ax) * uy - (cy - ay) * ux) / den
+        if 0.0 <= s <= 1.0 and 0.0 <= t <= 1.0:
+            return 0.0
+    return min(
+        _point_segment(ax, ay, cx, cy, dx, dy),
+        _point_segment(bx, by, cx, cy, dx, dy),
+        _point_segment(cx, cy, ax, ay, bx, by),
+        _point_segment(dx, dy, ax, ay, bx, by),
+    )
+
+
+@kernel
+def segment_arc(
+    ax: float, ay: float, bx: float, by: float, px: float, py: float, th: float, kappa: float,
+    L: float,
+) -> float:  # fmt: skip
+    """Distance (m) between the segment ``[a, b]`` and the arc (module docstring)."""
+    sag = abs(kappa) * L * L / 8.0
+    ex, ey = arc_point(px, py, th, kappa, L)
+    if sag < STRAIGHT:
+        return _segments(ax, ay, bx, by, px, py, ex, ey) - sag
+    R = 1.0 / abs(kappa)
+    sgn = 1.0 if kappa > 0.0 else -1.0
+    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+    sweep = abs(kappa) * L
+    phi0 = math.atan2(py - oy, px - ox)
+    full = sweep >= _TWO_PI
+    # crossing: |a + t u - O| = R for some t in [0, 1] with the point in the sweep
+    ux, uy = bx - ax, by - ay
+    A = ux * ux + uy * uy
+    if A > 0.0:
+        B = ux * (ax - ox) + uy * (ay - oy)
+        C = (ax - ox) ** 2 + (ay - oy) ** 2 - R * R
+        disc = B * B - A * C
+        if disc >= 0.0:
+            root = math.sqrt(disc)
+            for t in ((-B - root) / A, (-B + root) / A):
+                if 0.0 <= t <= 1.0:
+                    qx, qy = ax + t * ux, ay + t * uy
+                    if full or _in_sweep(qx, qy, ox, oy, phi0, sgn, sweep):
+                        return 0.0
+    best = min(
+        point_arc(ax, ay, px, py, th, kappa, L),
+        point_arc(bx, by, px, py, th, kappa, L),
+        _point_segment(px, py, ax, ay, bx, by),
+        _point_segment(ex, ey, ax, ay, bx, by),
+    )
+    if A > 0.0:  # the arc points whose tangent is parallel to the segment
+        n = math.sqrt(A)
+        nx, ny = -uy / n, ux / n
+        for side in (1.0, -1.0):
+            qx, qy = ox + side * R * nx, oy + side * R * ny
+            if full or _in_sweep(qx, qy, ox, oy, phi0, sgn, sweep):
+                best = min(best, _point_segment(qx, qy, ax, ay, bx, by))
+    return max(best - 4e-16 * R, 0.0) if best > 0.0 else 0.0
+
+
+@kernel
+def _ellipses_arc(
+    px: float, py: float, th: float, kappa: float, L: float, margin: float, ellipses: Array,
+    consts: Array, best: float,
+) -> float:  # fmt: skip
+    """The least of ``best`` and the ellipses' bound along the arc (module docstring)."""
+    ne = ellipses.shape[0]
+    half = 0.5 * L
+    mx, my = arc_point(px, py, th, kappa, half)
+    active = np.empty(ne, dtype=np.int64)
+    na = 0
+    for j in range(ne):  # an ellipse whose circumscribed disc leaves best as it is: skipped
+        e, k = ellipses[j], consts[j]
+        if e[6] <= 0.5:
+            low = math.hypot(mx - e[0], my - e[1]) - math.sqrt(k[2]) - half - margin
+            if low >= best:
+                continue
+        active[na] = j
+        na += 1
+    if na == 0:
+        return best
+    lo = np.empty(64)
+    hi = np.empty(64)
+    lo[0], hi[0] = 0.0, L
+    top = 1
+    while top > 0:
+        top -= 1
+        a, b = lo[top], hi[top]
+        h = 0.5 * (b - a)
+        qx, qy = arc_point(px, py, th, kappa, a + h)
+        f = math.inf
+        for i in range(na):
+            j = active[i]
+            f = min(f, point_ellipse(qx, qy, ellipses[j], consts[j]) - margin)
+        if f < 0.0:
+            return min(best, f)  # a point of the arc within the margin
+        if f >= 2.0 * h or h <= MIN_PIECE or top >= 62 or f - h >= best:
+            best = min(best, f - h)
+            continue
+        lo[top], hi[top] = a, a + h
+        lo[top + 1], hi[top + 1] = a + h, b
+        top += 2
+    return best
+
+
+@kernel
+def arc_clearance(
+    px: float, py: float, th: float, kappa: float, L: float, t0: float, t1: float,
+    margin: float, circles: Array, capsules: Array, ellipses: Array, consts: Array,
+    timed: Array,
+) -> float:  # fmt: skip
+    """The clearance (m) of the arc flown during ``[t0, t1]`` (s from now) from every barrier,
+    less ``margin`` (module docstring); ``inf`` with none. Stops early once negative."""
+    best = math.inf
+    for j in range(circles.shape[0]):
+        c = circles[j]
+        best = min(best, point_arc(c[0], c[1], px, py, th, kappa, L) - c[2] - margin)
+    for j in range(capsules.shape[0]):
+        c = capsules[j]
+        d = segment_arc(c[0], c[1], c[2], c[3], px, py, th, kappa, L)
+        best = min(best, d - c[4] - margin)
+    for j in range(timed.shape[0]):
+        c = timed[j]
+        f_lo, f_hi = segment_range(c[5], c[6], c[7], t0, t1)
+        sx, sy = c[2] - c[0], c[3] - c[1]
+        ax, ay = c[0] + f_lo * sx, c[1] + f_lo * sy
+        bx, by = c[0] + f_hi * sx, c[1] + f_hi * sy
+        best = min(best, segment_arc(ax, ay, bx, by, px, py, th, kappa, L) - c[4] - margin)
+    if best < 0.0 or ellipses.shape[0] == 0:
+        return best
+    return _ellipses_arc(px, py, th, kappa, L, margin, ellipses, consts, best)

@@ -1,0 +1,301 @@
+"""Hold, then circle: the car's default backup family, and its committed-trajectory kernels.
+
+**Options.** With a curvature held the car's path is an arc of exactly that curvature, whatever
+its speed does (``circles`` module docstring). Besides the two tightest rings from the state
+(options 0 and 1, ``BackupCircles``'s), each hold time ``T`` of ``hold_times`` gives four
+options: hold ``kappa_min``, ``0`` or ``kappa_max`` for ``n = round(T / dt)`` steps at the fixed
+speed command that keeps the current speed (``s_c = -(a_s / b_s) s``, clipped into the box),
+then fly the tightest ring from the state where the hold ends, for ever: (``kappa_min`` then
+left), (``0`` then left), (``0`` then right), (``kappa_max`` then right); the two others are
+options 0 and 1. An option is certified when its hold arc (``fmpc_shield.certificates.arcs``,
+against what each barrier occupies during the hold's time interval) and its ring (against
+every barrier's envelope, ``ring_kernels.ring_one``) both keep the margin; its clearance is the
+lesser of the two. Both are flown exactly: the hold is ``n`` held steps (``expand``), the ring
+is the ``command`` of option 0 or 1 held for ever.
+
+**Committed trajectories.** ``rollout`` integrates held inputs with the plant's exact step (the
+same operations as ``Ackermann.step``), ``step_clearance`` checks each held step as the arc it
+is during its own time interval, and ``switch_clearance`` the options from any state and time:
+what the gatekeeper's committed trajectories need (``TrajectoryCertificate``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
+from fmpc_shield.barriers import Barrier
+from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.certificates.arcs import arc_clearance, arc_point
+from fmpc_shield.certificates.backup import (
+    BackupPolicy,
+    TrajectoryCertificate,
+    check_option,
+    default_backup,
+)
+from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
+from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
+from fmpc_shield.models.ackermann import Ackermann
+
+__all__ = ["DEFAULT_HOLD_TIMES", "BackupArcs"]
+
+Array = NDArray[np.float64]
+
+#: Hold times (s) of the default family: 1.5 to 42 m of arc at 3 to 12 m/s.
+DEFAULT_HOLD_TIMES = (0.5, 1.0, 2.0, 3.5)
+#: ``np.sinc``'s stand-in for a zero argument, as ``Ackermann._step_one``.
+_EPS = float(np.finfo(float).eps)
+
+
+@kernel
+def _rollout(x0: Array, U: Array, dt: float, a_s: float, b_s: float) -> Array:
+    """``Ackermann.step`` held ``dt`` for each row of ``U``, from ``x0``: ``(k + 1, 4)``."""
+    k = U.shape[0]
+    X = np.empty((k + 1, 4))
+    X[0] = x0
+    decay = math.exp(a_s * dt)
+    expm = math.expm1(a_s * dt) / a_s
+    for i in range(k):
+        px, py, theta, s0 = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
+        s_c, kappa = U[i, 0], U[i, 1]
+        s_ss = (-b_s / a_s) * s_c
+        L = s_ss * dt + (s0 - s_ss) * expm
+        turn = kappa * L
+        mid = theta + 0.5 * turn
+        y = math.pi * (turn / (2.0 * np.pi))
+        y = y if y != 0.0 else _EPS
+        chord = L * (math.sin(y) / y)
+        X[i + 1, 0] = px + chord * math.cos(mid)
+        X[i + 1, 1] = py + chord * math.sin(mid)
+        X[i + 1, 2] = theta + turn
+        X[i + 1, 3] = s_ss + (s0 - s_ss) * decay
+    return X
+
+
+@kernel
+def _steps(
+    X: Array, U: Array, dt: float, t0: float, a_s: float, b_s: float, margin: float,
+    circles: Array, capsules: Array, ellipses: Array, consts: Array, timed: Array,
+) -> Array:  # fmt: skip
+    """Each held step's arc clearance, ``-inf`` after the first negative one."""
+    k = U.shape[0]
+    out = np.full(k, -math.inf)
+    expm = math.expm1(a_s * dt) / a_s
+    for i in range(k):
+        s_ss = (-b_s / a_s) * U[i, 0]
+        L = s_ss * dt + (X[i, 3] - s_ss) * expm
+        c = arc_clearance(
+            X[i, 0], X[i, 1], X[i, 2], U[i, 1], L, t0 + i * dt, t0 + (i + 1) * dt, margin,
+            circles, capsules, ellipses, consts, timed,
+        )  # fmt: skip
+        out[i] = c
+        if c < 0.0:
+            break
+    return out
+
+
+@kernel
+def _ring(
+    px: float, py: float, th: float, kappa: float, margin: float, circles: Array,
+    capsules: Array, ellipses: Array, consts: Array, timed: Array, best: float,
+) -> float:  # fmt: skip
+    inv = 1.0 / kappa
+    ox, oy = px - math.sin(th) * inv, py + math.cos(th) * inv
+    return ring_one(ox, oy, abs(inv), margin, circles, capsules, ellipses, consts, timed, best)
+
+
+@kernel
+def _options(
+    X: Array, T: Array, dt: float, hold_steps: NDArray[np.int64], a_s: float, b_s: float,
+    speed: Array, curv: Array, margin: float, circles: Array, capsules: Array,
+    ellipses: Array, consts: Array, timed: Array, first: bool,
+) -> tuple[Array, int]:  # fmt: skip
+    """Each option's clearance at the states ``X`` and times ``T`` (module docstring); with
+    ``first``, the rows after the first state with a certified option are not computed (the
+    second output: the rows computed)."""
+    M = X.shape[0]
+    k_lo, k_hi = curv[0], curv[1]
+    k_zero = min(max(0.0, k_lo), k_hi)
+    holds = ((k_lo, k_hi), (k_zero, k_hi), (k_zero, k_lo), (k_hi, k_lo))
+    out = np.full((M, 2 + 4 * hold_steps.shape[0]), -math.inf)
+    for i in range(M):
+        px, py, th, s = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
+        scene = (circles, capsules, ellipses, consts, timed)
+        out[i, 0] = _ring(px, py, th, k_hi, margin, *scene, math.inf)
+        out[i, 1] = _ring(px, py, th, k_lo, margin, *scene, math.inf)
+        s_c = min(max(-(a_s / b_s) * s, speed[0]), speed[1])
+        s_ss = (-b_s / a_s) * s_c
+        for h in range(hold_steps.shape[0]):
+            tau = hold_steps[h] * dt
+            L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
+            for c in range(4):
+                kh, kt = holds[c]
+                v = arc_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
+                if v >= 0.0:
+                    qx, qy = arc_point(px, py, th, kh, L)
+                    v = _ring(qx, qy, th + kh * L, kt, margin, *scene, v)
+                out[i, 2 + 4 * h + c] = v
+        if first and out[i].max() >= 0.0:
+            return out, i + 1
+    return out, M
+
+
+@dataclass(frozen=True)
+class BackupArcs:
+    """The car's hold-then-circle backups (module docstring): options 0 and 1 the tightest
+    left and right rings, then four per hold time.
+
+    Supports the barriers of ``BackupCircles`` and the barriers in time of
+    ``fmpc_shield.barriers.timed``. ``clearance``, ``certify`` take one state or a batch.
+
+    Attributes:
+        model: the car.
+        dt: the control period (s) the holds are counted in (a ``PeriodicBackupPolicy``).
+        margin: clearance (m) every option keeps from every barrier, ``>= 0``.
+        hold_times: the hold times (s), each ``> 0`` (``n = max(1, round(T / dt))`` steps).
+        num_options: ``2 + 4 len(hold_times)``.
+    """
+
+    model: Ackermann
+    dt: float
+    margin: float = 0.2
+    hold_times: tuple[float, ...] = DEFAULT_HOLD_TIMES
+    num_options: int = field(init=False)
+    _hold_steps: NDArray[np.int64] = field(init=False, repr=False, compare=False)
+    _curvature: Array = field(init=False, repr=False, compare=False)
+    _speed: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, Ackermann):
+            raise ArgumentTypeError(
+                f"BackupArcs: model must be an Ackermann car, got {type(self.model).__name__}"
+            )
+        dt = positive_float(self.dt, "BackupArcs: dt")
+        object.__setattr__(self, "dt", dt)
+        object.__setattr__(self, "margin", nonnegative_float(self.margin, "BackupArcs: margin"))
+        k_lo, k_hi = self.model.curvature_range
+        if not k_lo < 0.0 < k_hi:
+            raise InvalidArgumentError(
+                "BackupArcs: the model's curvature range must hold 0 strictly inside (a left "
+                f"and a right ring, and straight holds), got {self.model.curvature_range}"
+            )
+        times = tuple(positive_float(t, "BackupArcs: hold_times entry") for t in self.hold_times)
+        object.__setattr__(self, "hold_times", times)
+        steps = np.array([max(1, round(t / dt)) for t in times], dtype=np.int64)
+        object.__setattr__(self, "_hold_steps", steps)
+        object.__setattr__(self, "num_options", 2 + 4 * len(times))
+        object.__setattr__(self, "_curvature", np.array([k_lo, k_hi]))
+        object.__setattr__(self, "_speed", np.array(self.model.speed_range))
+
+    @property
+    def hold_steps(self) -> tuple[int, ...]:
+        """Steps of each hold time."""
+        return tuple(int(n) for n in self._hold_steps)
+
+    def describe(self, option: int) -> tuple[float, int, float]:
+        """``(hold curvature, hold steps, ring curvature)`` of ``option`` (0 steps: a ring)."""
+        o = check_option(option, self.num_options)
+        k_lo, k_hi = self.model.curvature_range
+        if o < 2:
+            return (k_hi if o == 0 else k_lo), 0, (k_hi if o == 0 else k_lo)
+        h, c = divmod(o - 2, 4)
+        hold, ring = ((k_lo, k_hi), (0.0, k_hi), (0.0, k_lo), (k_hi, k_lo))[c]
+        return hold, int(self._hold_steps[h]), ring
+
+    def _scene(self, barriers: Sequence[Barrier]) -> tuple[Array, ...]:
+        parts = compile_planar(
+            barrier_tuple(barriers, allow_timed=True), self.model.flat_dim, "BackupArcs"
+        )
+        circles, capsules, ellipses, timed = parts.arrays()
+        consts, bad = ellipse_consts(ellipses)
+        if bad >= 0:
+            refuse_ellipse(parts, bad)
+        return circles, capsules, ellipses, consts, timed
+
+    def switch_clearance(
+        self, states: Array, times: Array, barriers: Sequence[Barrier], first: bool = False
+    ) -> Array:
+        """``TrajectoryCertificate.switch_clearance``; with ``first`` only the rows up to the
+        first state with a certified option are returned."""
+        X = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
+        T = np.ascontiguousarray(times, dtype=float).reshape(-1)
+        model = self.model
+        out, rows = _options(
+            X, T, self.dt, self._hold_steps, model.a_s, model.b_s, self._speed,
+            self._curvature, self.margin, *self._scene(barriers), first,
+        )  # fmt: skip
+        return out[:rows]
+
+    def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
+        """Signed clearance (m) of each option from now, shape ``(..., num_options)``; ``>= 0``
+        is certified, ``+inf`` without barriers (bounds in the safe direction: ``arcs``)."""
+        x = finite_array(x, "x", last_dim=4)
+        X = x.reshape(-1, 4)
+        out = self.switch_clearance(X, np.zeros(len(X)), barriers)
+        return out.reshape(*x.shape[:-1], self.num_options)
+
+    def certify(self, x: ArrayLike, barriers: Sequence[Barrier]) -> NDArray[np.bool_]:
+        """``clearance(x, barriers) >= 0``."""
+        return self.clearance(x, barriers) >= 0.0
+
+    def best_option(self, x: ArrayLike, barriers: Sequence[Barrier]) -> int:
+        """The option of largest clearance at the single state ``x`` (ties: the first)."""
+        x = finite_array(x, "x", shape=(4,))
+        return int(np.argmax(self.clearance(x, barriers)))
+
+    def _hold_speed(self, x: Array) -> float:
+        s_lo, s_hi = self.model.speed_range
+        return min(max(-(self.model.a_s / self.model.b_s) * float(x[3]), s_lo), s_hi)
+
+    def command(self, x: ArrayLike, option: int, u_hint: ArrayLike | None = None) -> Array:
+        """The first input of ``option`` from ``x``: a ring's curvature at the speed of
+        ``u_hint`` (``s_min`` without one), or the hold's input."""
+        x = finite_array(x, "x", shape=(4,))
+        hold, steps, _ = self.describe(option)
+        if steps:
+            return self.model.clip_input(np.array([self._hold_speed(x), hold]))
+        speed = (
+            self.model.speed_range[0]
+            if u_hint is None
+            else float(finite_array(u_hint, "u_hint", shape=(2,))[0])
+        )
+        return self.model.clip_input(np.array([speed, hold]))
+
+    def expand(self, x: Array, option: int, dt: float) -> tuple[Array, int]:
+        """The hold's inputs ``(n, 2)`` and the ring option (0 or 1) flown after them."""
+        hold, steps, ring = self.describe(option)
+        u = np.array([self._hold_speed(x), hold])
+        tail = 0 if ring == self.model.curvature_range[1] else 1
+        return np.tile(u, (steps, 1)), tail
+
+    def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
+        """``TrajectoryCertificate.rollout``: ``Ackermann.step``'s operations, compiled."""
+        U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
+        return _rollout(np.asarray(x, dtype=float), U, dt, self.model.a_s, self.model.b_s)
+
+    def step_clearance(
+        self, states: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], t0: float
+    ) -> Array:
+        """``TrajectoryCertificate.step_clearance``: each step's exact arc (``arcs``)."""
+        X = np.ascontiguousarray(states, dtype=float)
+        U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
+        m = self.model
+        return _steps(X, U, dt, t0, m.a_s, m.b_s, self.margin, *self._scene(barriers))
+
+    def step_deviation(self, dt: float) -> float:
+        """0: a gatekeeper checks each held step as the arc it is (``step_clearance``), so no
+        path strays from what was certified."""
+        positive_float(dt, "dt")
+        return 0.0
+
+
+@default_backup.register(Ackermann)
+def _(model: Ackermann, *, dt: float, margin: float = 0.2) -> BackupPolicy:
+    return BackupArcs(model, dt=dt, margin=margin)

@@ -1,0 +1,135 @@
+"""The barriers of a planar scene as the car's compiled certificates read them.
+
+One capability, ``planar scene``, files each barrier kind into the rows of a ``_Parts``:
+circles ``(cx, cy, r)``, capsules ``(ax, ay, bx, by, r)``, ellipses ``(cx, cy, E00, E01, E10,
+E11, keep_in)`` and barriers in time ``(ax, ay, bx, by, r, kind, p1, p2)``
+(``fmpc_shield.barriers.timed``: the segment of centres, the bounding radius and the row of
+``segment_range``). The rings flown for ever clear a timed barrier's whole envelope; the finite
+arcs of a committed trajectory only what it occupies during their time interval.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fmpc_shield.barriers import (
+    Barrier,
+    Capsule,
+    Circle,
+    KeepInEllipse,
+    KeepInEllipsoid,
+    QuadraticKeepOut,
+    TimedBarrier,
+)
+from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.barriers.ellipse_distance import check_axes, ellipse_axes
+from fmpc_shield.errors import ArgumentTypeError
+
+__all__ = ["PlanarParts", "compile_planar", "refuse_ellipse"]
+
+Array = NDArray[np.float64]
+
+
+class PlanarParts:
+    """The barriers of a scene being compiled, per kind the numbers of each barrier in one flat
+    list (module docstring; ``ellipse_where``: the list index and barrier, for errors)."""
+
+    __slots__ = ("capsules", "circles", "ellipse_where", "ellipses", "flat_dim", "timed", "who")
+
+    def __init__(self, flat_dim: int, who: str) -> None:
+        self.flat_dim = flat_dim
+        self.who = who
+        self.circles: list[float] = []
+        self.capsules: list[float] = []
+        self.ellipses: list[float] = []
+        self.timed: list[float] = []
+        self.ellipse_where: list[tuple[int, Barrier]] = []
+
+    def ellipse(self, center: Array, E: Array, keep_in: bool, i: int, bar: Barrier) -> None:
+        self.ellipses += [*center.tolist(), *E.ravel().tolist(), float(keep_in)]
+        self.ellipse_where.append((i, bar))
+
+    def arrays(self) -> tuple[Array, Array, Array, Array]:
+        """The rows stacked, ``(nc, 3)``, ``(nk, 5)``, ``(ne, 7)``, ``(nt, 8)``."""
+        return (
+            _rows(self.circles, 3),
+            _rows(self.capsules, 5),
+            _rows(self.ellipses, 7),
+            _rows(self.timed, 8),
+        )
+
+
+def _rows(flat: list[float], width: int) -> Array:
+    return np.array(flat).reshape(-1, width) if flat else np.empty((0, width))
+
+
+def _planar(barrier: object, points: Array, i: int, who: str) -> None:
+    if points.shape[-1] != 2:
+        raise ArgumentTypeError(
+            f"{who} cannot certify barriers[{i}] ({type(barrier).__name__}): it lives in "
+            f"{points.shape[-1]} dimensions and the car's certificate is planar"
+        )
+
+
+@barrier_capability("planar scene")
+def _add_barrier(barrier: Barrier, parts: PlanarParts, i: int) -> None:
+    """Add ``barrier`` (``barriers[i]``, for errors) to the scene's parts."""
+
+
+@_add_barrier.register(Circle)
+def _(barrier: Circle, parts: PlanarParts, i: int) -> None:
+    parts.circles += [*barrier.center.tolist(), barrier.radius]
+
+
+@_add_barrier.register(QuadraticKeepOut)
+def _(barrier: QuadraticKeepOut, parts: PlanarParts, i: int) -> None:
+    _planar(barrier, barrier.center, i, parts.who)
+    parts.ellipse(barrier.center, barrier.E, False, i, barrier)
+
+
+@_add_barrier.register(Capsule)
+def _(barrier: Capsule, parts: PlanarParts, i: int) -> None:
+    _planar(barrier, barrier.start, i, parts.who)
+    parts.capsules += [*barrier.start.tolist(), *barrier.end.tolist(), barrier.radius]
+
+
+@_add_barrier.register(TimedBarrier)
+def _(barrier: TimedBarrier, parts: PlanarParts, i: int) -> None:
+    _planar(barrier, barrier.start, i, parts.who)
+    row = [*barrier.start.tolist(), *barrier.end.tolist(), barrier.radius, *barrier.row()]
+    parts.timed += row
+
+
+@_add_barrier.register(KeepInEllipse)
+def _(barrier: KeepInEllipse, parts: PlanarParts, i: int) -> None:
+    parts.ellipse(barrier.center, barrier.E, True, i, barrier)
+
+
+@_add_barrier.register(KeepInEllipsoid)
+def _(barrier: KeepInEllipsoid, parts: PlanarParts, i: int) -> None:
+    # the speed is not fixed along a backup path: only keep-in sets of the position qualify
+    center, E = barrier.position_block(
+        parts.flat_dim, 2, f"{parts.who} cannot certify barriers[{i}]"
+    )
+    parts.ellipse(center, E, True, i, barrier)
+
+
+def compile_planar(barriers: Sequence[Barrier], flat_dim: int, who: str) -> PlanarParts:
+    """Group the barriers by kind, rejecting the kinds the certificate cannot handle (``who``
+    names it in the messages)."""
+    parts = PlanarParts(flat_dim, who)
+    for i, b in enumerate(barriers):
+        _add_barrier(b, parts, i)
+    return parts
+
+
+def refuse_ellipse(parts: PlanarParts, bad: int) -> None:
+    """Raise the error of ``ellipse_distance.check_axes`` for ellipse row ``bad``, which a
+    kernel's ``ellipse_consts`` refused."""
+    i, bar = parts.ellipse_where[bad]
+    e = parts.ellipses[7 * bad : 7 * bad + 7]
+    lam_lo, lam_hi, _ = ellipse_axes(e[2], e[3], e[4], e[5])
+    check_axes(lam_lo, lam_hi, f"{parts.who} cannot certify barriers[{i}] ({type(bar).__name__})")

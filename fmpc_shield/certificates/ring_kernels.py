@@ -1,0 +1,123 @@
+"""Compiled clearances of a ring (a backup circle flown for ever) and of a point, from the rows
+of ``fmpc_shield.certificates.planar_scene`` (the formulas: ``circles`` module docstring).
+
+``ellipse_consts`` prepares each ellipse once per call (axes, rotation); ``ring_one`` is one
+ring's clearance against every barrier (a timed barrier by its whole envelope: a ring is flown
+for ever); ``point_ellipses`` the signed clearance of a point from the ellipses alone (what
+the committed arcs' bisection reads).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fmpc_shield._jit import kernel
+from fmpc_shield.barriers.ellipse_distance import (
+    MIN_EIGENVALUE_RATIO,
+    NUDGE,
+    dual_bound,
+    ellipse_axes,
+)
+
+__all__ = ["capsule_ring", "ellipse_consts", "point_ellipse", "ring_one"]
+
+Array = NDArray[np.float64]
+
+
+@kernel
+def ellipse_consts(ellipses: Array) -> tuple[Array, int]:
+    """Per ellipse ``1/a_maj^2, 1/a_min^2, a_maj^2, a_min^2, rot (re, im)``; the second output
+    is the first ellipse ``ellipse_axes`` refuses (``-1``: none)."""
+    ne = ellipses.shape[0]
+    consts = np.empty((ne, 6))
+    for j in range(ne):
+        e = ellipses[j]
+        lam_lo, lam_hi, phi = ellipse_axes(e[2], e[3], e[4], e[5])
+        if not (lam_hi > 0.0 and lam_lo > MIN_EIGENVALUE_RATIO * lam_hi):
+            return consts, j
+        consts[j, 0], consts[j, 1] = lam_lo, lam_hi
+        consts[j, 2], consts[j, 3] = 1.0 / lam_lo, 1.0 / lam_hi
+        consts[j, 4], consts[j, 5] = -math.sin(phi), -math.cos(phi)  # the major axis, conjugated
+    return consts, -1
+
+
+@kernel
+def capsule_ring(
+    ox: float, oy: float, R: float, margin: float, ax: float, ay: float, bx: float, by: float,
+    kr: float,
+) -> float:  # fmt: skip
+    """Clearance of the ring ``(O, R)`` from the capsule ``[a, b]``, radius ``kr``: it passes
+    outside, or encloses it."""
+    rx, ry = ox - ax, oy - ay
+    sx, sy = bx - ax, by - ay
+    len2 = sx * sx + sy * sy
+    t = (rx * sx + ry * sy) * (1.0 / len2 if len2 > 0.0 else 0.0)
+    t = min(max(t, 0.0), 1.0)
+    d_seg = math.hypot(rx - t * sx, ry - t * sy)
+    d_far = max(math.hypot(rx, ry), math.hypot(ox - bx, oy - by))
+    return max(d_seg - kr - (R + margin), (R - margin) - kr - d_far)
+
+
+@kernel
+def ring_one(
+    ox: float, oy: float, R: float, margin: float, circles: Array, capsules: Array,
+    ellipses: Array, consts: Array, timed: Array, best: float,
+) -> float:  # fmt: skip
+    """The clearance of the ring ``(O, R)``: the least over the barriers, starting from
+    ``best`` (``inf``; an ellipse that cannot lower it is not solved)."""
+    r_out, r_in = R + margin, R - margin
+    for j in range(circles.shape[0]):
+        d = math.hypot(ox - circles[j, 0], oy - circles[j, 1])
+        best = min(best, abs(d - R) - (circles[j, 2] + margin))
+    for j in range(capsules.shape[0]):
+        c = capsules[j]
+        best = min(best, capsule_ring(ox, oy, R, margin, c[0], c[1], c[2], c[3], c[4]))
+    for j in range(timed.shape[0]):  # flown for ever: the whole envelope
+        c = timed[j]
+        best = min(best, capsule_ring(ox, oy, R, margin, c[0], c[1], c[2], c[3], c[4]))
+    for j in range(ellipses.shape[0]):
+        inv_maj2, inv_min2, a_maj2, a_min2 = consts[j, 0], consts[j, 1], consts[j, 2], consts[j, 3]
+        rot_re, rot_im = consts[j, 4], consts[j, 5]
+        rx, ry = ox - ellipses[j, 0], oy - ellipses[j, 1]
+        keep_in = ellipses[j, 6] > 0.5
+        q0 = abs(rx * rot_re - ry * rot_im)  # q = (O - c) * rot in the ellipse's frame
+        q1 = abs(rx * rot_im + ry * rot_re)
+        rho2 = q0 * q0 * inv_maj2 + q1 * q1 * inv_min2
+        inside = rho2 < 1.0
+        a_maj, a_min = math.sqrt(a_maj2), math.sqrt(a_min2)
+        if keep_in:  # depth bound (1 - rho) a_minor inside, (1 - rho) a_major outside
+            low = (1.0 - math.sqrt(rho2)) * (a_min if inside else a_maj) - r_out
+        else:  # the circumscribed disc
+            low = abs(math.hypot(rx, ry) - R) - (a_maj + margin)
+        if low >= best:  # this ellipse cannot lower the minimum: no solve
+            continue
+        lo0 = -a_min2 * (1.0 - NUDGE)
+        d0 = dual_bound(q0, q1, a_maj, a_min, a_maj2, a_min2, lo0, 1.0)
+        sd = -d0 if inside else d0  # signed distance to the boundary
+        if keep_in:
+            clr = -sd - r_out  # depth of the ring inside the boundary
+        else:
+            lo1 = a_maj2 * (1.0 + NUDGE)
+            d1 = dual_bound(q0, q1, a_maj, a_min, -a_maj2, -a_min2, lo1, -1.0)
+            clr = max(sd - r_out, r_in - d1)  # passes outside, or encloses it
+        best = min(best, clr)
+    return best
+
+
+@kernel
+def point_ellipse(px: float, py: float, e: Array, k: Array) -> float:
+    """A lower bound of the signed clearance (m) of the point ``p`` from one ellipse row ``e``
+    (constants ``k``): its distance outside a keep-out ellipse (negative inside), its depth
+    inside a keep-in one (negative outside); exact once the dual solve converged."""
+    inv_maj2, inv_min2, a_maj2, a_min2 = k[0], k[1], k[2], k[3]
+    rx, ry = px - e[0], py - e[1]
+    q0 = abs(rx * k[4] - ry * k[5])
+    q1 = abs(rx * k[5] + ry * k[4])
+    inside = q0 * q0 * inv_maj2 + q1 * q1 * inv_min2 < 1.0
+    a_maj, a_min = math.sqrt(a_maj2), math.sqrt(a_min2)
+    d0 = dual_bound(q0, q1, a_maj, a_min, a_maj2, a_min2, -a_min2 * (1.0 - NUDGE), 1.0)
+    sd = -d0 if inside else d0
+    return -sd if e[6] > 0.5 else sd
