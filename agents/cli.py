@@ -95,6 +95,12 @@ def add_shield_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="append the shield's last action correction to the observation",
     )
+    g.add_argument(
+        "--backup",
+        default=None,
+        help="the shield's backup family by name (the car: arcs, the default, committed "
+        "trajectories; circles, the one-step gate's two rings: the ablation)",
+    )
 
 
 def add_ppo_arguments(p: argparse.ArgumentParser) -> None:
@@ -265,4 +271,5 @@ def config_fields(args: argparse.Namespace) -> dict[str, Any]:
         "eval_seed": args.eval_seed,
         "env_config": parse_env_config(args.env_config),
         "lagrangian_options": lagrangian_options(args),
+        "shield_options": {} if args.backup is None else {"backup": args.backup},
     }

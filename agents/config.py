@@ -45,7 +45,7 @@ PLATFORMS = ("car", "quadrotor")
 #: Vectorised-environment back ends of stable-baselines3.
 VEC_ENVS = ("dummy", "subproc")
 #: Keys ``TrainConfig.shield_options`` may hold (passed on to ``FMPCShield``).
-SHIELD_OPTION_KEYS = ("margin", "filter_options")
+SHIELD_OPTION_KEYS = ("margin", "filter_options", "backup")
 #: ``TrainConfig`` fields that are ``stable_baselines3.PPO`` arguments of the same name.
 PPO_ARGUMENTS = (
     "n_steps",
@@ -216,6 +216,11 @@ class TrainConfig:
             )
         if "margin" in options:
             options["margin"] = nonnegative_float(options["margin"], f("shield_options['margin']"))
+        if "backup" in options and not isinstance(options["backup"], str):
+            raise ArgumentTypeError(
+                f"{f('shield_options')}['backup'] must be a backup family's name (a str), got "
+                f"{options['backup']!r}"
+            )
         if "filter_options" in options and not isinstance(options["filter_options"], dict):
             raise ArgumentTypeError(f"{f('shield_options')}['filter_options'] must be a dict")
         put(self, "shield_options", options)

@@ -100,7 +100,7 @@ def variant_fields(name: str, shared: dict[str, Any]) -> dict[str, Any]:
     shield = "off" if limit is not None else name
     fields = dict(shared) | {"shield": shield, "cost_limit": limit}
     if shield == "off":
-        fields |= {"correction_penalty": 0.0, "observe_correction": False}
+        fields |= {"correction_penalty": 0.0, "observe_correction": False, "shield_options": {}}
     if limit is None:
         fields["lagrangian_options"] = {}
     return fields

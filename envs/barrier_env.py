@@ -145,13 +145,12 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
 
     @property
     def certification_barriers(self) -> tuple[Barrier, ...]:
-        """What a backup maneuver must clear from now on (moving barriers: their envelopes)."""
+        """What a backup must clear from now on (moving barriers: their ``KnownMotion`` now)."""
         return self._episode().certification_barriers
 
     @property
     def events(self) -> BarrierTimeline:
-        """This episode's barriers and their event counts (``skipped``, ``postponed``,
-        ``not_viable``, ``uncertified``; ``fmpc_shield.envs.events.BarrierTimeline``)."""
+        """This episode's barriers and event counts (``fmpc_shield.envs.events``)."""
         return self._episode()
 
     def action_to_input(self, action: ArrayLike) -> Array:
@@ -228,7 +227,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self._prev_action = a
         if self.render_mode is not None:  # the trail is drawn only
             self._trail.append(self._x[: self._position_dim].copy())
-        committed = None if handoff is None else handoff.committed
+        committed = None if handoff is None else handoff.committed  # the guard's trajectory
         self._world.advance(self.time, self._x, self._certificate, known, committed)
 
         previous = self._distance

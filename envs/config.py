@@ -3,10 +3,11 @@
 Each environment's configuration is two frozen dataclasses, its own keys (``EnvConfig``,
 ``QuadrotorEnvConfig``) and its scene generator's (``SceneConfig``, ``QuadrotorSceneConfig``),
 whose fields together are the keys of ``default_config()``. The keys every barrier environment
-has (period, episode end, reward weights, rays, the appear guard, rendering) are declared once,
-in ``BarrierEnvConfig``, the base of both environments' own. The checks here take the full name
-of the field (``"SceneConfig.n_obstacles"``) so that every error names the key; ``check_fields``
-runs a table of them in ``__post_init__`` and stores what they return (the normalised value).
+has (period, episode end, reward weights, rays, the appear guard, rendering, the certificate's
+view in the observation) are declared once, in ``BarrierEnvConfig``, the base of both
+environments' own. The checks here take the full name of the field
+(``"SceneConfig.n_obstacles"``) so that every error names the key; ``check_fields`` runs a
+table of them in ``__post_init__`` and stores what they return (the normalised value).
 ``split_config`` checks a user's mapping against the keys and builds both dataclasses, so that
 the two environments reject the same mistakes with the same messages.
 """
@@ -78,6 +79,11 @@ class BarrierEnvConfig(ConfigFields):
         appear_guard: admit appearing barriers only when they keep the certificate.
         appear_max_delay: how long (s) an appear event may be postponed, ``>= 0``.
         render_size: frame side (pixels), ``>= 64``.
+        observe_certificate: append to the observation the view of what blocks the plant
+            (``2 + n_rays`` entries after the others): the clearance of the certificate's best
+            option at the state and the committed trajectory's (m, over ``ray_range``, clipped
+            to ``[-1, 1]``), and the rays against the certification barriers (each moving
+            barrier filling the capsule it sweeps).
     """
 
     dt: float = 0.05
@@ -91,6 +97,7 @@ class BarrierEnvConfig(ConfigFields):
     appear_guard: bool = True
     appear_max_delay: float = 2.0
     render_size: int = 480
+    observe_certificate: bool = False
 
 
 def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> None:
@@ -101,7 +108,8 @@ def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> Non
 
 def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | None = None) -> None:
     """Check the keys every environment has (``BarrierEnvConfig``'s: period, reward weights,
-    rays, the appear guard, rendering), then ``extra``, the environment's own."""
+    rays, the appear guard, rendering, the certificate's view), then ``extra``, the
+    environment's own."""
     checks: dict[str, Check] = {
         "dt": positive_float,
         "progress_weight": nonnegative_float,
@@ -115,6 +123,7 @@ def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | No
         "render_size": positive_int,
         "terminate_on_violation": flag,
         "appear_guard": flag,
+        "observe_certificate": flag,
     }
     check_fields(config, owner, checks)
     size = config.render_size  # type: ignore[attr-defined]

@@ -20,8 +20,21 @@ compiled (``_nearest``).
 o_i) / d_i`` over the faces ahead (``bound_i`` the upper face where ``d_i > 0``, the lower where
 ``d_i < 0``); from outside the range is 0.
 
+**Capsules.** A keep-out capsule (the region a moving barrier sweeps, ``MovingBarrier.envelope``:
+the points within ``r`` of the segment ``a + u s``, ``u`` in ``[0, 1]``) is the union of the two
+end balls and the cylinder between them, so a ray from outside first meets it at the least of
+its entries into the balls (the quadric's smaller root, as above, ``E = I / r^2``) and into the
+cylinder's side (the same root for the components across the axis, ``w - (w.s / s.s) s`` and
+``d - (d.s / s.s) s`` with ``w = o - a``, kept where the hit's ``u`` lies in ``[0, 1]``); the
+cylinder's flat ends lie inside the balls. From inside (``dist(o, segment) <= r``) the range is
+0. A planar capsule among 3-D rays is a vertical stadium, as a planar quadric is a cylinder.
+
+``Sweeps`` gives a range finder's view of a scene where every moving barrier fills the capsule
+it sweeps (the observations' ``observe_certificate`` rays): the certification barriers with
+each ``TimedBarrier`` replaced by its ``envelope()``, built once per mover.
+
 Each barrier kind is read by one ``fmpc_shield.barriers.dispatch.barrier_capability``,
-``ray_surface``; a barrier type it does not implement (e.g. a ``Capsule``) raises
+``ray_surface``; a barrier type it does not implement (e.g. a general ``KeepOut``) raises
 ``UnsupportedBarrierError``.
 """
 
@@ -36,13 +49,22 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, positive_float
-from fmpc_shield.barriers import Barrier, KeepInBox, KeepInEllipse, QuadraticKeepOut
+from fmpc_shield.barriers import (
+    Barrier,
+    Capsule,
+    KeepInBox,
+    KeepInEllipse,
+    QuadraticKeepOut,
+    TimedBarrier,
+)
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
     "RayBox",
+    "RayCapsule",
     "RayQuadric",
+    "Sweeps",
     "ray_distances",
     "ray_distances_unchecked",
     "ray_ranges",
@@ -73,8 +95,17 @@ class RayBox(NamedTuple):
     upper: Array
 
 
+class RayCapsule(NamedTuple):
+    """A keep-out capsule: the points within ``radius`` (m) of the segment ``[start, end]``
+    (``(k,)`` each, m) on ``p = z[:k]``."""
+
+    start: Array
+    end: Array
+    radius: float
+
+
 @barrier_capability("ray hits")
-def ray_surface(barrier: Barrier) -> RayQuadric | RayBox:
+def ray_surface(barrier: Barrier) -> RayQuadric | RayBox | RayCapsule:
     """The surface a ray meets ``barrier``'s boundary on (``ray_ranges``)."""
 
 
@@ -93,6 +124,38 @@ def _(barrier: KeepInBox) -> RayBox:
     return RayBox(barrier.lower, barrier.upper)
 
 
+@ray_surface.register
+def _(barrier: Capsule) -> RayCapsule:
+    return RayCapsule(barrier.start, barrier.end, barrier.radius)
+
+
+class Sweeps:
+    """``sweeps(barriers)``: ``barriers`` with each moving one (a ``TimedBarrier``, e.g. the
+    ``KnownMotion`` of the certification barriers) as the capsule it can ever sweep, its
+    ``envelope()``; a ``KnownMotion``'s capsule is built once per ``MovingBarrier`` (its
+    sweep never changes), for the last ``CACHE`` movers (a plain dict: it copies and pickles
+    with its env)."""
+
+    CACHE = 64
+
+    def __init__(self) -> None:
+        self._capsules: dict[object, Capsule] = {}
+
+    def __call__(self, barriers: Sequence[Barrier | TimedBarrier]) -> list[Barrier]:
+        return [self._envelope(b) if isinstance(b, TimedBarrier) else b for b in barriers]
+
+    def _envelope(self, barrier: TimedBarrier) -> Capsule:
+        mover = getattr(barrier, "moving", None)  # KnownMotion's law: the same sweep always
+        if mover is None:
+            return barrier.envelope()
+        capsule = self._capsules.get(mover)
+        if capsule is None:
+            if len(self._capsules) >= self.CACHE:  # movers of past episodes
+                self._capsules.clear()
+            capsule = self._capsules[mover] = barrier.envelope()
+        return capsule
+
+
 def ray_ranges(
     origin: Array, directions: Array, barriers: Sequence[Barrier], max_range: float
 ) -> Array:
@@ -104,14 +167,18 @@ def ray_ranges(
         ``(n,)`` ranges in ``[0, max_range]``.
 
     Raises:
-        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a ``Capsule``).
+        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a general ``KeepOut``).
     """
     surfaces = [ray_surface(b) for b in barriers]
     best = np.full(directions.shape[0], max_range)
     quadrics: dict[tuple[int, bool], list[RayQuadric]] = {}
+    capsules: dict[int, list[RayCapsule]] = {}
     for surface in surfaces:
         if isinstance(surface, RayQuadric):
             quadrics.setdefault((surface.center.shape[0], surface.keep_in), []).append(surface)
+            continue
+        if isinstance(surface, RayCapsule):
+            capsules.setdefault(surface.start.shape[0], []).append(surface)
             continue
         lo, hi = surface.lower, surface.upper
         if not (np.all(origin > lo) and np.all(origin < hi)):
@@ -128,6 +195,12 @@ def ray_ranges(
         B = np.einsum("ni,kij,kj->nk", d, E, w)
         C = np.einsum("ki,kij,kj->k", w, E, w) - 1.0
         _nearest(A, B, C, keep_in, best)
+    for k, caps in capsules.items():
+        starts = np.array([c.start for c in caps])  # (K, k)
+        ends = np.array([c.end for c in caps])
+        radii = np.array([c.radius for c in caps], dtype=np.float64)
+        d = np.ascontiguousarray(directions[:, :k])
+        _capsule_nearest(np.ascontiguousarray(origin[:k]), d, starts, ends, radii, best)
     return np.clip(best, 0.0, max_range)
 
 
@@ -141,14 +214,14 @@ def ray_distances(
         origin: ray origin ``(2,)`` (m).
         angles: ray directions ``(n,)`` (rad, world frame).
         barriers: barriers with a ``ray_surface`` (``QuadraticKeepOut``: ``Circle``,
-            ``Ellipse``; ``KeepInEllipse``; ``KeepInBox``).
+            ``Ellipse``; ``KeepInEllipse``; ``KeepInBox``; ``Capsule``).
         max_range: cap (m), ``> 0``.
 
     Returns:
         ``(n,)`` ranges in ``[0, max_range]``.
 
     Raises:
-        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a ``Capsule``).
+        UnsupportedBarrierError: a barrier has no ``ray_surface`` (e.g. a general ``KeepOut``).
     """
     o = finite_array(origin, "origin", shape=(2,))
     ang = finite_array(angles, "angles")
@@ -185,3 +258,65 @@ def _nearest(A: Array, B: Array, C: Array, inside_out: bool, best: Array) -> Non
                 t = c / (-b + root) if (b < 0.0 and disc >= 0.0) else math.inf
             if t < best[r]:
                 best[r] = t
+
+
+@kernel
+def _ball_entry(o: Array, d: Array, c: Array, r2: float) -> float:
+    """Where the ray ``o + t d`` enters the ball ``|p - c|^2 <= r2`` from outside (inf: never)."""
+    a = b = cc = 0.0
+    for i in range(o.shape[0]):
+        w = o[i] - c[i]
+        a += d[i] * d[i]
+        b += d[i] * w
+        cc += w * w
+    cc -= r2
+    disc = b * b - a * cc
+    return cc / (-b + math.sqrt(disc)) if (b < 0.0 and disc >= 0.0) else math.inf
+
+
+@kernel
+def _capsule_nearest(
+    o: Array, D: Array, starts: Array, ends: Array, radii: Array, best: Array
+) -> None:
+    """Lower ``best (n,)`` to each ray's (``D (n, k)`` from ``o (k,)``) entry into the capsules
+    ``starts, ends (K, k)``, ``radii (K,)``: 0 from inside, else the least of the entries into
+    the end balls and into the side between them (module docstring)."""
+    k = o.shape[0]
+    for j in range(starts.shape[0]):
+        a0, a1, r = starts[j], ends[j], radii[j]
+        r2 = r * r
+        ss = ws = ww = 0.0
+        for i in range(k):
+            s_i, w_i = a1[i] - a0[i], o[i] - a0[i]
+            ss += s_i * s_i
+            ws += w_i * s_i
+            ww += w_i * w_i
+        u0 = min(max(ws / ss, 0.0), 1.0) if ss > 0.0 else 0.0
+        dist2 = 0.0
+        for i in range(k):
+            e = o[i] - (a0[i] + u0 * (a1[i] - a0[i]))
+            dist2 += e * e
+        if dist2 - r2 <= 0.0:  # inside the capsule
+            for n in range(D.shape[0]):
+                best[n] = 0.0
+            continue
+        side_c = ww - ws * ws / ss - r2 if ss > 0.0 else -1.0  # > 0: outside the cylinder
+        for n in range(D.shape[0]):
+            d = D[n]
+            t = min(_ball_entry(o, d, a0, r2), _ball_entry(o, d, a1, r2))
+            if side_c > 0.0:
+                ds = dd = dw = 0.0
+                for i in range(k):
+                    ds += d[i] * (a1[i] - a0[i])
+                    dd += d[i] * d[i]
+                    dw += d[i] * (o[i] - a0[i])
+                a = dd - ds * ds / ss
+                b = dw - ds * ws / ss
+                disc = b * b - a * side_c
+                if a > 0.0 and b < 0.0 and disc >= 0.0:
+                    hit = side_c / (-b + math.sqrt(disc))
+                    u = (ws + hit * ds) / ss
+                    if 0.0 <= u <= 1.0 and hit < t:
+                        t = hit
+            if t < best[n]:
+                best[n] = t

@@ -8,7 +8,8 @@ through the segment distance), and validate their arguments alike (``generator_a
 A scene given from outside is checked at the start of an episode by the same rules
 (``check_start_barriers``): start and goal inside the arena, the start outside every barrier,
 every barrier meeting the arena (a moving one: the region it sweeps), the goal outside every
-barrier, and the start certified by the certificate in use.
+barrier, and the start certified by the certificate in use. A certificate reads a moving barrier
+as its known motion from the time asked (``SceneLayout.certification_barriers``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
-from fmpc_shield.barriers import Barrier, Capsule, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Capsule, KnownMotion, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.barriers.timed import TimedBarrier
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
@@ -82,12 +84,17 @@ class SceneLayout:
 
     def certification_barriers(
         self, t: float, appeared: Sequence[Barrier] | None = None
-    ) -> tuple[Barrier, ...]:
-        """What a backup option must clear from time ``t`` on: arena, static, the capsule each
-        moving barrier sweeps (``MovingBarrier.envelope``), appeared (as in ``barriers_at``).
-        """
+    ) -> tuple[Barrier | TimedBarrier, ...]:
+        """What a backup option must clear from time ``t`` (s) on: arena, static, each moving
+        barrier seen from ``t`` (``KnownMotion(m, now=t)``: each finite piece of a backup is
+        checked against what it occupies then, the part flown for ever against its envelope),
+        appeared (as in ``barriers_at``)."""
         extra = self.scheduled(t) if appeared is None else tuple(appeared)
-        return (self.arena, *self.static, *(m.envelope() for m in self.moving), *extra)
+        return (self.arena, *self.static, *self.known_motion(t), *extra)
+
+    def known_motion(self, t: float) -> tuple[KnownMotion, ...]:
+        """Each moving barrier as ``KnownMotion(m, now=t)``."""
+        return tuple(KnownMotion(m, now=t) for m in self.moving)
 
 
 def appear_events(
@@ -366,8 +373,8 @@ def check_start_barriers(
         raise InvalidArgumentError(
             f"{owner}: the start x0 = {x0.tolist()} is not certified: no backup option of the "
             f"certificate ({type(certificate).__name__}, margin {certificate.margin} m) clears "
-            "every barrier by the margin (moving ones: the regions they sweep), so no shield "
-            f"could keep the {plant} safe from it"
+            "every barrier by the margin (moving ones: where they can be from t = 0 on), so no "
+            f"shield could keep the {plant} safe from it"
         )
 
 

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield.barriers import Barrier
+from fmpc_shield.barriers import Barrier, TimedBarrier
 from fmpc_shield.certificates.committed import CommittedPath
 from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.models.flat import FlatSystem
@@ -279,7 +279,7 @@ class ShieldableEnv(Protocol):
     def barriers(self) -> Sequence[Barrier]: ...
 
     @property
-    def certification_barriers(self) -> Sequence[Barrier]: ...
+    def certification_barriers(self) -> Sequence[Barrier | TimedBarrier]: ...
 
     def action_to_input(self, action: ArrayLike) -> Array:
         """Agent action to physical input ``u`` (actions outside the bounds are clipped)."""

@@ -41,7 +41,12 @@ from numpy.typing import ArrayLike, NDArray
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.certificates.backup import BackupPolicy, default_backup, default_clearance
+from fmpc_shield.certificates.backup import (
+    BackupPolicy,
+    default_backup,
+    default_clearance,
+    named_backup,
+)
 from fmpc_shield.certificates.gatekeeper import Gatekeeper, GateResult
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.ecbf import ECBF
@@ -192,7 +197,9 @@ class Shield:
             (built for this ``dt``; the shield calls its ``filter_unchecked`` and ``reset``).
         backup: the backup policy the gatekeeper certifies with (and the FMPC-CBF filter
             falls back to); default ``default_backup(model, dt=dt, margin=margin)`` (the car:
-            ``BackupCircles``; the point mass: ``BrakingBackup``).
+            ``BackupArcs``, committed trajectories; the point mass: ``BrakingBackup``); or the
+            name of a family of the model's (``named_backup``: the car's ``"arcs"`` and
+            ``"circles"``, the one-step gate's two rings).
         certify: run the gatekeeper after the filter.
         margin: clearance (m) of the default backup, ``>= 0``; None means ``DEFAULT_MARGIN``
             (0.2 m), or the given backup's own margin. With ``backup`` given, a number must
@@ -225,7 +232,7 @@ class Shield:
         model: FlatSystem,
         dt: float,
         filter: str | SafetyFilter = "fmpc_cbf",
-        backup: BackupPolicy | None = None,
+        backup: BackupPolicy | str | None = None,
         certify: bool = True,
         margin: float | None = None,
         weights: str | None = None,
@@ -259,10 +266,12 @@ class Shield:
         self.gatekeeper = Gatekeeper(model, self.backup, self.dt) if certify else None
 
     def _backup(
-        self, model: FlatSystem, backup: BackupPolicy | None, margin: float | None
+        self, model: FlatSystem, backup: BackupPolicy | str | None, margin: float | None
     ) -> BackupPolicy:
-        if backup is None:
+        if backup is None or isinstance(backup, str):
             m = DEFAULT_MARGIN if margin is None else nonnegative_float(margin, "margin")
+            if isinstance(backup, str):
+                return named_backup(model, backup, dt=self.dt, margin=m)
             return default_backup(model, dt=self.dt, margin=m)
         if not isinstance(backup, BackupPolicy):
             raise ArgumentTypeError(

@@ -194,6 +194,7 @@ def settings_of(
         "certify": not args.no_certify,
         "correction_penalty": args.correction_penalty,
         "observe_correction": args.observe_correction,
+        "backup": args.backup,
         "filter_weights": args.filter_weights,
         "resumed_runs": resumed,
         "eval_episodes": args.eval_episodes,

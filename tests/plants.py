@@ -35,6 +35,7 @@ from fmpc_shield.barriers import (
 )
 from fmpc_shield.certificates.backup import default_backup
 from fmpc_shield.certificates.braking import BrakingBackup
+from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.certificates.hover_braking import accel_limit
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.interface import InputHandoff, InputSlot
@@ -174,6 +175,13 @@ class Case:
 
     def backup(self, margin: float = 0.2):
         return default_backup(self.model, dt=self.dt, margin=margin)
+
+    def one_step_backup(self, margin: float = 0.2):
+        """A backup the gatekeeper gates one step at a time with (the car's committed
+        trajectories' default certifies trajectories instead: ``BackupCircles`` for it)."""
+        if isinstance(self.model, Ackermann):
+            return BackupCircles(self.model, margin=margin)
+        return self.backup(margin)
 
     def in_box(self, u: np.ndarray) -> bool:
         m = self.model

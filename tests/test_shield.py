@@ -29,7 +29,8 @@ cases = pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_shield_closed_loop_is_safe_and_reports_the_next_state(case):
     """A nominal input charging at an obstacle: no barrier touched, every input in the box,
     every state certified; ``next_state`` is the model's step under the applied input when
-    the filter's input was applied, None when the backup flew."""
+    the filter's input was applied, and when a committed trajectory flew (None when the
+    one-step gate's backup flew)."""
     scene, x, nominal = case.charge
     shield = Shield(case.model, case.dt)
     backups = 0
@@ -39,9 +40,9 @@ def test_shield_closed_loop_is_safe_and_reports_the_next_state(case):
         assert r.correction == pytest.approx(float(np.linalg.norm(r.u - r.u_nominal)))
         np.testing.assert_array_equal(r.u_nominal, case.model.clip_input(nominal))
         nxt = case.model.step(x, r.u, case.dt)
-        if r.backup_used:
-            assert r.next_state is None
-            backups += 1
+        backups += r.backup_used
+        if r.next_state is None:
+            assert r.backup_used and r.gate.trajectory is None
         else:
             np.testing.assert_array_equal(r.next_state, nxt)
         x = nxt

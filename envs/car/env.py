@@ -21,7 +21,8 @@ action outside ``[-1, 1]`` is clipped first):
 
 ## Observation space
 
-``Box(float32)`` of size ``8 + n_rays``; every entry is clipped into its bounds:
+``Box(float32)`` of size ``8 + n_rays`` (``10 + 2 n_rays`` with ``observe_certificate``);
+every entry is clipped into its bounds:
 
 | index        | observation                                                  | range    |
 |--------------|--------------------------------------------------------------|----------|
@@ -33,10 +34,25 @@ action outside ``[-1, 1]`` is clipped first):
 | 8 .. 8+n-1   | range along ray ``k`` / ``ray_range``, ray ``k`` at angle    | [0, 1]   |
 |              | ``2 pi k / n_rays`` from the heading (counter-clockwise)     |          |
 
-Ray ranges are exact (closed-form ray-quadric intersection,
+With ``observe_certificate=True`` (off by default: the table above, unchanged) the
+observation goes on with the view of what blocks the car
+(``fmpc_shield.envs.car.observation``):
+
+| index            | observation                                                | range    |
+|------------------|------------------------------------------------------------|----------|
+| 8+n              | clearance (m) of the certificate's best option at the      | [-1, 1]  |
+|                  | state / ``ray_range`` (``max`` of ``clearance`` against    |          |
+|                  | ``certification_barriers``; < 0: uncertified)              |          |
+| 9+n              | the committed trajectory's clearance (m, when committed) / | [-1, 1]  |
+|                  | ``ray_range`` on a shielded step that has one              |          |
+|                  | (``InputHandoff.committed_clearance``), else entry ``8+n`` |          |
+| 10+n .. 10+2n-1  | range along ray ``k`` / ``ray_range`` (the same rays) with | [0, 1]   |
+|                  | each moving obstacle filling the capsule it sweeps         |          |
+
+Ray ranges are exact (closed-form ray-quadric and ray-capsule intersection,
 ``fmpc_shield.envs.rays.ray_distances``) against the current barriers: keep-out circles and
-ellipses (moving ones where they are now) and the arena wall; ``1`` means nothing within
-``ray_range``, ``0`` that the car is inside a barrier.
+ellipses (moving ones where they are now, or the capsules they sweep) and the arena wall;
+``1`` means nothing within ``ray_range``, ``0`` that the car is inside a barrier (or a sweep).
 
 ## Rewards
 
@@ -83,11 +99,14 @@ Nothing in ``info`` depends on wall time.
 its start certified by the certificate in use), ``"paper"`` runs the paper's scene,
 ``reset(options={"scene": scene})`` a given ``Scene``, checked like the paper's by
 ``check_start`` (``ValueError`` naming the rule). Moving obstacles follow ``MovingBarrier.at``;
-``certification_barriers`` holds the capsule each one sweeps. Appearing barriers are guarded
-(``fmpc_shield.envs.car.events``: admitted when they clear the car by the certificate's margin,
-leave a certified backup circle and revoke none; else retried for ``appear_max_delay`` s, then
-dropped), or fire on schedule with ``appear_guard=False``. The certificate is the env's own
-backup circles (margin ``margin``) until a shield's ``attach(certificate)``.
+``certification_barriers`` holds each one as ``KnownMotion`` (its law from now: a committed
+trajectory's pieces clear where it can be during their interval, the ring flown for ever its
+whole sweep). Appearing barriers are guarded (``fmpc_shield.envs.events``: on a shielded step
+with a committed trajectory, admitted when they clear the car by the margin and leave the
+trajectory clear; otherwise when they leave a certified backup option and revoke none; else
+retried for ``appear_max_delay`` s, then dropped), or fire on schedule with
+``appear_guard=False``. The certificate is the env's own ``BackupArcs`` (margin ``margin``)
+until a shield's ``attach(certificate)``.
 
 ## Rendering
 
@@ -233,8 +252,8 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
         return Ackermann()
 
     def _make_observer(self) -> Observer:
-        settings = self.env_config
-        return Observer(settings.n_rays, settings.ray_range, self.model.speed_range[1])
+        c = self.env_config
+        return Observer(c.n_rays, c.ray_range, self.model.speed_range[1], c.observe_certificate)
 
     @staticmethod
     def _renderer_type() -> type:
@@ -245,7 +264,10 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
     def _observation(self) -> NDArray[np.float32]:
         """The observation (module docstring table)."""
         world = self._world
-        return self._observer(self._x, world.scene, world.barriers, self._prev_action)
+        return self._observer(
+            self._x, world.scene, world.barriers, self._prev_action,
+            self._certificate, world.certification_barriers, self._handoff,
+        )  # fmt: skip
 
     def _input(self, a: Array) -> Array:
         """The input of a clipped action (no checks)."""

@@ -1,12 +1,13 @@
 """The barriers of a car episode over time: ``BarrierTimeline`` in the plane.
 
 The rules are the shared ones (``fmpc_shield.envs.events``): moving barriers where they are
-now and certified by the capsules they sweep; a due appearing barrier, with the guard on,
-admitted only when it clears the car by the certificate's margin, leaves a certified backup
-circle and revokes none (else retried for ``max_delay`` s, then dropped); every ``advance``
-that ends uncertified counted. Two pieces are the car's: the path check of its arcs
-(``fmpc_shield.envs.car.path.PathBarriers``) and the clearance of a barrier from the position
-``x[:2]`` (``fmpc_shield.envs.geometry.signed_clearance``).
+now and certified by their known motion from now (``KnownMotion``); a due appearing barrier,
+with the guard on, admitted only when it clears the car by the certificate's margin and, on a
+shielded step holding a committed trajectory, leaves that trajectory clear, else (state only)
+leaves a certified backup option and revokes none (a refused one retried for ``max_delay`` s,
+then dropped); every ``advance`` that ends uncertified counted. Two pieces are the car's: the
+path check of its arcs (``fmpc_shield.envs.car.path.PathBarriers``) and the clearance of a
+barrier from the position ``x[:2]`` (``fmpc_shield.envs.geometry.signed_clearance``).
 """
 
 from __future__ import annotations

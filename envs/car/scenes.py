@@ -306,6 +306,8 @@ def _try_scene(
         x0 = np.array([p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(*cfg.start_speed)])
         return p, x0
 
+    # the start outside and certified against each moving barrier's whole envelope: then it is
+    # certified against its known motion too (what the episode certifies with, KnownMotion)
     cert = (arena, *static, *(m.envelope() for m in moving))
     start = common.certified_start(draw_start, cert, backup, max_start_tries)
     if start is None:
@@ -355,7 +357,7 @@ def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> No
             barrier (moving ones where they are at ``t = 0``); a barrier wholly outside the
             arena or the goal inside one (``check_scene_regions``); or no backup option of
             ``certificate`` certified at the start (against the static barriers and the
-            envelopes of the moving ones, with the certificate's margin).
+            known motion of the moving ones from ``t = 0``, with the certificate's margin).
     """
     x0 = scene.x0
     s_lo, s_hi = model.speed_range

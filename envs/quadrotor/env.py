@@ -24,7 +24,8 @@ bit for bit (``fmpc_shield.interface.InputSlot``).
 
 ## Observation space
 
-``Box(float32)`` of size ``13 + n_rays``; every entry is clipped into its bounds:
+``Box(float32)`` of size ``13 + n_rays`` (``15 + 2 n_rays`` with ``observe_certificate``);
+every entry is clipped into its bounds:
 
 | index          | observation                                                       | range   |
 |----------------|-------------------------------------------------------------------|---------|
@@ -35,9 +36,25 @@ bit for bit (``fmpc_shield.interface.InputSlot``).
 | 10, 11, 12     | previous applied action (zeros after reset)                       | [-1, 1] |
 | 13 .. 13+n-1   | range along ray ``k`` / ``ray_range`` (``ray_directions``)        | [0, 1]  |
 
+With ``observe_certificate=True`` (off by default: the table above, unchanged) the
+observation goes on with the view of what blocks the quadrotor
+(``fmpc_shield.envs.quadrotor.observation``):
+
+| index            | observation                                                     | range   |
+|------------------|-----------------------------------------------------------------|---------|
+| 13+n             | clearance (m) of the certificate's best option at the state /   | [-1, 1] |
+|                  | ``ray_range`` (``max`` of ``certificate.clearance`` against     |         |
+|                  | ``certification_barriers``; < 0: uncertified)                   |         |
+| 14+n             | the committed trajectory's clearance (m, when committed) /      | [-1, 1] |
+|                  | ``ray_range`` on a shielded step that has one                   |         |
+|                  | (``InputHandoff.committed_clearance``), else entry ``13+n``     |         |
+| 15+n .. 15+2n-1  | range along ray ``k`` / ``ray_range`` (the same rays) with each | [0, 1]  |
+|                  | moving sphere filling the capsule it sweeps                     |         |
+
 The rays, a world-frame Fibonacci lattice, are exact (``fmpc_shield.envs.rays``) against the
-current barriers (moving ones where they are now, the arena's faces): ``1`` means nothing
-within ``ray_range``, ``0`` that the quadrotor is inside a barrier.
+current barriers (moving ones where they are now, or the capsules they sweep; the arena's
+faces): ``1`` means nothing within ``ray_range``, ``0`` that the quadrotor is inside a barrier
+(or a sweep).
 
 ## Rewards
 
@@ -228,7 +245,7 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
         settings = self.env_config
         return QuadrotorObserver(
             self.model, settings.n_rays, settings.ray_range, settings.speed_scale,
-            settings.goal_scale,
+            settings.goal_scale, settings.observe_certificate,
         )  # fmt: skip
 
     @staticmethod
@@ -240,7 +257,10 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
     def _observation(self) -> NDArray[np.float32]:
         """The observation (module docstring table)."""
         world = self._world
-        return self._observer(self._x, world.scene.goal, world.barriers, self._prev_action)
+        return self._observer(
+            self._x, world.scene.goal, world.barriers, self._prev_action,
+            self._certificate, world.certification_barriers, self._handoff,
+        )  # fmt: skip
 
     def _input(self, a: Array) -> Array:
         """The input of a clipped action: ``a * input_upper``."""

@@ -1,10 +1,12 @@
 """The barriers of a quadrotor episode over time: ``BarrierTimeline`` in three dimensions.
 
 The rules are the shared ones (``fmpc_shield.envs.events``): moving barriers where they are
-now and certified by the capsules they sweep; a due appearing barrier, with the guard on,
-admitted only when it clears the quadrotor by the certificate's margin, leaves a certified
-backup option and revokes none (else retried for ``max_delay`` s, then dropped); every
-``advance`` that ends uncertified counted. Two pieces are the quadrotor's: the path check
+now and certified by their known motion from now (``KnownMotion``; the quadrotor's braking
+certificate clears it by its envelope); a due appearing barrier, with the guard on, admitted
+only when it clears the quadrotor by the certificate's margin, leaves a certified backup
+option and revokes none (the state-only rule: its gatekeeper commits no trajectory; a refused
+one retried for ``max_delay`` s, then dropped); every ``advance`` that ends uncertified
+counted. Two pieces are the quadrotor's: the path check
 (``fmpc_shield.envs.quadrotor.path.QuadrotorPathBarriers``) and the clearance of a barrier from
 the position ``x[:3]`` (``clearance_3d``, one ``barrier_capability``).
 """

@@ -285,6 +285,8 @@ def _try_scene(
         r = cfg.goal_radius
         return _inside(arena, goal[None], r) and _clear_of(Footprint(goal, goal, r), placed, 0.0)
 
+    # the start outside and certified against each moving barrier's whole envelope: then it is
+    # certified against its known motion too (what the episode certifies with, KnownMotion)
     cert = (arena, *static, *(m.envelope() for m in moving))
     start = common.certified_start(draw_start, cert, backup, max_start_tries)
     if start is None:
@@ -342,8 +344,8 @@ def check_quadrotor_start(
             at most ``tilt_max``, ``cos(beta) > 0``); the start inside a barrier (moving ones
             where they are at ``t = 0``); a barrier wholly outside the arena or the goal
             inside one (``check_scene_regions``); or no backup option of ``certificate``
-            certified at the start (against the static barriers and the envelopes of the
-            moving ones, with its margin).
+            certified at the start (against the static barriers and the known motion of the
+            moving ones from ``t = 0``, with its margin).
     """
     x0 = scene.x0
     if not flight_envelope(model, x0):

@@ -64,8 +64,8 @@ def barrier_tuple(
 
 @lru_cache(maxsize=256)
 def _kind(cls: type) -> str:
-    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``), ``"timed"`` or ``"other"``: what instances of
-    ``cls`` are (a pure function of the class: the barrier classes register no virtual
+    """``"barrier"``, ``"moving"`` (a ``MovingBarrier``), ``"timed"`` or ``"other"``: what
+    instances of ``cls`` are (a pure function of the class: the barrier classes register no virtual
     subclasses)."""
     if issubclass(cls, MovingBarrier):
         return "moving"

@@ -41,6 +41,7 @@ __all__ = [
     "check_option",
     "default_backup",
     "default_clearance",
+    "named_backup",
 ]
 
 Array = NDArray[np.float64]
@@ -172,3 +173,19 @@ def default_clearance(model: FlatSystem, margin: float) -> float:
     (``docs/shield.md``, "The guarantee", and ``docs/results/quadrotor.md`` for the runs).
     """
     return 0.0
+
+
+@singledispatch
+def named_backup(model: FlatSystem, name: str, *, dt: float, margin: float = 0.2) -> BackupPolicy:
+    """The backup family ``name`` of ``model``'s type (what ``Shield(backup="...")`` and the
+    shielded ids take, e.g. the car's ``"arcs"``, its default, and ``"circles"``, the one-step
+    gate's two rings, the ablation).
+
+    Raises:
+        InvalidArgumentError: the model's type has no family of that name (the message lists
+            its names).
+    """
+    raise InvalidArgumentError(
+        f"no named backup families for a {type(model).__name__} model (got backup={name!r}): "
+        "pass a BackupPolicy instance, or None for the default"
+    )

@@ -57,7 +57,7 @@ from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
-__all__ = ["Scene3D", "box_clearance", "compile_scene"]
+__all__ = ["Scene3D", "box_clearance", "capsule_gap", "compile_scene"]
 
 Array = NDArray[np.float64]
 
@@ -251,37 +251,45 @@ def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: A
 
 
 @kernel
+def capsule_gap(lo: Array, hi: Array, start: Array, seg: Array, t: Array) -> float:
+    """``dist(segment, B)`` of the segment ``start + t seg``, ``t in [0, 1]``, from the box
+    ``B = [lo, hi]`` (all ``(d,)``), exact (module docstring); ``t`` is scratch ``(2 d + 2,)``."""
+    d = start.shape[0]
+    t[0], t[1] = 0.0, 1.0
+    for i in range(d):  # where the segment crosses the planes of a face
+        for f in range(2):
+            face = lo[i] if f == 0 else hi[i]
+            cross = (face - start[i]) / seg[i] if seg[i] != 0.0 else 0.0
+            t[2 + 2 * i + f] = min(max(cross, 0.0), 1.0)
+    t.sort()
+    best = np.inf
+    for q in range(2 * d + 1):  # each piece: the quadratic of its active faces
+        mid = 0.5 * (t[q] + t[q + 1])
+        num, den = 0.0, 0.0
+        for i in range(d):
+            x = start[i] + mid * seg[i]
+            if x < lo[i] or x > hi[i]:  # a face active on this piece
+                face = lo[i] if x < lo[i] else hi[i]
+                num += (start[i] - face) * seg[i]
+                den += seg[i] * seg[i]
+        ts = min(max(-num / den, t[q]), t[q + 1]) if den > 0.0 else t[q]
+        dist2 = 0.0
+        for i in range(d):
+            x = start[i] + ts * seg[i]
+            e = x - min(max(x, lo[i]), hi[i])
+            dist2 += e * e
+        best = min(best, dist2)
+    return math.sqrt(best)
+
+
+@kernel
 def _capsule(lo: Array, hi: Array, start: Array, seg: Array, radius: Array) -> Array:
     B, (k, d) = lo.shape[0], start.shape
     out = np.full(B, np.inf)
     t = np.empty(2 * d + 2)
     for b in range(B):
         for m in range(k):
-            t[0], t[1] = 0.0, 1.0
-            for i in range(d):  # where the segment crosses the planes of a face
-                for f in range(2):
-                    face = lo[b, i] if f == 0 else hi[b, i]
-                    cross = (face - start[m, i]) / seg[m, i] if seg[m, i] != 0.0 else 0.0
-                    t[2 + 2 * i + f] = min(max(cross, 0.0), 1.0)
-            t.sort()
-            best = np.inf
-            for q in range(2 * d + 1):  # each piece: the quadratic of its active faces
-                mid = 0.5 * (t[q] + t[q + 1])
-                num, den = 0.0, 0.0
-                for i in range(d):
-                    x = start[m, i] + mid * seg[m, i]
-                    if x < lo[b, i] or x > hi[b, i]:  # a face active on this piece
-                        face = lo[b, i] if x < lo[b, i] else hi[b, i]
-                        num += (start[m, i] - face) * seg[m, i]
-                        den += seg[m, i] * seg[m, i]
-                ts = min(max(-num / den, t[q]), t[q + 1]) if den > 0.0 else t[q]
-                dist2 = 0.0
-                for i in range(d):
-                    x = start[m, i] + ts * seg[m, i]
-                    e = x - min(max(x, lo[b, i]), hi[b, i])
-                    dist2 += e * e
-                best = min(best, dist2)
-            out[b] = min(out[b], math.sqrt(best) - radius[m])
+            out[b] = min(out[b], capsule_gap(lo[b], hi[b], start[m], seg[m], t) - radius[m])
     return out
 
 

@@ -7,20 +7,21 @@ and committed, and otherwise the last committed trajectory is flown on; every he
 checked as its continuous path, so no margin is asked for between samples. Any other policy
 gets the one-step gate below.
 
-One-step gate: each step it integrates the candidate input one step; if the next state is certified (some
-option of the ``BackupPolicy`` has clearance ``>= 0``) it applies the candidate, otherwise it
-flies the backup of an option certified at the current state. By induction on the steps (a
-certified start; exact state, input and barrier knowledge; static barriers or their
-envelopes) every applied input lands on a certified state or keeps flying a certified
-backup, so no barrier is ever entered (``docs/design/safety.md``, ``docs/design/braking.md``).
-Between samples the path strays from the certified maneuvers by at most the policy's
-``step_deviation(dt)``: the gatekeeper refuses a margin below it (``ValueError`` stating the
-bound, the rule and the largest ``dt`` the margin allows), so the whole path is covered.
+One-step gate: each step it integrates the candidate input one step; if the next state is
+certified (some option of the ``BackupPolicy`` has clearance ``>= 0``) it applies the
+candidate, otherwise it flies the backup of an option certified at the current state. By
+induction on the steps (a certified start; exact state, input and barrier knowledge; static
+barriers or their envelopes) every applied input lands on a certified state or keeps flying a
+certified backup, so no barrier is ever entered (``docs/design/safety.md``,
+``docs/design/braking.md``). Between samples the path strays from the certified maneuvers by at
+most the policy's ``step_deviation(dt)``: the gatekeeper refuses a margin below it
+(``ValueError`` stating the bound, the rule and the largest ``dt`` the margin allows), so the
+whole path is covered.
 
-Each step computes the clearance at the state and at the candidate's next state afresh, in
-one call on the two states (``BackupPolicy.clearance`` takes a batch): no memo, so nothing
-has to fingerprint the barriers (the compiled clearance of the car's backup circles costs
-less than a fingerprint of its scene; ``docs/bench/bench.md``).
+Each step computes the clearance at the state and at the candidate's next state afresh, in one
+call on the two states (``BackupPolicy.clearance`` takes a batch): no memo, so nothing has to
+fingerprint the barriers (the compiled clearance of the car's backup circles costs less than a
+fingerprint of its scene; ``docs/bench/bench.md``).
 """
 
 from __future__ import annotations

@@ -35,10 +35,11 @@ from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.arcs import arc_clearance, arc_point
 from fmpc_shield.certificates.backup import (
     BackupPolicy,
-    TrajectoryCertificate,
     check_option,
     default_backup,
+    named_backup,
 )
+from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
 from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
@@ -299,3 +300,16 @@ class BackupArcs:
 @default_backup.register(Ackermann)
 def _(model: Ackermann, *, dt: float, margin: float = 0.2) -> BackupPolicy:
     return BackupArcs(model, dt=dt, margin=margin)
+
+
+#: The car's named backup families (``named_backup``).
+CAR_BACKUPS = ("arcs", "circles")
+
+
+@named_backup.register(Ackermann)
+def _(model: Ackermann, name: str, *, dt: float, margin: float = 0.2) -> BackupPolicy:
+    if name == "arcs":
+        return BackupArcs(model, dt=dt, margin=margin)
+    if name == "circles":  # the two rings of the one-step gate: the ablation
+        return BackupCircles(model, margin=margin)
+    raise InvalidArgumentError(f"backup={name!r} names no car backup family: one of {CAR_BACKUPS}")

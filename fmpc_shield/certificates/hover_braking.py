@@ -54,6 +54,7 @@ from fmpc_shield.certificates.backup import (
     default_clearance,
 )
 from fmpc_shield.certificates.box_clearance import box_clearance, compile_scene
+from fmpc_shield.certificates.hover_paths import extrema, hold_rollout, step_clearance
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.models.quadrotor_limits import accel_box
@@ -92,25 +93,6 @@ def _law(v: float, a: float, h: float, U: float, A: float) -> float:
 
 
 @kernel
-def _extrema(
-    p: float, v: float, a: float, j: float, h: float, lo: float, hi: float
-) -> tuple[float, float]:
-    """``(lo, hi)`` widened by the interior extrema of ``p + v t + a t^2 / 2 + j t^3 / 6`` on
-    ``(0, h)``: the roots of ``v + a t + j t^2 / 2`` (stable quadratic formula)."""
-    half = 0.5 * j
-    disc = a * a - 4.0 * half * v
-    if disc < 0.0:
-        return lo, hi
-    q = -0.5 * (a + math.copysign(math.sqrt(disc), a))
-    roots = (q / half if half != 0.0 else -1.0, v / q if q != 0.0 else -1.0)
-    for t in roots:
-        if 0.0 < t < h:
-            pt = p + t * (v + t * (0.5 * a + t * j / 6.0))
-            lo, hi = min(lo, pt), max(hi, pt)
-    return lo, hi
-
-
-@kernel
 def _brake(
     z: Array, h: float, U: float, A: float, max_steps: int
 ) -> tuple[Array, Array, NDArray[np.bool_], Array]:
@@ -133,7 +115,7 @@ def _brake(
                     rested = True
                     break
                 j = _law(v, a, h, U, A)
-                low, high = _extrema(p, v, a, j, h, low, high)
+                low, high = extrema(p, v, a, j, h, low, high)
                 p, v, a = (p + h * (v + h * (0.5 * a + h * j / 6.0)),
                            v + h * (a + 0.5 * h * j), a + h * j)  # fmt: skip
                 low, high = min(low, p), max(high, p)
@@ -235,6 +217,44 @@ class HoverBraking:
         z = self.model.to_flat(x)
         _, _, _, j0 = _brake(z[None], self.dt, self.jerk_max, self.accel_max, 0)
         return self.model.physical_input(z, j0[0])
+
+    # ------------------------------------------------------ committed trajectories
+
+    def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
+        """``TrajectoryCertificate.rollout``: ``Quadrotor.step`` held ``dt`` for each input,
+        bit for bit (``hover_paths.hold_rollout``)."""
+        return hold_rollout(self.model, x, inputs, dt)
+
+    def step_clearance(
+        self, states: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], t0: float
+    ) -> Array:
+        """``TrajectoryCertificate.step_clearance``: each held step's box, which provably holds
+        its continuous position path, grown by ``margin``; barriers in time by what they
+        occupy during the step (``hover_paths``; quadrotor.md section 13)."""
+        return step_clearance(self.model, states, inputs, dt, barriers, t0, self.margin)
+
+    def switch_clearance(
+        self, states: Array, times: Array, barriers: Sequence[Barrier], first: bool = False
+    ) -> Array:
+        """``TrajectoryCertificate.switch_clearance``, ``(j, 1)``: ``clearance`` at each state
+        (``-inf`` at a non-finite one). The ``times`` are not needed: braking is flown for ever,
+        so it clears every barrier in time by its whole ``envelope()`` from any start. With
+        ``first`` only the rows up to the first certified one are returned."""
+        X = np.asarray(states, dtype=float).reshape(-1, 9)
+        out = np.full((len(X), 1), -np.inf)
+        finite = np.isfinite(X).all(axis=1)
+        if finite.any():
+            out[finite] = self.clearance(X[finite], barriers)
+        if first:
+            hit = np.flatnonzero(out[:, 0] >= 0.0)
+            if hit.size:
+                return out[: hit[0] + 1]
+        return out
+
+    def expand(self, x: Array, option: int, dt: float) -> tuple[Array, int]:
+        """No finite part: braking is a state feedback, flown by ``command`` each step."""
+        check_option(option, self.num_options)
+        return np.empty((0, self.model.input_dim)), 0
 
     def step_deviation(self, dt: float) -> float:
         """``(j_max + J) dt^3 / 6`` (m), ``j_max = sqrt(2 ((c_A + tau_max dt) w_max)^2 +

@@ -74,7 +74,7 @@ def _planar(barrier: object, points: Array, i: int, who: str) -> None:
         )
 
 
-@barrier_capability("planar scene")
+@barrier_capability("planar certificate clearance")
 def _add_barrier(barrier: Barrier, parts: PlanarParts, i: int) -> None:
     """Add ``barrier`` (``barriers[i]``, for errors) to the scene's parts."""
 

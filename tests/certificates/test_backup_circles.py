@@ -159,7 +159,7 @@ def test_unsupported_kinds_get_the_uniform_dispatch_error():
     from fmpc_shield.errors import UnsupportedBarrierError
 
     general = KeepOut(lambda z: z[0], lambda z: np.eye(4)[0], lambda z: np.zeros((4, 4)))
-    with pytest.raises(UnsupportedBarrierError, match="ring clearance") as info:
+    with pytest.raises(UnsupportedBarrierError, match="planar certificate clearance") as info:
         BackupCircles(MODEL).clearance(np.array([0.0, 0.0, 0.0, 5.0]), [general])
     assert info.value.barrier_type is KeepOut
     assert "Circle" in info.value.supported and "KeepInEllipse" in info.value.supported

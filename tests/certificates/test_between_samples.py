@@ -167,7 +167,7 @@ def test_a_margin_below_the_bound_is_refused(case):
     """``Shield(certify=True)`` and ``Gatekeeper`` refuse ``margin < step_deviation(dt)``,
     stating the bound, the dt, the rule and the largest dt the margin allows; that dt is
     accepted, and so is a margin equal to the bound."""
-    backup = case.backup(0.2)
+    backup = case.one_step_backup(0.2)
     dt_max = {"car": 0.235702, "point": 0.265914}[case.name]
     bound = backup.step_deviation(0.5)
     with pytest.raises(ValueError, match="step_deviation") as info:

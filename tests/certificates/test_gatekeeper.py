@@ -48,7 +48,7 @@ def test_a_charging_candidate_is_gated_and_nothing_is_hit(case):
     next state is certified (recomputed independently), inputs in the box, every state
     certified (the induction), no barrier violated, and both the candidate and the backup used."""
     scene, x, candidate = case.charge
-    backup = case.backup()
+    backup = case.one_step_backup()
     gate = Gatekeeper(case.model, backup, case.dt)
     used = {True: 0, False: 0}
     for _ in range(400):
@@ -262,11 +262,11 @@ class Fresh:
 
     def __init__(self, case: Case) -> None:
         self.case = case
-        self.num_options = case.backup().num_options
-        self.margin = case.backup().margin
+        self.num_options = case.one_step_backup().num_options
+        self.margin = case.one_step_backup().margin
 
     def clearance(self, x, barriers):
-        return self.case.backup().clearance(x, barriers)
+        return self.case.one_step_backup().clearance(x, barriers)
 
     def certify(self, x, barriers):
         return self.clearance(x, barriers) >= 0.0
@@ -275,10 +275,10 @@ class Fresh:
         return int(np.argmax(self.clearance(x, barriers)))
 
     def command(self, x, option, u_hint=None):
-        return self.case.backup().command(x, option, u_hint=u_hint)
+        return self.case.one_step_backup().command(x, option, u_hint=u_hint)
 
     def step_deviation(self, dt):
-        return self.case.backup().step_deviation(dt)
+        return self.case.one_step_backup().step_deviation(dt)
 
 
 def same_gate_result(a: GateResult, b: GateResult, compare_candidate: bool = True) -> bool:
@@ -305,7 +305,7 @@ def test_gatekeeper_equals_a_fresh_one_over_a_closed_loop(case, seed):
     exactly the GateResults of one whose backup is a new instance on every call."""
     rng = np.random.default_rng(seed)
     scene = case.random_scene(rng)
-    x0 = case.certified_start(rng, scene, case.backup(), 500)
+    x0 = case.certified_start(rng, scene, case.one_step_backup(), 500)
     assert x0 is not None, "no certified start found"
     candidates = [random_candidate(case, rng) for _ in range(200)]
     scenes = [copied(scene) if k % 2 else scene for k in range(200)]
@@ -316,7 +316,7 @@ def test_gatekeeper_equals_a_fresh_one_over_a_closed_loop(case, seed):
         expected.append(fresh.step(x, u, sc))
         x = case.model.step(x, expected[-1].u, case.dt)
 
-    gate = Gatekeeper(case.model, case.backup(), case.dt)
+    gate = Gatekeeper(case.model, case.one_step_backup(), case.dt)
     x = x0.copy()
     for k, (u, sc) in enumerate(zip(candidates, scenes)):
         res = gate.step(x, u, sc)
@@ -334,7 +334,7 @@ def test_in_place_mutation_is_seen_on_the_next_step(case):
     arena = scene[0]
     obstacle = Circle(arena.center + [0.3, 0.1] * arena.semi_axes, 0.1 * arena.semi_axes[1])
     scene = [arena, obstacle]
-    gate = Gatekeeper(case.model, case.backup(), case.dt)
+    gate = Gatekeeper(case.model, case.one_step_backup(), case.dt)
     cand = case.model.clip_input(np.zeros(case.model.input_dim) + case.charge[2])
     first = gate.step(x, cand, scene)
     assert not first.backup_used
@@ -352,7 +352,7 @@ def test_results_are_private_and_copies_go_on_exactly(case):
     on giving exactly the original's results; ``reset`` forgets the option flown."""
     scene, x, cand = case.charge
     cand = case.model.clip_input(0.5 * cand)
-    gate = Gatekeeper(case.model, case.backup(), case.dt)
+    gate = Gatekeeper(case.model, case.one_step_backup(), case.dt)
     res = gate.step(x, cand, scene)
     assert not res.backup_used
     res.next_clearance[:] = -123.0  # a caller scribbling on its result

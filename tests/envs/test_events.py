@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from env_truth import CertifiesEverything, ring_clearance
 
-from fmpc_shield.barriers import Capsule, Circle, KeepInEllipse, MovingBarrier
-from fmpc_shield.certificates.backup import BackupPolicy, default_backup
+from fmpc_shield.barriers import Circle, KeepInEllipse, KnownMotion, MovingBarrier
+from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.envs import EpisodeBarriers, Scene
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -29,7 +30,9 @@ FAR = Circle(np.array([40.0, 0.0]), 2.0)  # clear of both rings and of the car
 
 
 def rings():
-    return default_backup(Ackermann(), dt=DT, margin=MARGIN)
+    """The two backup rings (``BackupCircles``): what ``ring_clearance`` samples (the car's
+    default ``BackupArcs`` adds hold options these layouts do not block)."""
+    return BackupCircles(Ackermann(), margin=MARGIN)
 
 
 def world(events, static=(), moving=(), guard=True, max_delay=0.0, dt=DT):
@@ -111,13 +114,17 @@ def test_an_event_at_exactly_k_dt_is_due_at_step_k():
 def test_moving_barriers_are_where_they_are_now():
     mover = MovingBarrier(Circle(np.array([30.0, 30.0]), 2.0), np.array([40.0, 30.0]), period=8.0)
     w = world((), moving=(mover,))
-    envelope = w.certification_barriers[-1]
-    assert isinstance(envelope, Capsule) and envelope.h(mover.end) < 0 < envelope.h(X)
+    timed = w.certification_barriers[-1]
+    assert isinstance(timed, KnownMotion) and timed.moving is mover and timed.now == 0.0
+    envelope = timed.envelope()
+    assert envelope.h(mover.end) < 0 < envelope.h(X)
     for t in (0.0, 1.0, 2.0, 4.0):
         w.advance(t, X, rings())
         assert len(w.barriers) == 2
         np.testing.assert_allclose(w.barriers[1].center, mover.center_at(t))
-        assert w.certification_barriers[-1] is envelope  # fixed: not rebuilt every step
+        timed = w.certification_barriers[-1]  # re-timed every step
+        assert isinstance(timed, KnownMotion) and timed.now == t
+        np.testing.assert_allclose(timed.current.center, w.barriers[1].center)
     np.testing.assert_allclose(w.barriers[1].center, [40.0, 30.0])  # half a period: far end
 
 

@@ -16,12 +16,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fmpc_shield.barriers import (
-    Capsule,
     Circle,
     Ellipse,
     Ellipsoid,
     KeepInBox,
     KeepInEllipse,
+    KeepOut,
     Sphere,
     rotation_zyx,
 )
@@ -178,12 +178,13 @@ def test_a_planar_box_is_left_at_its_faces():
     assert ray_distances([5.0, 0.0], [0.0], [box], 50.0)[0] == 0.0  # outside
 
 
-def test_ray_hits_reject_a_capsule():
-    cap = Capsule(np.zeros(2), np.ones(2), 1.0)
-    with pytest.raises(UnsupportedBarrierError, match=r"ray hits.*Capsule"):
-        ray_distances(np.zeros(2), np.zeros(3), [cap], 10.0)
-    with pytest.raises(UnsupportedBarrierError, match=r"ray hits.*Capsule"):
-        ray_ranges(np.zeros(3), ray_directions(4), [Capsule(np.zeros(3), np.ones(3), 1.0)], 5.0)
+def test_ray_hits_reject_a_general_keep_out():
+    # (capsules are met exactly: tests/envs/test_observe_certificate.py)
+    blob = KeepOut(lambda z: 1.0, lambda z: np.zeros(2), lambda z: np.zeros((2, 2)))
+    with pytest.raises(UnsupportedBarrierError, match=r"ray hits.*KeepOut"):
+        ray_distances(np.zeros(2), np.zeros(3), [blob], 10.0)
+    with pytest.raises(UnsupportedBarrierError, match=r"ray hits.*KeepOut"):
+        ray_ranges(np.zeros(3), ray_directions(4), [blob], 5.0)
 
 
 # ----------------------------------------------------------------------------------- 3-D

@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fmpc_shield.barriers import Circle, KeepInEllipse, rotation
+from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.envs import AckermannBarrierEnv, EnvConfig, Scene, SceneConfig
 from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.interface import InputHandoff
@@ -260,9 +261,12 @@ def test_moving_barriers_move_inside_their_envelope():
     for _ in range(60):
         env.step(np.zeros(2, dtype=np.float32))
     now = env.barriers[1 + n_static : 1 + n_static + len(env.scene.moving)]
-    envelopes = env.certification_barriers[1 + n_static :]
+    timed = env.certification_barriers[1 + n_static :]  # KnownMotion, seen from now
     assert any(not np.allclose(a, b.center) for a, b in zip(start, now))
-    for b, cap in zip(now, envelopes):
+    for b, known in zip(now, timed):
+        assert known.now == pytest.approx(env.time)
+        np.testing.assert_allclose(known.current.center, b.center)
+        cap = known.envelope()
         assert np.all(cap.h(outline(b, 200)) <= 1e-9)  # the barrier lies in its envelope
 
 
@@ -299,12 +303,14 @@ def test_unguarded_events_that_kill_every_ring_are_counted():
     left = Circle(np.array([10.3, 10.0]), 1.0)  # on the left ring after one step
     right = Circle(np.array([10.3, -10.0]), 1.0)  # on the right ring
     env = AckermannBarrierEnv(appear_guard=False)
+    env._certificate = BackupCircles(Ackermann())  # the rings only (BackupArcs also holds)
     _, info = env.reset(options={"scene": _ring_scene(((0.05, left), (0.05, right)))})
     _, _, _, _, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))
     assert len(env.barriers) == 3 and info["not_viable_events"] == 1
     assert np.all(ring_clearance(env.state, env.certification_barriers) < 0.2)
     # the guard admits neither: each would revoke a certified ring
     env = AckermannBarrierEnv(appear_max_delay=0.0)
+    env._certificate = BackupCircles(Ackermann())
     env.reset(options={"scene": _ring_scene(((0.05, left), (0.05, right)))})
     _, _, _, _, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))
     assert len(env.barriers) == 1 and info["appear_skipped"] == 2

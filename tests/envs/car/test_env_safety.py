@@ -150,8 +150,12 @@ def test_reset_refuses_an_uncertified_start_by_the_certificate_in_use():
     env.attach(BackupCircles(Ackermann(), margin=1.0))
     with pytest.raises(ValueError, match=r"not certified.*margin 1.0 m"):
         env.reset(options={"scene": start})
+    # the env's own certificate (BackupArcs: holds, then rings): an arena of radius 20.6 m
+    # leaves every option at most 0.6 m from its wall, certified with margin 0.2, not 1.0
+    small = scene(arena=KeepInEllipse(center=(0.0, 0.0), semi_axes=(20.6, 20.6)), goal=GOAL / 6)
+    AckermannBarrierEnv().reset(options={"scene": small})
     with pytest.raises(ValueError, match="not certified"):
-        AckermannBarrierEnv(margin=1.0).reset(options={"scene": start})
+        AckermannBarrierEnv(margin=1.0).reset(options={"scene": small})
 
 
 def test_random_scenes_are_certified_by_the_attached_certificate():
@@ -191,9 +195,10 @@ def test_a_too_thin_ellipse_is_refused_where_the_scene_enters(major, minor):
 
 
 def test_a_shielded_env_takes_the_gatekeepers_verdict_only_when_it_is_exact():
-    """Under a shield the env reuses the gatekeeper's verdict on the next state (no barrier
-    changed), and certifies again after an appear event: ``info["uncertified"]`` equals the
-    certificate's own verdict on every step, moving and appearing barriers included."""
+    """Under a shield with committed trajectories (the car's ``BackupArcs``) the env's verdict
+    is the plant's committed trajectory: ``info["uncertified"]`` is False exactly while the
+    handoff holds one, which stays clear of the certification barriers after the step's
+    events (moving barriers in time, appeared ones admitted only where it stays clear)."""
     from fmpc_shield.wrappers import FMPCShield
 
     env = FMPCShield(
@@ -204,9 +209,8 @@ def test_a_shielded_env_takes_the_gatekeepers_verdict_only_when_it_is_exact():
         env.reset(seed=seed)
         for _ in range(120):
             _, _, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, 2))
-            truth = bool(
-                np.any(plant._certificate.certify(plant.state, plant.certification_barriers))
-            )
-            assert info["uncertified"] is (not truth)
+            committed = plant._handoff.committed
+            assert committed is not None and not info["uncertified"]
+            assert committed.clearance(plant.certification_barriers) >= 0.0
             if terminated or truncated:
                 break

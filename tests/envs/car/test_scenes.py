@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 from env_truth import ellipse_boundary, outline, ring_clearance
 
-from fmpc_shield.barriers import Capsule, Circle, KeepInEllipse, MovingBarrier
+from fmpc_shield.barriers import Capsule, Circle, KeepInEllipse, KnownMotion, MovingBarrier
+from fmpc_shield.certificates.backup import default_backup
 from fmpc_shield.envs import Scene, SceneConfig, generate_scene, paper_scene
+from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.scenarios import paper_scenario
 
 # ------------------------------------------------------------------------- scene config
@@ -87,8 +89,10 @@ def _check_scene(scene: Scene, cfg: SceneConfig) -> None:
     x0 = scene.x0
     for r in (arena, *regions[: len(scene.static) + len(scene.moving)]):
         assert float(r.h(x0)) > 0.0
-    clearance = ring_clearance(x0, scene.certification_barriers(0.0))
-    assert clearance.max() >= cfg.margin - 1e-3
+    backup = default_backup(Ackermann(), dt=0.05, margin=cfg.margin)  # the generator's
+    assert backup.certify(x0, scene.certification_barriers(0.0)).any()
+    # drawn against the envelopes: some option clears them all (BackupArcs: a hold, a ring)
+    assert backup.certify(x0, [arena, *regions[: len(scene.static) + len(scene.moving)]]).any()
     lo, hi = cfg.start_speed
     assert lo <= x0[3] <= hi
     assert cfg.goal_distance[0] <= np.linalg.norm(scene.goal - x0[:2]) <= cfg.goal_distance[1]
@@ -142,7 +146,10 @@ def test_scene_barriers_at_and_certification():
     assert len(scene.barriers_at(3.0)) == 3
     np.testing.assert_allclose(now[2].center, [5.0, 20.0])  # a quarter period: half way
     cert = scene.certification_barriers(1.0)
-    assert isinstance(cert[2], Capsule) and len(cert) == 3
+    assert isinstance(cert[2], KnownMotion) and len(cert) == 3
+    assert cert[2].moving is mover and cert[2].now == 1.0
+    np.testing.assert_allclose(cert[2].current.center, mover.at(1.0).center)
+    assert isinstance(cert[2].envelope(), Capsule)
     assert len(scene.barriers_at(1.0, appeared=[pop])) == 4
     with pytest.raises(TypeError, match="static\\[0\\]"):
         Scene(arena, (arena,), (), np.zeros(4), np.zeros(2))

@@ -72,7 +72,9 @@ def test_moving_barriers_move_inside_their_envelope():
         env.step(np.zeros(3))
     now = env.barriers[k:]
     assert any(not np.allclose(a, b.center) for a, b in zip(start, now))
-    for b, capsule in zip(now, env.certification_barriers[k:]):
+    for b, known in zip(now, env.certification_barriers[k:]):
+        np.testing.assert_allclose(known.current.center, b.center)  # KnownMotion, from now
+        capsule = known.envelope()
         rng = np.random.default_rng(0)
         d = rng.normal(size=(200, 3))
         surface = b.center + b.radius * d / np.linalg.norm(d, axis=1, keepdims=True)
