@@ -31,6 +31,7 @@ nav:
       - Stress: results/stress.md
       - Speed: results/speed.md
       - Learning: results/learning.md
+      - Certificate: results/certificate.md
       - Quadrotor: results/quadrotor.md
   - Design notes:
       - Architecture: design/architecture.md

@@ -105,7 +105,6 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self.render_overlay: dict[str, Any] = {"polytope": None, "plan": None}
         self._renderer: Any = None
         self._slot = InputSlot()
-        self._handoff: InputHandoff | None = None  # the last step's (None: unshielded)
         self._reset_called = False
         # The episode, set by _start (at reset, or a placeholder before it): None until then.
         self._world: BarrierTimeline = None  # type: ignore[assignment]
@@ -187,7 +186,6 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         angles wrapped, ``model.normalized_state``, then checked by ``_check_start``)."""
         super().reset(seed=seed)
         self._slot.clear()
-        self._handoff = None
         scene = requested_scene(options, self._fixed_scene, self._scene_type)
         if scene is None:  # drawn scenes are certified by construction, their angles in range
             scene = self._draw_scene(self.np_random)
@@ -212,7 +210,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         x = self._x
         handoff = self._slot.take(action, x)  # taken first: a refused step leaves none pending
         self._check_steppable()
-        self._handoff = handoff  # what the shield certified this step (None: unshielded)
+        self._handoff = handoff  # what the shield certified (None: unshielded)
         if handoff is None:
             a = np.clip(finite_array(action, "action", shape=self.action_space.shape), -1.0, 1.0)
             u, nxt, known = self._input(a), None, None
@@ -227,7 +225,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self._prev_action = a
         if self.render_mode is not None:  # the trail is drawn only
             self._trail.append(self._x[: self._position_dim].copy())
-        committed = None if handoff is None else handoff.committed  # the guard's trajectory
+        committed = handoff.committed if handoff else None  # what the guard keeps clear
         self._world.advance(self.time, self._x, self._certificate, known, committed)
 
         previous = self._distance
@@ -377,6 +375,7 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         """Begin an episode on ``scene`` (time 0, no barrier appeared, counters cleared)."""
         self._x = scene.x0.copy()  # type: ignore[attr-defined]
         self._steps = 0
+        self._handoff: InputHandoff | None = None  # the last step's (None: unshielded)
         c = self.env_config
         self._world = self._episode_type(
             scene, dt=self.dt, guard=c.appear_guard, max_delay=c.appear_max_delay
@@ -387,9 +386,8 @@ class BarrierEnv(gym.Env, Generic[SceneT]):
         self.render_overlay = {"polytope": None, "plan": None}
 
     def _episode(self) -> BarrierTimeline:
-        """The episode's barriers; before the first reset a placeholder episode (the fixed
-        scene, else the one drawn from ``default_rng(0)``), so that ``isinstance(env,
-        ShieldableEnv)`` reads every attribute without touching ``self.np_random``."""
+        """The episode's barriers; before the first reset a placeholder (the fixed scene, else
+        one from ``default_rng(0)``): ``isinstance(env, ShieldableEnv)`` reads every attribute."""
         if self._world is None:
             scene = self._fixed_scene
             self._start(self._draw_scene(np.random.default_rng(0)) if scene is None else scene)

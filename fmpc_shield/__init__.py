@@ -7,11 +7,13 @@ The public surface (``__all__``), in one screen:
 * flat models: ``Ackermann`` (the paper's car, eq. 13-16), ``Quadrotor`` (thrust and two body
   rates), ``DoubleIntegrator`` (a planar point mass);
 * barriers: ``Barrier``; in the plane ``Circle``, ``Ellipse``, ``Capsule``, ``KeepInEllipse``;
-  in space ``Sphere``, ``Ellipsoid``, ``KeepInBox``, ``KeepInEllipsoid``; ``MovingBarrier``;
+  in space ``Sphere``, ``Ellipsoid``, ``KeepInBox``, ``KeepInEllipsoid``; ``MovingBarrier`` and,
+  for certificates, what it occupies in time: ``KnownMotion``, ``SpeedBoundedBarrier``;
 * filters: ``FMPCCBF`` (eq. 11), ``FMPCCLFCBF`` (eq. 12), ``ECBF`` (the paper's baseline), with
   their parameters ``MPCParams``, all returning ``FilterResult`` with a ``FilterStatus``;
-* certificates: the backups ``BackupCircles`` (the car), ``HoverBraking`` (the quadrotor),
-  ``BrakingBackup`` (the point mass), each its model's default, and the ``Gatekeeper``;
+* certificates: the backups ``BackupArcs`` (the car's default: committed trajectories),
+  ``BackupCircles`` (the car's one-step gate), ``HoverBraking`` (the quadrotor),
+  ``BrakingBackup`` (the point mass), and the ``Gatekeeper``;
 * extension protocols: ``FlatSystem`` (a model), ``SafetyFilter`` (a filter), ``BackupPolicy``
   (a model's backup maneuvers), ``ShieldableEnv`` (what an environment exposes to be shielded;
   an ``InputSlot`` does the plant's half of the ``InputHandoff``);
@@ -50,10 +52,13 @@ from fmpc_shield.barriers import (
     KeepInBox,
     KeepInEllipse,
     KeepInEllipsoid,
+    KnownMotion,
     MovingBarrier,
+    SpeedBoundedBarrier,
     Sphere,
 )
 from fmpc_shield.certificates import (
+    BackupArcs,
     BackupCircles,
     BackupPolicy,
     BrakingBackup,
@@ -92,6 +97,7 @@ __all__ = [
     "FMPCCLFCBF",
     "Ackermann",
     "ArgumentTypeError",
+    "BackupArcs",
     "BackupCircles",
     "BackupPolicy",
     "Barrier",
@@ -114,6 +120,7 @@ __all__ = [
     "KeepInBox",
     "KeepInEllipse",
     "KeepInEllipsoid",
+    "KnownMotion",
     "MPCParams",
     "MovingBarrier",
     "NoSafeSetError",
@@ -124,6 +131,7 @@ __all__ = [
     "ShieldResult",
     "ShieldableEnv",
     "SolverError",
+    "SpeedBoundedBarrier",
     "Sphere",
     "UnsupportedBarrierError",
     "__version__",

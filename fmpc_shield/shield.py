@@ -6,11 +6,9 @@ imports no gymnasium, so it can run inside any control loop, for any ``FlatSyste
     u_nominal --check, clip--> filter (psi, QP, psi^-1, clip) --> gatekeeper --> u
 
 The filter decides *how* to stay safe (the paper's method); the gatekeeper
-(``fmpc_shield.certificates.gatekeeper``) guarantees it with the model's backup policy (the car's
-backup circles, ``docs/design/safety.md``; the point mass's braking, ``docs/design/braking.md``): it
-applies the filter's input only when the next state is still certified, and otherwise flies
-the backup certified at the current state. ``certify=False`` runs the filter bare (the
-paper's setting, an ablation).
+(``fmpc_shield.certificates.gatekeeper``) guarantees it with the model's backup policy: it
+commits the filter's plan and a backup when certified, else flies the trajectory committed
+last (``docs/design/safety.md``). ``certify=False`` runs the filter bare (an ablation).
 
 ``Shield.step`` validates its arguments once (the state's angles wrapped, its range checked:
 ``FlatSystem.checked_state``), clips ``u_nominal`` into the input box and then calls only
@@ -31,6 +29,7 @@ import inspect
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from time import perf_counter
 from types import MappingProxyType
 from typing import Any
@@ -95,8 +94,7 @@ class ShieldResult:
         gate: the gatekeeper's decision, or None when ``certify=False``.
         correction: ``|u - u_nominal|`` in the input's own units.
         step_ms: wall time of the whole shield step (ms).
-        next_state: the state after holding ``u`` for ``dt``, as the gatekeeper integrated it
-            (``GateResult.next_state``) when it applied the candidate; None otherwise.
+        next_state: ``GateResult.next_state`` (the state after holding ``u``), or None.
     """
 
     u: Array
@@ -202,10 +200,9 @@ class Shield:
             ``"circles"``, the one-step gate's two rings).
         certify: run the gatekeeper after the filter.
         margin: clearance (m) of the default backup, ``>= 0``; None means ``DEFAULT_MARGIN``
-            (0.2 m), or the given backup's own margin. With ``backup`` given, a number must
-            equal ``backup.margin``. With ``certify=True`` it must cover the path between
-            samples, ``margin >= backup.step_deviation(dt)`` (the car: ``(kappa_max -
-            kappa_min) l_max^2 / 8``, 9 mm at the paper's dt; ``docs/design/safety.md``).
+            (0.2 m), or the given backup's own margin (a number must then equal it). With
+            ``certify=True`` it must be ``>= backup.step_deviation(dt)`` (0 for committed
+            trajectories; the car's one-step gate: 9 mm at the paper's dt; safety.md).
         weights: objective weights of the FMPC-CBF filter, a key of
             ``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``: ``"minimal"`` (minimal intervention, what
             ``DEFAULT_WEIGHTS`` and None give) or ``"paper"`` (the paper's Section V).
@@ -217,8 +214,7 @@ class Shield:
             (``fmpc_shield.certificates.backup``: 0 for the car and the point mass, 1.5 margins for
             the quadrotor, whose braking sweeps ahead of it).
 
-    The arguments after ``model`` and ``dt`` are the shield's options (``SHIELD_OPTIONS``):
-    ``FMPCShield`` and the shielded Gymnasium ids take the same keywords and forward them here.
+    The arguments after ``model`` and ``dt`` are the shield's options (``SHIELD_OPTIONS``).
 
     Raises:
         ValueError: among the argument checks, a margin below ``backup.step_deviation(dt)``
@@ -270,9 +266,8 @@ class Shield:
     ) -> BackupPolicy:
         if backup is None or isinstance(backup, str):
             m = DEFAULT_MARGIN if margin is None else nonnegative_float(margin, "margin")
-            if isinstance(backup, str):
-                return named_backup(model, backup, dt=self.dt, margin=m)
-            return default_backup(model, dt=self.dt, margin=m)
+            make = default_backup if backup is None else partial(named_backup, name=backup)
+            return make(model, dt=self.dt, margin=m)
         if not isinstance(backup, BackupPolicy):
             raise ArgumentTypeError(
                 "backup must implement BackupPolicy (num_options, margin, clearance, certify, "
@@ -355,13 +350,11 @@ class Shield:
         gate = None
         if self.gatekeeper is not None:
             cert = certification_barriers
-            if cert is None or cert is barriers:
-                cert = barriers
-            else:
+            if cert is not None and cert is not barriers:
                 cert = barrier_tuple(cert, "certification_barriers", allow_timed=True)
             fresh = result.status is FilterStatus.OPTIMAL and result.v_plan is not None
             plan = (result.z_plan, result.v_plan) if fresh else None
-            gate = self.gatekeeper.step_unchecked(x, u, cert, plan)  # type: ignore[arg-type]
+            gate = self.gatekeeper.step_unchecked(x, u, barriers if cert is None else cert, plan)  # type: ignore[arg-type]
             u = gate.u
         d = u - u_nom
         return ShieldResult(

@@ -74,6 +74,12 @@ TARGETS = {
     "env_rate": ("shielded env steps/s", ("env_rate", "shielded"), 800, ">="),
     "env_ratio": ("shielded / bare env steps/s", ("env_rate", "ratio"), 0.3, ">="),
     "ppo_ratio": ("shielded / unshielded PPO env steps/s", ("ppo", "ratio"), 0.5, ">="),
+    "certificate_ratio": (
+        "Shield.step, committed trajectories / one-step gate, env scenes",
+        ("certificate", "ratio"),
+        1.5,
+        "<=",
+    ),
     "exp_barriers": ("scaling exponent in the barriers", ("exponents", "barriers"), 1.0, "<="),
     "exp_horizon": ("scaling exponent in N (N <= 50)", ("exponents", "N"), 1.5, "<="),
 }
@@ -129,6 +135,7 @@ def run(quick: bool, jit: bool) -> dict[str, Any]:
         res.pop("step_ms_all")
         report[name] = res
     report["infeasible_ms"] = report["env"]["infeasible_step_ms"]["median"]
+    report["certificate"] = certificate_cost(works["env"], passes)
 
     pipe = bench_steps.paper_pipeline(works["paper"])
     shield_ms = report["paper"]["stages"]["step_ms"]["median"]
@@ -163,6 +170,30 @@ def run(quick: bool, jit: bool) -> dict[str, Any]:
     report["wall_s"] = time.perf_counter() - t_start
     report["targets"] = targets(report)
     return report
+
+
+def certificate_cost(work: bench_steps.Workload, passes: int) -> dict[str, Any]:
+    """The committed-trajectory certificate (the car's default) against the one-step gate of
+    two rings (``backup="circles"``, the ablation) on the same recorded env steps, replays
+    interleaved (one of each per pass): the certificate's share of the step and the ratio of
+    the step medians (medians over the passes of each pass's median)."""
+    keys = ("step_ms", "certificate_ms")
+    new: dict[str, list[float]] = {k: [] for k in keys}
+    old: dict[str, list[float]] = {k: [] for k in keys}
+    for _ in range(passes):
+        for backup, into in ((None, new), ("circles", old)):
+            stages = bench_steps.breakdown(work, 1, backup=backup)["stages"]
+            for k in keys:
+                into[k].append(stages[k]["median"])
+    med = {f"{k}{s}": float(np.median(d[k])) for s, d in (("", new), ("_one_step", old))
+           for k in keys}  # fmt: skip
+    return {
+        **med,
+        "share": med["certificate_ms"] / med["step_ms"],
+        "share_one_step": med["certificate_ms_one_step"] / med["step_ms_one_step"],
+        "ratio": float(np.median(np.array(new["step_ms"]) / np.array(old["step_ms"]))),
+        "passes": passes,
+    }
 
 
 def targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -217,6 +248,18 @@ def markdown(r: dict[str, Any]) -> str:
             f"infeasible QP (median {fmt(w['infeasible_step_ms']['median'])} ms); mean step "
             f"{fmt(w['step_ms_mean'])} ms; statuses {w['statuses']}."
         )
+    c = r["certificate"]
+    lines += [
+        "",
+        "## The certificate's cost (env scenes, the same recorded steps)",
+        "",
+        f"Committed trajectories (the car's default, `BackupArcs`): step median "
+        f"{fmt(c['step_ms'])} ms, certificate {fmt(c['certificate_ms'])} ms "
+        f"({100 * c['share']:.0f}% of the step); the one-step gate of two rings "
+        f'(`backup="circles"`): {fmt(c["step_ms_one_step"])} ms, certificate '
+        f"{fmt(c['certificate_ms_one_step'])} ms ({100 * c['share_one_step']:.0f}%); ratio "
+        f"**{c['ratio']:.2f}x**.",
+    ]
     pp = r["pipeline"]
     lines += [
         "",

@@ -130,7 +130,8 @@ def record(
         plant = env.unwrapped
         for k in progress(range(episodes), "record", bar):
             obs, _ = env.reset(seed=eval_seed + k)
-            states, inputs, ep = [plant.state], [], Recorded(k, plant.scene, plant.dt, None, None)
+            ep = Recorded(eval_seed + k, plant.scene, plant.dt, None, None)
+            states, inputs = [plant.state], []
             done, bad, info = False, False, {}
             while not done:
                 ep.barriers.append(plant.barriers)
@@ -194,9 +195,8 @@ def agent_shares(
             committed_certified(certs["new"], X[k], ep.inputs[k : k + horizon], ep.dt, rows[k])
             for k in range(n)
         ])  # fmt: skip
-        for key, v in (("old", old), ("new", new), ("dense", dense), ("committed", com)):
-            counts[key] += int(v.sum())
-        counts["either"] += int((new | com).sum())
+        found = {"old": old, "new": new, "dense": dense, "committed": com, "either": new | com}
+        counts = {k: counts[k] + int(v.sum()) for k, v in found.items()}
     states = sum(len(ep) for ep in episodes)
     shares = {k: v / max(states, 1) for k, v in counts.items()}
     return {"states": states, **shares, "certification_kinds": sorted(kinds)}
@@ -208,7 +208,7 @@ def acceptance(
     """The shares of replayed steps whose input the shield passes unchanged (to 1e-9; and to
     1e-3 of each input's box width: the filter's QP moves some by 1e-6..1e-4 of it), and whose
     filtered input the gatekeeper admits (no backup flown)."""
-    n, steps = dict.fromkeys(("accepted", "accepted_1e-3", "gate_admits"), 0), 0
+    n = dict.fromkeys(("accepted", "accepted_1e-3", "gate_admits"), 0)
     for ep in progress(episodes, "replay", bar):
         (shield := make()).reset()
         (s_lo, s_hi), (k_lo, k_hi) = shield.model.speed_range, shield.model.curvature_range
@@ -220,7 +220,7 @@ def acceptance(
             n["accepted"] += bool(diff.max() <= 1e-9)
             n["accepted_1e-3"] += bool((diff <= 1e-3 * np.array([s_hi - s_lo, k_hi - k_lo])).all())
             n["gate_admits"] += not result.backup_used
-            steps += 1
+    steps = sum(len(ep) for ep in episodes)
     return {"steps": steps, **{k: v / max(steps, 1) for k, v in n.items()}}
 
 

@@ -73,6 +73,7 @@ from fmpc_shield.agents.counters import SafetyCounters
 from fmpc_shield.agents.heuristics import make_policy
 from fmpc_shield.agents.rollouts import Episode, run_episode, timing_summary
 from fmpc_shield.certificates.backup import default_backup
+from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.envs.car.env import AckermannBarrierEnv
 from fmpc_shield.errors import ShieldBypassError
 from fmpc_shield.models.ackermann import Ackermann
@@ -90,10 +91,12 @@ APPEARING_MARGIN = 0.02
 
 
 def accepted_limits(margin: float = DEFAULT_MARGIN, dt: float = DEFAULT_DT) -> tuple[float, float]:
-    """``(largest dt accepted at margin, smallest margin accepted at dt)`` for the car's default
-    backup: the rule ``margin >= step_deviation(dt)``, ``step_deviation`` nondecreasing in ``dt``
-    (bisected, 60 halvings, the answer on the accepted side)."""
-    backup = default_backup(Ackermann(), dt=dt, margin=margin)
+    """``(largest dt accepted at margin, smallest margin accepted at dt)`` for the car's one-step
+    gate (``BackupCircles``): the rule ``margin >= step_deviation(dt)``, ``step_deviation``
+    nondecreasing in ``dt`` (bisected, 60 halvings, the answer on the accepted side). The
+    default committed trajectories check each step as its arc and accept any ``dt`` and
+    margin; these limits keep the scene types where the one-step gate's guarantee is tightest."""
+    backup = BackupCircles(Ackermann(), margin=margin)
     lo, hi = 0.0, 1.0
     while backup.step_deviation(hi) <= margin:
         lo, hi = hi, 2.0 * hi

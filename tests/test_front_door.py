@@ -15,10 +15,11 @@ HOMES = {
     "fmpc_shield.models": ["Ackermann", "DoubleIntegrator", "FlatSystem", "Quadrotor"],
     "fmpc_shield.barriers": [
         "Barrier", "Capsule", "Circle", "Ellipse", "Ellipsoid", "KeepInBox", "KeepInEllipse",
-        "KeepInEllipsoid", "MovingBarrier", "Sphere",
+        "KeepInEllipsoid", "KnownMotion", "MovingBarrier", "SpeedBoundedBarrier", "Sphere",
     ],
     "fmpc_shield.certificates": [
-        "BackupCircles", "BackupPolicy", "BrakingBackup", "Gatekeeper", "HoverBraking",
+        "BackupArcs", "BackupCircles", "BackupPolicy", "BrakingBackup", "Gatekeeper",
+        "HoverBraking",
     ],
     "fmpc_shield.filters": [
         "ECBF", "FMPCCBF", "FMPCCLFCBF", "FilterResult", "FilterStatus", "SafetyFilter",

@@ -129,7 +129,13 @@ def test_gatekeeper_step_gives_the_wrapped_states_answer_bit_for_bit(theta):
                 want.certified,
                 want.next_certified,
             )
-            assert got.clearance.tobytes() == want.clearance.tobytes()
+            for name in ("clearance", "next_clearance"):  # None on committed steps
+                a, b = getattr(got, name), getattr(want, name)
+                assert (a is None and b is None) or a.tobytes() == b.tobytes()
+            if (got.trajectory is None) != (want.trajectory is None):
+                raise AssertionError("one step committed a trajectory, the other did not")
+            if got.trajectory is not None:
+                assert got.trajectory.states.tobytes() == want.trajectory.states.tobytes()
             if want.next_state is not None:
                 assert got.next_state.tobytes() == want.next_state.tobytes()
 

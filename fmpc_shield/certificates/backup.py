@@ -108,12 +108,18 @@ class TrajectoryCertificate(BackupPolicy, Protocol):
     Times count in seconds from now: a barrier in time (``fmpc_shield.barriers.timed``) is
     cleared by each piece only where it can be during that piece's interval, and by the part
     flown for ever by its whole envelope. Nothing strays between samples (every held step is
-    checked as the path it is), so a gatekeeper asks no ``step_deviation`` of the margin.
+    checked as the path it is), so its ``step_deviation`` may be 0 (the car's is); a gatekeeper
+    still checks the margin against it (the quadrotor keeps its braking bound).
     """
 
     def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
         """The states ``(k + 1, n)`` of holding each of ``inputs (k, m)`` for ``dt`` from
         ``x``, with the plant's exact step (row 0 is ``x``)."""
+        ...
+
+    def compile(self, barriers: Sequence[Barrier]) -> object:
+        """The barriers prepared once for several calls of the methods below within one step
+        (each accepts it in place of ``barriers``; a policy may return ``barriers`` as is)."""
         ...
 
     def step_clearance(

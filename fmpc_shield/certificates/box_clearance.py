@@ -15,10 +15,14 @@ region: the box's first ``d`` coordinates are what it sees. Per kind, one
   ``dist(c, B) - a_max``; the norm bound ``a_min (rho - 1)`` with ``rho = min_B |p - c|_E``
   (``|x - y| >= |x - y|_E a_min >= (rho - 1) a_min``; ``rho`` by enumerating the faces of the
   box-constrained quadratic); and the slabs ``min_B (+-u_i . (p - c)) - a_i``. Exact for a
-  ball; for an ellipsoid exact when the box faces it along a principal axis;
+  ball; for an ellipsoid exact when the box faces it along a principal axis. The norm bound
+  is skipped where it cannot change the result: it is at most ``dist(c, B) - a_min`` (``a_min
+  rho <= dist(c, B)``), so for a ball never above the ball's, and a barrier whose cheap bounds
+  already exceed the least so far cannot lower it;
 * keep-out ``Capsule`` (segment ``a + t s``, ``t in [0, 1]``, radius ``r``): ``dist(segment,
-  B) - r``, exact: ``dist(a + t s, B)^2`` is a convex piecewise quadratic in ``t`` whose pieces
-  end where a coordinate crosses a face; each piece is minimised in closed form;
+  B) - r`` (``capsule_gap``), exact: ``dist(a + t s, B)^2`` is a convex piecewise quadratic
+  in ``t`` whose pieces end where a coordinate crosses a face; each piece is minimised in
+  closed form;
 * keep-in ``KeepInBox``: the least gap between faces, exact;
 * keep-in ellipsoid on the position (``KeepInEllipse``; a ``KeepInEllipsoid`` whose ``W`` has
   only its position block): a convex set holds the box iff it holds the corners, and a point
@@ -27,6 +31,10 @@ region: the box's first ``d`` coordinates are what it sees. Per kind, one
   outside counts ``-|q - c| (1 - 1 / rho)``, minus its distance to the boundary point
   ``c + (q - c) / rho``; the least corner value (the depth is concave: least at a corner),
   monotone for boxes inside ``K`` since ``rho`` is convex.
+
+A barrier in time (``TimedBarrier``) counts as its ``envelope()``, what braking flown for
+ever must clear; the quadrotor's held steps clear only its occupancy during each step
+(``fmpc_shield.certificates.hover_paths``, with ``capsule_gap``).
 
 The barriers are compiled into stacked arrays (``compile_scene``) on each call: no memo, so no
 fingerprint of the scene is taken, as for the car's backup circles
@@ -172,16 +180,17 @@ def compile_scene(barriers: Sequence[Barrier], flat_dim: int) -> Scene3D:
 
 
 @kernel
-def _least_norm2(lo: Array, hi: Array, c: Array, E: Array) -> float:
+def _least_norm2(
+    lo: Array, hi: Array, c: Array, E: Array, y: Array, M: Array, free: NDArray[np.int64],
+    rhs: Array,
+) -> float:  # fmt: skip
     """``min (p - c)^T E (p - c)`` over the box ``[lo, hi]`` (``d <= 3``), from below: the least
     over the box's faces (each coordinate free, at ``lo`` or at ``hi``) of the face's own
-    minimum, where that lies in the box up to rounding (the optimum is one of them)."""
+    minimum, where that lies in the box up to rounding (the optimum is one of them); ``y``,
+    ``M``, ``free``, ``rhs`` are scratch."""
     d = c.shape[0]
     best = math.inf
-    y = np.empty(d)
-    M = np.empty((d, d))
     for pattern in range(3**d):
-        free = np.empty(d, dtype=np.int64)
         nf = 0
         code = pattern
         for i in range(d):
@@ -193,7 +202,6 @@ def _least_norm2(lo: Array, hi: Array, c: Array, E: Array) -> float:
             y[i] = 0.0 if side == 0 else (lo[i] if side == 1 else hi[i]) - c[i]
         # E_ff y_f = -E_fb y_b, by Gaussian elimination on the principal block (positive
         # definite, so no pivoting is needed).
-        rhs = np.empty(d)
         for r in range(nf):
             acc = 0.0
             for i in range(d):
@@ -229,6 +237,7 @@ def _least_norm2(lo: Array, hi: Array, c: Array, E: Array) -> float:
 def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: Array) -> Array:
     B, (k, d) = lo.shape[0], centre.shape
     out = np.full(B, np.inf)
+    y, M, rhs, free = np.empty(d), np.empty((d, d)), np.empty(d), np.empty(d, dtype=np.int64)
     for b in range(B):
         for m in range(k):
             dist2 = 0.0
@@ -237,8 +246,6 @@ def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: A
                 dist2 += e * e
             a_max, a_min = semi[m].max(), semi[m].min()
             bound = math.sqrt(dist2) - a_max  # the circumscribed ball
-            rho2 = _least_norm2(lo[b], hi[b], centre[m], E[m])
-            bound = max(bound, a_min * (math.sqrt(rho2) - 1.0))  # the norm bound
             for q in range(d):  # the slabs along the principal axes
                 for sign in (-1.0, 1.0):
                     low = 0.0
@@ -246,6 +253,11 @@ def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: A
                         w = sign * axes[m, i, q]
                         low += min(w * (lo[b, i] - centre[m, i]), w * (hi[b, i] - centre[m, i]))
                     bound = max(bound, low - semi[m, q])
+            # the norm bound, unless it cannot change the result: it is at most dist(c, B) -
+            # a_min (a_min rho <= dist(c, B)), and a bound >= out[b] leaves the least as it is
+            if bound < out[b] and bound < math.sqrt(dist2) - a_min:
+                rho2 = _least_norm2(lo[b], hi[b], centre[m], E[m], y, M, free, rhs)
+                bound = max(bound, a_min * (math.sqrt(rho2) - 1.0))
             out[b] = min(out[b], bound)
     return out
 

@@ -35,8 +35,9 @@ __all__ = ["DEFAULT_MAX_TRIES", "Commitment", "CommittedPath", "CommittedTraject
 
 Array = NDArray[np.float64]
 
-#: Switch steps tried each step, downward from the longest clear prefix.
-DEFAULT_MAX_TRIES = 6
+#: Switch steps tried each step: downward from the longest clear prefix ``K`` (``K, K - 1,
+#: ...``, half of them), then halving (``K / 2, K / 4, ..., 1``, the rest).
+DEFAULT_MAX_TRIES = 12
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,6 +98,7 @@ def path_clearance(
 ) -> float:
     """The least clearance of holding ``inputs`` from ``x`` then flying ``tail`` for ever."""
     k = len(inputs)
+    barriers = cert.compile(barriers)  # type: ignore[assignment]
     X = cert.rollout(x, inputs, dt)
     least = np.inf
     if k:
@@ -116,6 +118,21 @@ class Commitment:
     clear_steps: int
 
 
+def switch_steps(K: int, max_tries: int) -> NDArray[np.int64]:
+    """The switch steps tried for a clear prefix of ``K`` steps, in order: ``K, K - 1, ...``
+    (``ceil(max_tries / 2)`` of them), then ``K // 2, K // 4, ..., 1`` (the rest), each once:
+    a short prefix is often what certifies when the plan's end is blocked."""
+    near = list(range(K, max(0, K - (max_tries + 1) // 2), -1))
+    far, j = [], K // 2
+    while j >= 1 and len(near) + len(far) < max_tries:
+        if j < near[-1]:
+            far.append(j)
+        j //= 2
+    if len(near) + len(far) < max_tries and near[-1] > 1 and (not far or far[-1] != 1):
+        far.append(1)
+    return np.array(near + far, dtype=np.int64)
+
+
 def search(
     cert: TrajectoryCertificate,
     x: Array,
@@ -126,6 +143,7 @@ def search(
 ) -> Commitment:
     """Certify the candidate ``inputs (N, m)`` from ``x`` (module docstring): the committed
     trajectory with the longest certified prefix among the ``max_tries`` tried, or None."""
+    barriers = cert.compile(barriers)  # type: ignore[assignment]
     X = cert.rollout(x, inputs, dt)
     finite = np.isfinite(X).all(axis=1)
     steps = cert.step_clearance(X, inputs, dt, barriers, 0.0)
@@ -133,7 +151,7 @@ def search(
     K = int(np.argmin(ok)) if not ok.all() else len(ok)
     if K == 0:
         return Commitment(None, 0)
-    js = np.arange(K, max(0, K - max_tries), -1)
+    js = switch_steps(K, max_tries)
     S = cert.switch_clearance(X[js], js * dt, barriers, first=True)
     rows = S.max(axis=1)
     hit = np.flatnonzero(rows >= 0.0)

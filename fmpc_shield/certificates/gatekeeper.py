@@ -346,6 +346,7 @@ class Gatekeeper:
     ) -> GateResult:
         """The committed-trajectory step (``fmpc_shield.certificates.committed``)."""
         model, cert, dt = self._model, self._backup, self._dt
+        barriers = cert.compile(barriers)  # once for the step's checks
         found = search(cert, x, self._plan_inputs(u_candidate, plan), dt, barriers,
                        self._max_tries)  # fmt: skip
         if found.trajectory is not None:

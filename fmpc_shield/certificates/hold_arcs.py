@@ -45,7 +45,7 @@ from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
-__all__ = ["DEFAULT_HOLD_TIMES", "BackupArcs"]
+__all__ = ["DEFAULT_HOLD_TIMES", "BackupArcs", "CarScene"]
 
 Array = NDArray[np.float64]
 
@@ -148,6 +148,14 @@ def _options(
     return out, M
 
 
+@dataclass(frozen=True, eq=False)
+class CarScene:
+    """A scene compiled by ``BackupArcs.compile``: the kernels' arrays (circles, capsules,
+    ellipses, their constants, barriers in time)."""
+
+    arrays: tuple[Array, ...]
+
+
 @dataclass(frozen=True)
 class BackupArcs:
     """The car's hold-then-circle backups (module docstring): options 0 and 1 the tightest
@@ -210,7 +218,13 @@ class BackupArcs:
         hold, ring = ((k_lo, k_hi), (0.0, k_hi), (0.0, k_lo), (k_hi, k_lo))[c]
         return hold, int(self._hold_steps[h]), ring
 
-    def _scene(self, barriers: Sequence[Barrier]) -> tuple[Array, ...]:
+    def compile(self, barriers: Sequence[Barrier]) -> CarScene:
+        """The barriers compiled once for the calls of one step (``TrajectoryCertificate``)."""
+        return CarScene(self._scene(barriers))
+
+    def _scene(self, barriers: Sequence[Barrier] | CarScene) -> tuple[Array, ...]:
+        if isinstance(barriers, CarScene):
+            return barriers.arrays
         parts = compile_planar(
             barrier_tuple(barriers, allow_timed=True), self.model.flat_dim, "BackupArcs"
         )

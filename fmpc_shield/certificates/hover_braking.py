@@ -1,4 +1,4 @@
-"""Braking to hover: the quadrotor's backup certificate (``docs/design/quadrotor.md`` 5-9).
+"""Braking to hover: the quadrotor's backup certificate (``docs/design/quadrotor.md`` 5-9, 13).
 
 **The maneuver.** One option: brake each axis of the flat chain in discrete time, the jerk
 held over each control period ``h = dt``, to exact rest (``v = 0``, ``a = 0``: hover), where
@@ -32,6 +32,17 @@ box, and a braking step lands on a certified state (the induction).
 onto it), a braking step ``|j| <= J``; from the same state their paths part by at most
 ``(j_max + J) dt^3 / 6`` with ``j_max`` the largest jerk of ``V`` at the thrust a certified
 state reaches within a step (``step_deviation``). The margin must cover it.
+
+**Committed trajectories.** ``HoverBraking`` is a ``TrajectoryCertificate``, so a gatekeeper
+certifies the filter's plan as the plant flies it (``fmpc_shield.certificates.committed``):
+``rollout`` is ``Quadrotor.step`` bit for bit, ``step_clearance`` checks each held step by a box
+that provably holds its continuous path (``fmpc_shield.certificates.hover_paths``: the cubic of
+the step's reference jerk, widened by ``|j| dt^3 / 6`` where the inner loop may clip), against
+what each barrier in time occupies during the step; ``switch_clearance`` is ``clearance`` (braking
+is flown for ever, against the barriers' envelopes, so the start time does not matter);
+``expand`` has no finite part. ``step_deviation`` keeps its bound: the committed steps need none
+of it, but a gatekeeper checks the margin against it in both modes (1.95 mm at 0.05 s) and a
+one-step gate (a policy wrapping this one) still relies on it.
 """
 
 from __future__ import annotations
@@ -53,8 +64,14 @@ from fmpc_shield.certificates.backup import (
     default_backup,
     default_clearance,
 )
-from fmpc_shield.certificates.box_clearance import box_clearance, compile_scene
-from fmpc_shield.certificates.hover_paths import extrema, hold_rollout, step_clearance
+from fmpc_shield.certificates.box_clearance import box_clearance
+from fmpc_shield.certificates.hover_paths import (
+    HoverScene,
+    compile_hover,
+    extrema,
+    hold_rollout,
+    step_clearance,
+)
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.models.quadrotor_limits import accel_box
@@ -190,12 +207,12 @@ class HoverBraking:
         lo, hi, _, lead = self._rollout(x)
         return lo.reshape(lead + (3,)), hi.reshape(lead + (3,))
 
-    def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
+    def clearance(self, x: ArrayLike, barriers: Sequence[Barrier] | HoverScene) -> Array:
         """Signed clearance (m) of the braking box grown by ``margin``, shape ``(..., 1)``;
         ``>= 0`` is certified, never above the true clearance; ``-inf`` where the state is not
         certifiable (an acceleration outside ``|a_i| <= A``, or no rest within ``MAX_STEPS``);
-        ``+inf`` without barriers."""
-        scene = compile_scene(barriers, self.model.flat_dim)
+        ``+inf`` without barriers. ``barriers`` may be compiled (``compile``)."""
+        scene = self.compile(barriers).envelope
         lo, hi, ok, lead = self._rollout(x)
         clr = np.where(ok, box_clearance(lo, hi, scene) - self.margin, -np.inf)
         return clr.reshape(lead + (1,))
@@ -220,21 +237,37 @@ class HoverBraking:
 
     # ------------------------------------------------------ committed trajectories
 
+    def compile(self, barriers: Sequence[Barrier] | HoverScene) -> HoverScene:
+        """The barriers checked and compiled once for the calls of one step (every method
+        taking ``barriers`` accepts it): timed ones both by their envelope, for braking, and
+        stacked for the held steps' intervals (``hover_paths.HoverScene``)."""
+        return compile_hover(barriers, self.model.flat_dim)
+
     def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
         """``TrajectoryCertificate.rollout``: ``Quadrotor.step`` held ``dt`` for each input,
         bit for bit (``hover_paths.hold_rollout``)."""
         return hold_rollout(self.model, x, inputs, dt)
 
     def step_clearance(
-        self, states: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], t0: float
+        self,
+        states: Array,
+        inputs: Array,
+        dt: float,
+        barriers: Sequence[Barrier] | HoverScene,
+        t0: float,
     ) -> Array:
         """``TrajectoryCertificate.step_clearance``: each held step's box, which provably holds
         its continuous position path, grown by ``margin``; barriers in time by what they
         occupy during the step (``hover_paths``; quadrotor.md section 13)."""
-        return step_clearance(self.model, states, inputs, dt, barriers, t0, self.margin)
+        scene = self.compile(barriers)
+        return step_clearance(self.model, states, inputs, dt, scene, t0, self.margin)
 
     def switch_clearance(
-        self, states: Array, times: Array, barriers: Sequence[Barrier], first: bool = False
+        self,
+        states: Array,
+        times: Array,
+        barriers: Sequence[Barrier] | HoverScene,
+        first: bool = False,
     ) -> Array:
         """``TrajectoryCertificate.switch_clearance``, ``(j, 1)``: ``clearance`` at each state
         (``-inf`` at a non-finite one). The ``times`` are not needed: braking is flown for ever,
@@ -260,7 +293,8 @@ class HoverBraking:
         """``(j_max + J) dt^3 / 6`` (m), ``j_max = sqrt(2 ((c_A + tau_max dt) w_max)^2 +
         tau_max^2)`` with ``c_A = |(A, A, g + A)|`` the largest thrust of a certified state: how
         far the path of any input held for ``dt`` strays from the braking path certified at the
-        step's start (quadrotor.md section 7)."""
+        step's start (quadrotor.md section 8). Committed trajectories check each held step as
+        its path and need none of it; it is kept for the one-step gate (section 13)."""
         dt = positive_float(dt, "dt")
         m, A = self.model, self.accel_max * (1.0 + ACCEL_TOL)
         c_top = math.sqrt(2.0 * A * A + (m.gravity + A) ** 2) + m.thrust_rate_max * dt

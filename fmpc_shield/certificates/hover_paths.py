@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,13 +47,24 @@ from fmpc_shield._jit import kernel
 from fmpc_shield.barriers import Barrier, TimedBarrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.timed import segment_range
-from fmpc_shield.certificates.box_clearance import box_clearance, capsule_gap, compile_scene
-from fmpc_shield.errors import InvalidArgumentError
+from fmpc_shield.certificates.box_clearance import (
+    Scene3D,
+    box_clearance,
+    capsule_gap,
+    compile_scene,
+)
 from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.models.quadrotor_inner_loop import fly
 from fmpc_shield.models.quadrotor_maps import psi_batch, to_flat_batch
 
-__all__ = ["extrema", "hold_rollout", "step_boxes", "step_clearance"]
+__all__ = [
+    "HoverScene",
+    "compile_hover",
+    "extrema",
+    "hold_rollout",
+    "step_boxes",
+    "step_clearance",
+]
 
 Array = NDArray[np.float64]
 
@@ -175,14 +187,11 @@ def step_boxes(
                   model.thrust_rate_max)  # fmt: skip
 
 
-def _timed_groups(timed: Sequence[TimedBarrier]) -> list[tuple[Array, ...]]:
-    """The timed barriers stacked by the dimension of their centres."""
+def _timed_groups(timed: Sequence[TimedBarrier]) -> tuple[tuple[Array, ...], ...]:
+    """The timed barriers stacked by the dimension of their centres: ``(start, seg, radius,
+    rows)`` each."""
     by_dim: dict[int, list[TimedBarrier]] = {}
     for b in timed:
-        if len(b.start) > 3:
-            raise InvalidArgumentError(
-                f"a {type(b).__name__} of dimension {len(b.start)} in a 3-D scene"
-            )
         by_dim.setdefault(len(b.start), []).append(b)
     groups = []
     for bs in by_dim.values():
@@ -191,7 +200,37 @@ def _timed_groups(timed: Sequence[TimedBarrier]) -> list[tuple[Array, ...]]:
         radius = np.array([b.radius for b in bs], dtype=float)
         rows = np.array([b.row() for b in bs], dtype=float)
         groups.append((start, seg, radius, rows))
-    return groups
+    return tuple(groups)
+
+
+@dataclass(frozen=True, eq=False)
+class HoverScene:
+    """Barriers compiled once for one gatekeeper step (``HoverBraking.compile``).
+
+    Attributes:
+        envelope: every barrier, a timed one by its ``envelope()``: what braking clears.
+        static: the barriers not in time: what each held step clears as they are.
+        timed: the barriers in time, stacked (``start, seg, radius, rows`` by dimension):
+            each held step clears their occupancy during its interval.
+    """
+
+    envelope: Scene3D
+    static: Scene3D
+    timed: tuple[tuple[Array, ...], ...]
+
+
+def compile_hover(barriers: Sequence[Barrier] | HoverScene, flat_dim: int) -> HoverScene:
+    """``barriers`` checked and compiled (``compile_scene``'s errors); a ``HoverScene`` is
+    returned as it is."""
+    if isinstance(barriers, HoverScene):
+        return barriers
+    cert = barrier_tuple(barriers, allow_timed=True)
+    timed = [b for b in cert if isinstance(b, TimedBarrier)]
+    static = compile_scene([b for b in cert if not isinstance(b, TimedBarrier)], flat_dim)
+    if not timed:
+        return HoverScene(static, static, ())
+    swept = compile_scene(timed, flat_dim)  # their envelopes, checked as position barriers
+    return HoverScene(Scene3D(static.groups + swept.groups), static, _timed_groups(timed))
 
 
 def step_clearance(
@@ -199,22 +238,18 @@ def step_clearance(
     states: Array,
     inputs: Array,
     dt: float,
-    barriers: Sequence[Barrier],
+    scene: HoverScene,
     t0: float,
     margin: float,
 ) -> Array:
     """``(k,)``: the clearance (m, ``margin`` subtracted) of each held step's box (module
     docstring) from the static barriers and from what each timed one occupies during the
     step's interval ``[t0 + i dt, t0 + (i + 1) dt]``; ``-inf`` for a step that is not
-    certifiable and after the first negative entry; ``+inf`` without barriers.
-    ``barriers`` are checked (``compile_scene``'s errors)."""
-    cert = barrier_tuple(barriers, allow_timed=True)
-    timed = [b for b in cert if isinstance(b, TimedBarrier)]
-    scene = compile_scene([b for b in cert if not isinstance(b, TimedBarrier)], model.flat_dim)
+    certifiable and after the first negative entry; ``+inf`` without barriers."""
     lo, hi, ok = step_boxes(model, states, inputs, dt)
     lo, hi = np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0)
-    clr = box_clearance(lo, hi, scene)
-    for start, seg, radius, rows in _timed_groups(timed):
+    clr = box_clearance(lo, hi, scene.static)
+    for start, seg, radius, rows in scene.timed:
         d = start.shape[1]
         part = _timed(np.ascontiguousarray(lo[:, :d]), np.ascontiguousarray(hi[:, :d]), start,
                       seg, radius, rows, float(t0), float(dt))  # fmt: skip

@@ -163,6 +163,23 @@ def test_a_timed_barrier_counts_only_where_it_can_be_during_each_step():
     assert np.any(late < 0.0)
 
 
+def test_a_compiled_scene_gives_what_the_barriers_give():
+    rng = np.random.default_rng(6)
+    moving = MovingBarrier(Sphere([15.0, 15.0, 5.0], 1.0), np.array([20.0, 10.0, 6.0]), 5.0)
+    barriers = [*quad_scene(rng), KnownMotion(moving, now=1.0)]
+    scene = BACKUP.compile(barriers)
+    assert BACKUP.compile(scene) is scene
+    X = MODEL.from_flat(np.array([quad_flat_state(rng, barriers[:-1]) for _ in range(4)]))
+    U = np.array([random_input(rng) for _ in range(3)])
+    R = BACKUP.rollout(X[0], U, DT)
+    for f in (
+        lambda b: BACKUP.clearance(X, b),
+        lambda b: BACKUP.switch_clearance(X, np.zeros(4), b),
+        lambda b: BACKUP.step_clearance(R, U, DT, b, 0.3),
+    ):
+        assert np.array_equal(f(scene), f(barriers))
+
+
 def test_switch_clearance_is_the_braking_clearance_and_stops_at_the_first_certified():
     rng = np.random.default_rng(5)
     scene = quad_scene(rng)
