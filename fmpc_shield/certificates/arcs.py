@@ -13,12 +13,16 @@ its points from the barriers, less the margin (``docs/design/safety.md``, "Commi
   - r``, exact: zero when they cross; else the least of the four end-point distances and of the
   two arc points whose tangent is parallel to the segment (the only interior pairs with a
   common normal);
-* ellipses (keep-out and the keep-in arena): the signed distance is 1-Lipschitz along the arc
-  (``|p(s) - p(s')| <= |s - s'|``), so a piece of half-length ``h`` whose midpoint has
-  clearance ``f`` keeps ``f - h`` everywhere: pieces are halved until ``f >= 2 h`` (then the
-  piece keeps at least ``f / 2 >= 0``) or a midpoint is closer than the margin (a point of the
-  arc is: not certified), down to ``MIN_PIECE``. The midpoint values are the dual bounds of
-  ``ellipse_distance`` (safe side).
+* keep-out ellipses: the distance is 1-Lipschitz along the arc (``|p(s) - p(s')| <= |s -
+  s'|``), so a piece of half-length ``h`` whose midpoint has clearance ``f`` keeps ``f - h``
+  everywhere: pieces are halved until ``f >= 2 h`` (then the piece keeps at least ``f / 2 >=
+  0``) or a midpoint is closer than the margin (a point of the arc is: not certified), down to
+  ``MIN_PIECE``;
+* the keep-in arena: the depth inside a convex set is concave, so along a chord it is at least
+  the least of its ends, and a piece of arc length ``l`` sweeping at most ``pi / 2`` lies
+  within its sagitta ``|kappa| l^2 / 8`` of its chord (1-Lipschitz again): a piece keeps its
+  ends' least less its sagitta; pieces are halved until the sagitta is at most half of that.
+  The point values are the dual bounds of ``ellipse_distance`` (safe side).
 
 Nearly straight arcs (sagitta ``|kappa| L^2 / 8 < STRAIGHT``) are taken as their chord, less the
 sagitta (every point of the arc is within it of the chord): the arc's centre would be too far
@@ -163,6 +167,58 @@ def segment_arc(
 
 
 @kernel
+def _depth(qx: float, qy: float, ellipses: Array, consts: Array, idx: Array, n: int, margin: float):
+    """The least bound of ``point_ellipse`` less ``margin`` over the rows ``idx[:n]``."""
+    f = math.inf
+    for i in range(n):
+        j = idx[i]
+        f = min(f, point_ellipse(qx, qy, ellipses[j], consts[j]) - margin)
+    return f
+
+
+@kernel
+def _keep_in_arc(
+    px: float, py: float, th: float, kappa: float, L: float, margin: float, ellipses: Array,
+    consts: Array, idx: Array, n: int, best: float,
+) -> float:  # fmt: skip
+    """The least of ``best`` and the keep-in ellipses' depth bound along the arc: the depth is
+    concave inside a convex set, so along a chord it is at least its ends' least, and a piece
+    of arc length ``l`` (swept angle at most ``pi / 2``) lies within ``|kappa| l^2 / 8`` of its
+    chord; pieces are halved until that sagitta is at most half the ends' least."""
+    da = _depth(px, py, ellipses, consts, idx, n, margin)
+    ex, ey = arc_point(px, py, th, kappa, L)
+    db = _depth(ex, ey, ellipses, consts, idx, n, margin)
+    if da < 0.0 or db < 0.0:
+        return min(best, da, db)  # an end within the margin of (or outside) the boundary
+    lo, hi, flo, fhi = np.empty(64), np.empty(64), np.empty(64), np.empty(64)
+    lo[0], hi[0], flo[0], fhi[0] = 0.0, L, da, db
+    top = 1
+    quarter = 0.5 * math.pi
+    while top > 0:
+        top -= 1
+        a, b, fa, fb = lo[top], hi[top], flo[top], fhi[top]
+        ends = min(fa, fb)
+        sag = abs(kappa) * (b - a) ** 2 / 8.0
+        bounded = abs(kappa) * (b - a) <= quarter
+        low = ends - sag if bounded else -math.inf
+        if bounded and (sag <= 0.5 * ends or low >= best):
+            best = min(best, low)
+            continue
+        if 0.5 * (b - a) <= MIN_PIECE or top >= 62:
+            best = min(best, low)
+            continue
+        m = 0.5 * (a + b)
+        qx, qy = arc_point(px, py, th, kappa, m)
+        fm = _depth(qx, qy, ellipses, consts, idx, n, margin)
+        if fm < 0.0:
+            return min(best, fm)  # a point of the arc within the margin
+        lo[top], hi[top], flo[top], fhi[top] = a, m, fa, fm
+        lo[top + 1], hi[top + 1], flo[top + 1], fhi[top + 1] = m, b, fm, fb
+        top += 2
+    return best
+
+
+@kernel
 def _ellipses_arc(
     px: float, py: float, th: float, kappa: float, L: float, margin: float, ellipses: Array,
     consts: Array, best: float,
@@ -171,16 +227,21 @@ def _ellipses_arc(
     ne = ellipses.shape[0]
     half = 0.5 * L
     mx, my = arc_point(px, py, th, kappa, half)
-    active = np.empty(ne, dtype=np.int64)
-    na = 0
-    for j in range(ne):  # an ellipse whose circumscribed disc leaves best as it is: skipped
+    out_idx = np.empty(ne, dtype=np.int64)
+    in_idx = np.empty(ne, dtype=np.int64)
+    na = ni = 0
+    for j in range(ne):  # a keep-out whose circumscribed disc leaves best as it is: skipped
         e, k = ellipses[j], consts[j]
-        if e[6] <= 0.5:
-            low = math.hypot(mx - e[0], my - e[1]) - math.sqrt(k[2]) - half - margin
-            if low >= best:
-                continue
-        active[na] = j
-        na += 1
+        if e[6] > 0.5:
+            in_idx[ni] = j
+            ni += 1
+        elif math.hypot(mx - e[0], my - e[1]) - math.sqrt(k[2]) - half - margin < best:
+            out_idx[na] = j
+            na += 1
+    if ni:
+        best = _keep_in_arc(px, py, th, kappa, L, margin, ellipses, consts, in_idx, ni, best)
+        if best < 0.0:
+            return best
     if na == 0:
         return best
     lo = np.empty(64)
@@ -192,10 +253,7 @@ def _ellipses_arc(
         a, b = lo[top], hi[top]
         h = 0.5 * (b - a)
         qx, qy = arc_point(px, py, th, kappa, a + h)
-        f = math.inf
-        for i in range(na):
-            j = active[i]
-            f = min(f, point_ellipse(qx, qy, ellipses[j], consts[j]) - margin)
+        f = _depth(qx, qy, ellipses, consts, out_idx, na, margin)
         if f < 0.0:
             return min(best, f)  # a point of the arc within the margin
         if f >= 2.0 * h or h <= MIN_PIECE or top >= 62 or f - h >= best:
