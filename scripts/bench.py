@@ -2,7 +2,7 @@
 
 Writes ``DIR/bench.json`` and ``DIR/bench.md`` (also printed), default ``docs/bench``::
 
-    python scripts/bench.py [--out docs/bench] [--quick] [--no-jit]
+    python scripts/bench.py [--out docs/bench] [--quick] [--no-jit] [--certificate-only]
 
 In one run, on two workloads (``scripts/bench_steps.py``: the paper's closed loop with the
 paper's weights; random env scenes under random actions with the minimal weights), and the
@@ -347,8 +347,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--out", type=output_dir, default=Path("docs/bench"), help="output directory")
     p.add_argument("--quick", action="store_true", help="a few steps of everything (seconds)")
     p.add_argument("--no-jit", action="store_true", help="skip the empty-cache compile")
+    p.add_argument(
+        "--certificate-only",
+        action="store_true",
+        help="only the certificate's cost against the one-step gate (env scenes, 1500 steps, 5 "
+        "interleaved replays each), into OUT/certificate.json",
+    )
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.certificate_only:
+        cost = {"machine": machine_info(), **certificate_cost(bench_steps.record_env(1500), 5)}
+        cost["machine"]["load_average_end"] = list(os.getloadavg())
+        (args.out / "certificate.json").write_text(json.dumps(cost, indent=2) + "\n")
+        print(json.dumps(cost, indent=2))
+        return cost
     report = run(args.quick, not args.no_jit)
     (args.out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     text = markdown(report)

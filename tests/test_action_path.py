@@ -82,9 +82,10 @@ def test_the_unchecked_maps_equal_the_public_maps_bit_for_bit(name):
 
 @plants
 def test_one_clip_of_an_input_on_the_normal_path(name, monkeypatch):
-    """With the QP solved and the candidate applied, ``clip_input`` runs once: the filter's
-    clip of ``psi^-1(z_t, v_0*)``. The nominal input is not clipped again, nor the filter's
-    output (before this change: three times)."""
+    """With the QP solved and the candidate applied, ``clip_input`` runs once on an input: the
+    filter's clip of ``psi^-1(z_t, v_0*)``. The nominal input is not clipped again, nor the
+    filter's output (before this change: three times); the plan's later inputs are clipped as
+    one batch by the committed trajectories (not counted: it is not the action's input)."""
     env_type, model_type = PLANTS[name]
     env = FMPCShield(env_type())
     env.reset(seed=2)
@@ -92,7 +93,8 @@ def test_one_clip_of_an_input_on_the_normal_path(name, monkeypatch):
     clip = model_type.clip_input
 
     def counting(self, u):
-        calls.append(1)
+        if np.ndim(u) == 1:
+            calls.append(1)
         return clip(self, u)
 
     monkeypatch.setattr(model_type, "clip_input", counting)

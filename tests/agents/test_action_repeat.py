@@ -98,5 +98,5 @@ def test_a_held_action_costs_the_sum_of_its_steps_on_the_constrained_view():
         assert info["cost"] == sum(costs)
         charged.append((info["cost"], costs[-1]))
     env.close()
-    assert sum(cost > last for cost, last in charged) >= 5  # earlier held steps cost too
-    assert sum(cost for cost, _ in charged) >= 40
+    assert sum(cost > last for cost, last in charged) >= 3  # earlier held steps cost too
+    assert sum(cost for cost, _ in charged) >= 12

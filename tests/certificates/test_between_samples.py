@@ -168,21 +168,28 @@ def test_a_margin_below_the_bound_is_refused(case):
     stating the bound, the dt, the rule and the largest dt the margin allows; that dt is
     accepted, and so is a margin equal to the bound."""
     backup = case.one_step_backup(0.2)
+    one = {"backup": "circles"} if case.name == "car" else {}  # the car's default needs none
     dt_max = {"car": 0.235702, "point": 0.265914}[case.name]
     bound = backup.step_deviation(0.5)
     with pytest.raises(ValueError, match="step_deviation") as info:
-        Shield(case.model, 0.5)
+        Shield(case.model, 0.5, **one)
     message = str(info.value)
     assert f"{bound:g} m" in message and "dt=0.5 s" in message
     assert "margin >= step_deviation(dt)" in message and f"dt <= {dt_max} s" in message
     with pytest.raises(ValueError, match="step_deviation"):
-        Gatekeeper(case.model, default_backup(case.model, dt=0.5, margin=0.2), 0.5)
+        Gatekeeper(case.model, case.one_step_backup(0.2), 0.5) if one else Gatekeeper(
+            case.model, default_backup(case.model, dt=0.5, margin=0.2), 0.5
+        )
     with pytest.raises(ValueError, match="allows no dt > 0"):
-        Shield(case.model, case.dt, margin=0.0)
-    Shield(case.model, dt_max)
+        Shield(case.model, case.dt, margin=0.0, **one)
+    Shield(case.model, dt_max, **one)
     assert backup.step_deviation(dt_max) <= 0.2 < backup.step_deviation(dt_max * 1.00001)
-    Shield(case.model, 0.5, margin=default_backup(case.model, dt=0.5).step_deviation(0.5))
+    bound_05 = case.one_step_backup(0.2) if one else default_backup(case.model, dt=0.5)
+    Shield(case.model, 0.5, margin=bound_05.step_deviation(0.5), **one)
     Shield(case.model, 0.5, certify=False)  # the bare filter certifies nothing
+    if one:  # committed trajectories: any dt and any margin >= 0
+        Shield(case.model, 0.5)
+        Shield(case.model, case.dt, margin=0.0)
 
 
 def test_a_braking_backup_for_another_dt_is_refused():

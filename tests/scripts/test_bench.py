@@ -54,8 +54,10 @@ def test_quick_bench_reports_every_section(quick):
     assert report["jit"]["warm_cache"]["first_step_s"] > 0.0
     assert set(report["targets"]) == {
         "step_paper", "step_env", "infeasible", "step_quadrotor", "pipeline", "env_rate",
-        "env_ratio", "ppo_ratio", "exp_barriers", "exp_horizon",
+        "env_ratio", "ppo_ratio", "certificate_ratio", "exp_barriers", "exp_horizon",
     }  # fmt: skip
+    cert = report["certificate"]
+    assert 0.0 < cert["share"] < 1.0 and 0.0 < cert["share_one_step"] < 1.0 and cert["ratio"] > 0
     quad = report["quadrotor"]["stages"]
     assert 0.0 < quad["filter_ms"]["median"] < quad["step_ms"]["median"]
     for target in report["targets"].values():

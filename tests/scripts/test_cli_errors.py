@@ -99,6 +99,10 @@ CASES = [
     ("bench_steps.py", ["--steps", "0"], ["--steps", "'0'"]),
     ("bench_throughput.py", ["--steps", "-3"], ["--steps", "'-3'", ">= 1"]),
     ("compare_solvers.py", ["--passes", "0"], ["--passes", "'0'", ">= 1"]),
+    # certified_share.py
+    ("certified_share.py", ["--out", "{file}/s"], ["{file}/s"]),
+    ("certified_share.py", ["--out", "{tmp}/s", "--episodes", "0"], ["--episodes", "'0'"]),
+    ("certified_share.py", ["--out", "{tmp}/s", "--model", "{missing}"], ["{missing}"]),
     # collect_comparisons.py
     (
         "collect_comparisons.py",

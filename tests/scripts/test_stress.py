@@ -39,12 +39,16 @@ def test_the_limits_are_those_of_the_bound_and_the_shield_accepts_no_more(stress
     kappa_span, s_max = 0.2, 12.0
     assert dt_max == pytest.approx(np.sqrt(8 * 0.2 / kappa_span) / s_max, rel=1e-9)
     assert margin_min == pytest.approx(kappa_span * (s_max * 0.05) ** 2 / 8, rel=1e-12)
-    FMPCShield(AckermannBarrierEnv(dt=dt_max), margin=0.2)
-    FMPCShield(AckermannBarrierEnv(dt=0.05), margin=margin_min)
+    one_step = {"backup": "circles"}  # the one-step gate's rule (the limits' source)
+    FMPCShield(AckermannBarrierEnv(dt=dt_max), margin=0.2, **one_step)
+    FMPCShield(AckermannBarrierEnv(dt=0.05), margin=margin_min, **one_step)
     with pytest.raises(ValueError, match="margin"):
-        FMPCShield(AckermannBarrierEnv(dt=dt_max * 1.001), margin=0.2)
+        FMPCShield(AckermannBarrierEnv(dt=dt_max * 1.001), margin=0.2, **one_step)
     with pytest.raises(ValueError, match="margin"):
-        FMPCShield(AckermannBarrierEnv(dt=0.05), margin=margin_min * 0.999)
+        FMPCShield(AckermannBarrierEnv(dt=0.05), margin=margin_min * 0.999, **one_step)
+    # committed trajectories check each held step as its arc: beyond both limits too
+    FMPCShield(AckermannBarrierEnv(dt=dt_max * 1.001), margin=0.2)
+    FMPCShield(AckermannBarrierEnv(dt=0.05), margin=margin_min * 0.999)
 
 
 def test_the_scene_types_and_the_plan(stress):
