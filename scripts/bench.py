@@ -176,7 +176,8 @@ def certificate_cost(work: bench_steps.Workload, passes: int) -> dict[str, Any]:
     """The committed-trajectory certificate (the car's default) against the one-step gate of
     two rings (``backup="circles"``, the ablation) on the same recorded env steps, replays
     interleaved (one of each per pass): the certificate's share of the step and the ratio of
-    the step medians (medians over the passes of each pass's median)."""
+    the step medians (each the median over the passes of a pass's median), with each pass's
+    own ratio beside it."""
     keys = ("step_ms", "certificate_ms")
     new: dict[str, list[float]] = {k: [] for k in keys}
     old: dict[str, list[float]] = {k: [] for k in keys}
@@ -191,7 +192,8 @@ def certificate_cost(work: bench_steps.Workload, passes: int) -> dict[str, Any]:
         **med,
         "share": med["certificate_ms"] / med["step_ms"],
         "share_one_step": med["certificate_ms_one_step"] / med["step_ms_one_step"],
-        "ratio": float(np.median(np.array(new["step_ms"]) / np.array(old["step_ms"]))),
+        "ratio": med["step_ms"] / med["step_ms_one_step"],
+        "ratio_per_pass": [a / b for a, b in zip(new["step_ms"], old["step_ms"], strict=True)],
         "passes": passes,
     }
 

@@ -24,9 +24,9 @@ minimal-intervention ones agents train with; the paper's tables pass ``paper``;
 | `intervention_step_fraction`| those steps over all steps                                 |
 | `correction_per_step`      | mean `|a_applied - a_agent|` (action units)                 |
 | `infeasible_steps`         | steps whose filter QP was not solved (a filter backup used) |
-| `backup_steps`             | steps on which the gatekeeper flew a backup circle          |
+| `backup_steps`             | steps on which the gatekeeper overrode the filter (backup)  |
 | `backup_step_fraction`     | `backup_steps / steps`                                      |
-| `uncertified_steps`        | shield steps that found no certified backup circle          |
+| `uncertified_steps`        | shield steps that found no certified trajectory or option   |
 | `not_viable_events`        | scene changes that left no certified circle (env counter)   |
 | `step_ms`                  | `{median, p95}` wall time of one env step, shield included  |
 

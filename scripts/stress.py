@@ -30,13 +30,13 @@ are faulty one call in four: it raises, or answers NaN, a plan of the wrong shap
 | `violation_steps`            | steps whose continuous path entered a barrier (`cost`)       |
 | `sample_violation_steps`     | steps whose end state violated a barrier (`sample_cost`)     |
 | `certified_violation_steps`  | of the path violations, those from a certified state         |
-| `backup_violations`          | violating steps on which a backup circle was flown           |
+| `backup_violations`          | violating steps on which a backup was flown                  |
 | `exceptions`                 | episodes that raised (listed in `exception_list`)            |
 | `stacks_refused`, `stacks_accepted` | stacked shields refused at construction / accepted    |
 | `huge_heading_starts`        | episodes started at a heading beyond 1e15 rad               |
 | `solver_faults`              | steps whose backend answer was a fault (caught, counted)     |
 | `infeasible_steps`           | steps whose filter QP was not solved                         |
-| `backup_steps`               | steps on which the gatekeeper flew a backup circle           |
+| `backup_steps`               | steps on which the gatekeeper overrode the filter (backup)   |
 | `uncertified_steps`          | steps from a state with no certified circle                  |
 | `not_viable_events`          | scene changes that left no certified circle                  |
 | `violation_episodes`         | `[{seed, scene, policy, steps, certified}]` for each one     |

@@ -92,8 +92,9 @@ class SceneConfig(ConfigFields):
         n_appear: number of appear events when ``appear``.
         appear_time: window of the appear times.
         goal_radius: radius of the goal disc (success when the car is inside it).
-        margin: clearance of the env's own backup circles, which certify the start and guard
-            appearing barriers until a shield attaches its certificate (its margin rules).
+        margin: clearance of the env's own certificate (``BackupArcs``), which certifies the
+            start and guards appearing barriers until a shield attaches its certificate (its
+            margin rules).
     """
 
     arena_center: tuple[float, float] = (40.0, 0.0)

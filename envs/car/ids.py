@@ -2,7 +2,7 @@
 
 * ``fmpc_shield/AckermannBarriers-v0``: ``AckermannBarrierEnv`` itself;
 * ``fmpc_shield/AckermannBarriersShielded-v0``: ``make_shielded_env``, the env inside
-  ``FMPCShield`` (whose default backup for an ``Ackermann`` is the backup circles);
+  ``FMPCShield`` (whose default backup for an ``Ackermann`` is ``BackupArcs``);
 * ``fmpc_shield/AckermannBarriersConstrained-v0`` and ``...ConstrainedShielded-v0``: the
   constrained (CMDP) view, ``fmpc_shield.envs.cmdp.constrained_config`` (a violation is a cost
   only), bare and shielded.
