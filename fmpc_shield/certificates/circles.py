@@ -60,7 +60,7 @@ from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import check_option
 from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
-from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
+from fmpc_shield.certificates.ring_kernels import ellipse_consts, pose_ring
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -83,15 +83,9 @@ def _ring_clearance(
     M = X.shape[0]
     out = np.empty((M, 2))
     for i in range(M):
-        sin_t, cos_t = math.sin(X[i, 2]), math.cos(X[i, 2])
         for o in range(2):
-            # the ring's centre p + n / kappa, n = (-sin theta, cos theta)
-            inv = 1.0 / curvature[o]
-            ox, oy = X[i, 0] - sin_t * inv, X[i, 1] + cos_t * inv
-            R = abs(inv)
-            out[i, o] = ring_one(
-                ox, oy, R, margin, circles, capsules, ellipses, consts, timed, math.inf
-            )
+            out[i, o] = pose_ring(X[i, 0], X[i, 1], X[i, 2], curvature[o], margin, circles,
+                                  capsules, ellipses, consts, timed, math.inf)  # fmt: skip
     return out, -1
 
 

@@ -41,7 +41,7 @@ from fmpc_shield.certificates.backup import (
 )
 from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
-from fmpc_shield.certificates.ring_kernels import ellipse_consts, ring_one
+from fmpc_shield.certificates.ring_kernels import ellipse_consts, pose_ring
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -103,16 +103,6 @@ def _steps(
 
 
 @kernel
-def _ring(
-    px: float, py: float, th: float, kappa: float, margin: float, circles: Array,
-    capsules: Array, ellipses: Array, consts: Array, timed: Array, best: float,
-) -> float:  # fmt: skip
-    inv = 1.0 / kappa
-    ox, oy = px - math.sin(th) * inv, py + math.cos(th) * inv
-    return ring_one(ox, oy, abs(inv), margin, circles, capsules, ellipses, consts, timed, best)
-
-
-@kernel
 def _options(
     X: Array, T: Array, dt: float, hold_steps: NDArray[np.int64], a_s: float, b_s: float,
     speed: Array, curv: Array, margin: float, circles: Array, capsules: Array,
@@ -129,8 +119,8 @@ def _options(
     for i in range(M):
         px, py, th, s = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
         scene = (circles, capsules, ellipses, consts, timed)
-        out[i, 0] = _ring(px, py, th, k_hi, margin, *scene, math.inf)
-        out[i, 1] = _ring(px, py, th, k_lo, margin, *scene, math.inf)
+        out[i, 0] = pose_ring(px, py, th, k_hi, margin, *scene, math.inf)
+        out[i, 1] = pose_ring(px, py, th, k_lo, margin, *scene, math.inf)
         s_c = min(max(-(a_s / b_s) * s, speed[0]), speed[1])
         s_ss = (-b_s / a_s) * s_c
         for h in range(hold_steps.shape[0]):
@@ -141,7 +131,7 @@ def _options(
                 v = arc_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
                 if v >= 0.0:
                     qx, qy = arc_point(px, py, th, kh, L)
-                    v = _ring(qx, qy, th + kh * L, kt, margin, *scene, v)
+                    v = pose_ring(qx, qy, th + kh * L, kt, margin, *scene, v)
                 out[i, 2 + 4 * h + c] = v
         if first and out[i].max() >= 0.0:
             return out, i + 1

@@ -3,8 +3,8 @@ of ``fmpc_shield.certificates.planar_scene`` (the formulas: ``circles`` module d
 
 ``ellipse_consts`` prepares each ellipse once per call (axes, rotation); ``ring_one`` is one
 ring's clearance against every barrier (a timed barrier by its whole envelope: a ring is flown
-for ever); ``point_ellipses`` the signed clearance of a point from the ellipses alone (what
-the committed arcs' bisection reads).
+for ever), ``pose_ring`` the same for the ring tangent to a pose; ``point_ellipse`` the signed
+clearance of a point from one ellipse (what the committed arcs' bisection reads).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from fmpc_shield.barriers.ellipse_distance import (
     ellipse_axes,
 )
 
-__all__ = ["capsule_ring", "ellipse_consts", "point_ellipse", "ring_one"]
+__all__ = ["capsule_ring", "ellipse_consts", "point_ellipse", "pose_ring", "ring_one"]
 
 Array = NDArray[np.float64]
 
@@ -105,6 +105,18 @@ def ring_one(
             clr = max(sd - r_out, r_in - d1)  # passes outside, or encloses it
         best = min(best, clr)
     return best
+
+
+@kernel
+def pose_ring(
+    px: float, py: float, th: float, kappa: float, margin: float, circles: Array,
+    capsules: Array, ellipses: Array, consts: Array, timed: Array, best: float,
+) -> float:  # fmt: skip
+    """``ring_one`` of the ring of curvature ``kappa`` tangent to the pose ``(p, th)``: centre
+    ``p + n / kappa`` with ``n = (-sin th, cos th)``, radius ``1 / |kappa|``."""
+    inv = 1.0 / kappa
+    ox, oy = px - math.sin(th) * inv, py + math.cos(th) * inv
+    return ring_one(ox, oy, abs(inv), margin, circles, capsules, ellipses, consts, timed, best)
 
 
 @kernel
