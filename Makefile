@@ -12,8 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# CPU build of torch first: an unpinned torch pulls a multi-gigabyte CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	# rllib, torchrl and video: the integration examples that tests/examples/ runs
-	$(BIN)/python -m pip install -q -e ".[rl,dev,cluster,docs,rllib,torchrl,video]"
+	# rllib, torchrl and video: the integration examples that tests/examples/ runs;
+	# baselines: the alternatives (tests/filters/baselines/)
+	$(BIN)/python -m pip install -q -e ".[rl,dev,cluster,docs,rllib,torchrl,video,baselines]"
 	touch $(STAMP)
 
 demo: $(STAMP)
