@@ -54,7 +54,7 @@ from fmpc_shield.certificates.committed import (
     path_clearance,
     search,
 )
-from fmpc_shield.errors import ArgumentTypeError, FMPCShieldError, InvalidArgumentError
+from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem
 
 __all__ = ["GateResult", "Gatekeeper", "check_margin"]
@@ -329,11 +329,9 @@ class Gatekeeper:
         """The candidate, then the plan's later inputs ``clip(psi^-1(z_k, v_k))``."""
         if plan is None or len(plan[1]) < 2:
             return u[None]
-        model = self._model
         z, v = plan
-        try:
-            later = model.clip_input(model.physical_input(z[1:-1], v[1:]))
-        except FMPCShieldError:  # a singular plan state (the car at zero speed): no plan
+        later = self._model.plan_inputs(z[1:-1], v[1:])
+        if later is None:  # a singular plan state (the car at zero speed): no plan
             return u[None]
         return np.concatenate([u[None], later])
 

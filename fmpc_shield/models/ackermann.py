@@ -296,12 +296,22 @@ class Ackermann(FlatSystem):
             s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
             kappa = (z3 * v2 - z4 * v1) / s**3
             return np.array([s_c, kappa])
-        z = finite_array(z, "z", last_dim=4)
-        v = finite_array(v, "v", last_dim=2)
+        u = self._psi_inv(finite_array(z, "z", last_dim=4), finite_array(v, "v", last_dim=2))
+        if u is None:
+            raise InvalidArgumentError(_SINGULAR)
+        return u
+
+    def plan_inputs(self, z: Array, v: Array) -> Array | None:
+        """``FlatSystem.plan_inputs``: ``physical_input``'s operations, then ``np.clip``."""
+        u = self._psi_inv(z, v)
+        return None if u is None else np.clip(u, *self._bounds)
+
+    def _psi_inv(self, z: Array, v: Array) -> Array | None:
+        """``psi^-1`` of float arrays ``(..., 4)`` and ``(..., 2)``; None at zero speed."""
         z3, z4 = z[..., 2], z[..., 3]
         s = np.hypot(z3, z4)
-        if np.any(s <= 0.0):
-            raise InvalidArgumentError(_SINGULAR)
+        if not (s > 0.0).all():
+            return None
         v1, v2 = v[..., 0], v[..., 1]
         s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
         kappa = (z3 * v2 - z4 * v1) / s**3

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import positive_float
-from fmpc_shield.errors import InvalidArgumentError
+from fmpc_shield.errors import FMPCShieldError, InvalidArgumentError
 
 __all__ = [
     "FlatSystem",
@@ -148,6 +148,17 @@ class FlatSystem(ABC):
     @abstractmethod
     def physical_input(self, z: ArrayLike, v: ArrayLike) -> Array:
         """``psi^-1``: flat state and flat input to physical input."""
+
+    def plan_inputs(self, z: Array, v: Array) -> Array | None:
+        """The physical inputs ``clip(psi^-1(z_k, v_k))`` of a plan's rows (what a gatekeeper
+        flies of a filter's plan), or None when ``psi^-1`` is singular at some ``z_k`` (no
+        plan). Trusts its arguments: finite float64 ``(k, flat_dim)`` and ``(k, input_dim)``.
+        The default composes ``physical_input`` and ``clip_input``; a model may give the same
+        operations without their checks."""
+        try:
+            return self.clip_input(self.physical_input(z, v))
+        except FMPCShieldError:
+            return None
 
     @abstractmethod
     def input_polytope(self, z: ArrayLike) -> tuple[Array, Array]:

@@ -377,9 +377,29 @@ def approximate_safe_set_unchecked(
         source = np.concatenate(src_blocks)
         fallback = np.concatenate(fb_blocks)
     if reach is not None or position_reach is not None:
-        dist = b - A @ z
-        keep = np.ones(dist.size, dtype=bool) if reach is None else dist <= reach
-        if position_reach is not None:  # a row with other components is kept
-            keep &= (dist <= position_reach) | np.any(A[:, output_dim:] != 0.0, axis=1)
+        keep = _within(
+            A, b, z, np.inf if reach is None else reach,
+            np.inf if position_reach is None else position_reach, output_dim,
+        )  # fmt: skip
         A, b, source, fallback = A[keep], b[keep], source[keep], fallback[keep]
     return Polytope._from_rows(A, b, source, fallback)
+
+
+@kernel
+def _within(
+    A: Array, b: Array, z: Array, reach: float, position_reach: float, q: int
+) -> NDArray[np.bool_]:
+    """The rows whose distance ``b_i - a_i^T z`` is within ``reach`` and, for a row of the
+    position alone, within ``position_reach`` (a row with other components is kept)."""
+    r, n = A.shape
+    keep = np.empty(r, dtype=np.bool_)
+    for i in range(r):
+        dist = b[i]
+        for j in range(n):
+            dist -= A[i, j] * z[j]
+        position_only = True
+        for j in range(q, n):
+            if A[i, j] != 0.0:
+                position_only = False
+        keep[i] = dist <= reach and (dist <= position_reach or not position_only)
+    return keep

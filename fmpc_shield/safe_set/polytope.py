@@ -137,7 +137,11 @@ class Polytope:
         """The polytope moved inward by ``clearance`` (m): ``{z : A z <= b - clearance}``, each
         row's barrier ``h_i`` lowered by it (unit rows: every point of the result lies at least
         ``clearance`` inside each row of this one). Trusts ``clearance`` (finite, ``>= 0``)."""
-        return Polytope._from_rows(self.A, self.b - clearance, self.source, self.fallback)
+        out = object.__new__(Polytope)  # the rows are this one's, read-only: shared, unchecked
+        for name in ("A", "source", "fallback"):
+            object.__setattr__(out, name, getattr(self, name))
+        object.__setattr__(out, "b", _frozen(self.b - clearance))
+        return out
 
     @property
     def num_rows(self) -> int:

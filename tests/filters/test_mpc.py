@@ -75,7 +75,10 @@ def test_eq11_plan_is_feasible_and_optimal_against_a_second_solver(solver, data,
     assert res.solver_status == "solved"
     check_plan(res, z, A, b)
     assert res.objective == pytest.approx(ref["objective"], rel=1e-6, abs=1e-6)
-    assert res.xi == pytest.approx(ref["xi"], abs=1e-5)
+    # xi's only cost is -eps xi (a small eps): the objective pins it to objective error / eps,
+    # and PIQP's interior-point stop leaves it looser than DAQP's active set (hypothesis found
+    # a QP with PIQP's xi 1.3e-5 off the reference's at an objective within 1e-6)
+    assert res.xi == pytest.approx(ref["xi"], abs=1e-5 if solver == "daqp" else 5e-5)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "piqp"])
@@ -240,7 +243,10 @@ def test_clf_cbf_qp_matches_second_solver(monkeypatch, solver):
     Pc = scipy.linalg.solve_discrete_are(Fd, Gd, Qc, Rc)
     ref = dense_qp(z, A, b, N, clf=(goal, Qc, Rc, Pc))
     assert res.objective == pytest.approx(ref["objective"], rel=1e-6)
-    assert res.xi == pytest.approx(ref["xi"], abs=1e-5)
+    # xi's only cost is -eps xi (a small eps): the objective pins it to objective error / eps,
+    # and PIQP's interior-point stop leaves it looser than DAQP's active set (hypothesis found
+    # a QP with PIQP's xi 1.3e-5 off the reference's at an objective within 1e-6)
+    assert res.xi == pytest.approx(ref["xi"], abs=1e-5 if solver == "daqp" else 5e-5)
 
 
 def test_clf_cbf_regulates_to_the_goal_in_the_empty_arena():

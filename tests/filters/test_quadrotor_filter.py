@@ -245,19 +245,21 @@ def test_the_working_set_gives_the_rows_of_the_full_form():
 
 
 def test_the_working_set_is_exact_for_the_car_too():
-    """Opted in (``working_set=True``) on the paper's loop: the optimum of every row at once."""
+    """The default working set on the paper's loop: the optimum of every row at once (and of a
+    second solver, tight PIQP on the reduced form)."""
     sc = paper_scenario()
     recorder = Recorder(DAQPBackend())
     filt, x = FMPCCBF(sc.model, solver=recorder), sc.x0.copy()
     for k in range(30):
         u_nom = np.array([8.0, 0.05 * np.cos(0.2 * k)])
         x = sc.model.step(x, filt.filter(x, u_nom, sc.barriers).u, DT)
-    lazy, full = DAQPBackend(working_set=True), DAQPBackend()
+    lazy, full, piqp = DAQPBackend(), DAQPBackend(working_set=False), PIQPBackend(**TIGHT)
     for problem in recorder.problems:
-        a, b = lazy.solve_mpc(problem), full.solve_mpc(problem)
-        assert a.solved == b.solved
+        a, b, c = lazy.solve_mpc(problem), full.solve_mpc(problem), piqp.solve_mpc(problem)
+        assert a.solved == b.solved == c.solved
         if a.solved:
             assert abs(a.objective - b.objective) <= 1e-7 * (1.0 + abs(b.objective))
+            assert abs(a.objective - c.objective) <= 1e-6 * (1.0 + abs(c.objective))
 
 
 def test_the_quadrotors_hessian_is_diagonal_and_its_box_orthonormal():

@@ -23,13 +23,16 @@ What each DAQP exit does (``DAQPCounts`` counts them):
   form), and the status is PIQP's with ``" (piqp)"`` appended, e.g. ``"solved (piqp)"``.
 * an input set with no parallelepiped form (no box coordinates): PIQP as well.
 
-**A working set** (``working_set``; by default for a QP with state rows, ``MPCProblem.state``:
-the quadrotor's, not the car's, whose QPs stay as they were). The CBF and state constraints go
-to DAQP as a working set (``fmpc_shield.qp.lazy_rows``, exact): first those that the last plan,
-shifted by a step, has binding or violated, then, solve by solve, those the answer violates,
-until it violates none (at most ``ROUNDS`` times, then all of them). An infeasible verdict on
-the way is the QP's. Why: DAQP's time follows its rows, and on the quadrotor's QPs few of many
-rows bind (``docs/design/solvers.md``, "The working set").
+**A working set** (``working_set``, on by default). The CBF and state constraints go to DAQP
+as a working set (``fmpc_shield.qp.lazy_rows``, exact): first those that the last plan, shifted
+by a step, has binding or violated, then, solve by solve, those the answer violates, until it
+violates none (at most ``ROUNDS`` times, then all of them). An infeasible verdict on the way is
+the QP's. Why: DAQP's time follows its rows, and few of many rows bind. Measured on the car's
+1,500 recorded env steps (``scripts/bench_steps.py``'s workload, 3 interleaved replays): mean
+step 0.85 -> 0.73 ms, p95 1.46 -> 1.14 ms, every status the same and every input within 1e-11
+of the full form's (80% bit for bit); on the paper loop mean 0.79 -> 0.73 ms, inputs within
+3e-13 (``docs/design/solvers.md``, "The working set"). ``working_set=False`` gives every row
+at once.
 
 A status without a suffix is DAQP's. Determinism: DAQP keeps no state between calls and the
 backend only the last plan's states and slack (plain data, for the working set's first guess),
@@ -135,8 +138,8 @@ class DAQPBackend(QPBackend):
 
     Args:
         piqp: settings of the PIQP fallback (``PIQPBackend``; default its defaults).
-        working_set: give DAQP its constraints as a working set (module docstring): True,
-            False, or None (default) for the QPs with state rows.
+        working_set: give DAQP its constraints as a working set (module docstring; default
+            True), or every row at once (False).
         **settings: DAQP settings (``DAQP_SETTINGS``) over DAQP's defaults.
 
     Raises:
@@ -152,15 +155,15 @@ class DAQPBackend(QPBackend):
     def __init__(
         self,
         piqp: Mapping[str, Any] | None = None,
-        working_set: bool | None = None,
+        working_set: bool = True,
         **settings: Any,
     ) -> None:
         if piqp is not None and not isinstance(piqp, Mapping):
             raise ArgumentTypeError(
                 f"piqp must be a mapping of PIQP settings or None, got {piqp!r}"
             )
-        if working_set is not None and not isinstance(working_set, bool):
-            raise ArgumentTypeError(f"working_set must be True, False or None, got {working_set!r}")
+        if not isinstance(working_set, bool):
+            raise ArgumentTypeError(f"working_set must be True or False, got {working_set!r}")
         self.working_set = working_set
         self.settings = _check_settings(settings)
         self.piqp = PIQPBackend(**dict(piqp or {}))
@@ -259,9 +262,8 @@ class DAQPBackend(QPBackend):
         if problem.inputs.box is None:
             return self._by_piqp(self.piqp.solve_mpc(problem), "no_box")
         qp = self._form(problem)
-        lazy = problem.state is not None if self.working_set is None else self.working_set
-        qp.update(problem, lazy)
-        if lazy:
+        qp.update(problem, self.working_set)
+        if self.working_set:
             outcome = self._by_working_set(qp, problem)
         else:
             outcome = self._settle(qp, qp.H, qp.f, qp.A, qp.upper, qp.lower)
