@@ -1,8 +1,10 @@
-"""Benchmark the shield: stages, full steps, the paper's pipeline, backends, scaling, throughput.
+"""Benchmark the shield: stages, the floor, full steps, the paper's pipeline, backends, scaling,
+throughput, cold and warm first steps.
 
 Writes ``DIR/bench.json`` and ``DIR/bench.md`` (also printed), default ``docs/bench``::
 
     python scripts/bench.py [--out docs/bench] [--quick] [--no-jit] [--certificate-only]
+                            [--processes 5 --pin-cpu 0]
 
 In one run, on two workloads (``scripts/bench_steps.py``: the paper's closed loop with the
 paper's weights; random env scenes under random actions with the minimal weights), and the
@@ -10,16 +12,25 @@ quadrotor's shield step in its random scenes under random actions:
 
 * the per-stage breakdown and the full ``Shield.step`` (medians of replays), and the steps
   whose QP is infeasible;
+* the floor: DAQP alone on the very QPs the steps handed it, captured from a replay and timed
+  in passes interleaved with the steps', means and medians and their ratios; and the function
+  calls a step makes (``scripts/bench_floor.py``);
+* the certificate's cost: committed trajectories against the one-step gate (issue 22);
 * the paper's pipeline on the paper workload's states (every row, the QP rebuilt, ECOS via
   qpsolvers) and its ratio to the shield's step, with the ECOS-only ratio beside it;
 * every backend on identical QPs against a tight reference (``scripts/compare_solvers.py``);
 * scaling in ``N`` and the number of barriers, with fitted exponents;
 * env steps/s shielded and bare, PPO training steps/s shielded and unshielded, each pair
   interleaved in one process (``scripts/bench_throughput.py``);
-* the first-import / JIT times of fresh interpreters;
+* the first-import / JIT times of fresh interpreters, with an empty cache and a warm one;
 
-then ticks the targets of ``TARGETS``. ``--quick`` gives the same keys from a few steps of each
-(seconds; what the test suite runs). Timings on a shared machine are noisy: compare numbers from
+then ticks the targets of ``TARGETS``. ``bench.md`` holds only the figures of the run that wrote
+it (``scripts/bench_report.py``); the docs' reading of a run names the run it read
+(``docs/results/speed.md``). ``--quick`` gives the same keys from a few steps of each (seconds;
+what the test suite runs; no empty-cache compile). ``--processes K`` runs the whole bench in
+``K`` fresh processes one after another (``--pin-cpu C``: each pinned to CPU ``C`` with
+``taskset``) and reports the median of each figure with the targets' spread
+(``scripts/bench_protocol.py``). Timings on a shared machine are noisy: compare numbers from
 the same run, and read the load averages it records.
 """
 
@@ -31,6 +42,7 @@ import os
 import platform
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -41,15 +53,19 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_floor
+import bench_protocol
+import bench_report
 import bench_steps
 import bench_throughput
 import compare_solvers
 import numpy as np
-from cli_checks import output_dir
+from cli_checks import output_dir, positive_int
 
-#: Appended to ``bench.md``: what bounds each target and what would move it.
-ANALYSIS = Path(__file__).resolve().parents[1] / "docs" / "bench" / "analysis.md"
-#: The targets (issue 13): name -> (description, how it is read off the report, bound, sense).
+ROOT = Path(__file__).resolve().parents[1]
+#: The targets (issues 13, 22, 23): name -> (description, how it is read off the report, bound,
+#: sense). A figure the run did not measure (the empty-cache compile under ``--quick``) is
+#: reported as not measured, its target neither met nor missed.
 TARGETS = {
     "step_paper": (
         "Shield.step median, paper loop (ms)",
@@ -60,7 +76,13 @@ TARGETS = {
     "step_env": (
         "Shield.step median, env scenes (ms)",
         ("env", "stages", "step_ms", "median"),
-        0.5,
+        0.3,
+        "<=",
+    ),
+    "floor_env": (
+        "Shield.step mean / DAQP-alone mean on the step's captured QPs, env scenes",
+        ("floor", "env", "mean_ratio"),
+        1.3,
         "<=",
     ),
     "infeasible": ("step with an infeasible QP, median (ms)", ("infeasible_ms",), 0.6, "<="),
@@ -72,8 +94,8 @@ TARGETS = {
     ),
     "pipeline": ("paper's pipeline / shield step, paper states", ("pipeline_ratio",), 40, ">="),
     "env_rate": ("shielded env steps/s", ("env_rate", "shielded"), 800, ">="),
-    "env_ratio": ("shielded / bare env steps/s", ("env_rate", "ratio"), 0.3, ">="),
-    "ppo_ratio": ("shielded / unshielded PPO env steps/s", ("ppo", "ratio"), 0.5, ">="),
+    "env_ratio": ("shielded / bare env steps/s", ("env_rate", "ratio"), 0.35, ">="),
+    "ppo_ratio": ("shielded / unshielded PPO env steps/s", ("ppo", "ratio"), 0.6, ">="),
     "certificate_ratio": (
         "Shield.step, committed trajectories / one-step gate, env scenes",
         ("certificate", "ratio"),
@@ -82,17 +104,18 @@ TARGETS = {
     ),
     "exp_barriers": ("scaling exponent in the barriers", ("exponents", "barriers"), 1.0, "<="),
     "exp_horizon": ("scaling exponent in N (N <= 50)", ("exponents", "N"), 1.5, "<="),
-}
-STAGE_LABELS = {
-    "safe_set_ms": "input set, pruning distance, safe set (Section III)",
-    "prune_ms": "exact row pruning",
-    "build_ms": "the step's QP data (objective terms)",
-    "solve_ms": "backend: condensed form, DAQP, answer check, plan",
-    "map_ms": "mapping back (psi^-1, clip)",
-    "filter_ms": "filter call (FMPCCBF.filter_unchecked)",
-    "certificate_ms": "certificate (gatekeeper) and shield overhead",
-    "step_ms": "**full Shield.step**",
-    "step_cpu_ms": "full Shield.step, the thread's CPU time",
+    "cold_first_step": (
+        "first shielded step of a fresh process, empty cache (s)",
+        ("jit", "cold_cache", "first_step_s"),
+        3.0,
+        "<=",
+    ),
+    "cold_process": (
+        "whole fresh process with an empty cache, start to exit (s)",
+        ("jit", "cold_cache", "process_s"),
+        5.0,
+        "<=",
+    ),
 }
 
 
@@ -120,9 +143,13 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def run(quick: bool, jit: bool) -> dict[str, Any]:
+def run(quick: bool, jit: bool, argv: list[str] | None = None) -> dict[str, Any]:
     """Every section (module docstring) into one report."""
-    report: dict[str, Any] = {"mode": "quick" if quick else "full", "machine": machine_info()}
+    report: dict[str, Any] = {
+        "mode": "quick" if quick else "full",
+        "run": run_info(sys.argv[1:] if argv is None else argv),
+        "machine": machine_info(),
+    }
     t_start = time.perf_counter()
     passes = 2 if quick else 3
     works = {
@@ -135,6 +162,8 @@ def run(quick: bool, jit: bool) -> dict[str, Any]:
         res.pop("step_ms_all")
         report[name] = res
     report["infeasible_ms"] = report["env"]["infeasible_step_ms"]["median"]
+    report["floor"] = {name: bench_floor.floor(work, passes) for name, work in works.items()}
+    report["calls"] = {name: bench_floor.profile_calls(work) for name, work in works.items()}
     report["certificate"] = certificate_cost(works["env"], passes)
 
     pipe = bench_steps.paper_pipeline(works["paper"])
@@ -165,7 +194,7 @@ def run(quick: bool, jit: bool) -> dict[str, Any]:
         100 if quick else 2000, 50 if quick else 100
     )
     report["ppo"] = bench_throughput.ppo_throughput(1 if quick else 3, 64 if quick else None)
-    report["jit"] = bench_throughput.jit_times(cold=jit and not quick)
+    report["jit"] = bench_throughput.import_and_jit(cold=jit and not quick)
     report["machine"]["load_average_end"] = list(os.getloadavg())
     report["wall_s"] = time.perf_counter() - t_start
     report["targets"] = targets(report)
@@ -199,156 +228,87 @@ def certificate_cost(work: bench_steps.Workload, passes: int) -> dict[str, Any]:
 
 
 def targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each target of ``TARGETS`` read off ``report``: its value and whether it is met (None:
+    not measured in this run)."""
     out = {}
     for key, (text, path, bound, sense) in TARGETS.items():
-        value: Any = report
-        for part in path:
-            value = value[part]
-        met = value is not None and (value <= bound if sense == "<=" else value >= bound)
+        value = bench_protocol.lookup(report, path)
+        met = None if value is None else bool(value <= bound if sense == "<=" else value >= bound)
         out[key] = {"text": text, "value": value, "bound": bound, "sense": sense, "met": met}
     return out
 
 
-def fmt(value: float | None, digits: int = 3) -> str:
-    return "n/a" if value is None else f"{value:.{digits}f}"
+def commit() -> str | None:
+    """The checkout's commit, read from ``.git`` (no git process), or None."""
+    git = ROOT / ".git"
+    try:
+        if git.is_file():  # a worktree: "gitdir: PATH"
+            git = (ROOT / git.read_text().split(":", 1)[1].strip()).resolve()
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref:"):
+            return head
+        ref = head.split(":", 1)[1].strip()
+        folders = [git]
+        if (git / "commondir").is_file():  # a worktree's refs live in the common folder
+            folders.append((git / (git / "commondir").read_text().strip()).resolve())
+        for folder in folders:
+            if (folder / ref).is_file():
+                return (folder / ref).read_text().strip()
+            packed = folder / "packed-refs"
+            for line in packed.read_text().splitlines() if packed.is_file() else ():
+                if line.endswith(" " + ref):
+                    return line.split()[0]
+    except (OSError, IndexError):
+        pass
+    return None
 
 
-def markdown(r: dict[str, Any]) -> str:
-    m = r["machine"]
-    load = ", ".join(f"{v:.2f}" for v in m["load_average_start"])
-    load_end = ", ".join(f"{v:.2f}" for v in m["load_average_end"])
-    lines = [
-        "# fmpc-shield benchmark",
-        "",
-        f"Machine: {m['cpu_model']}, {m['cores']} cores; Python {m['python']}, numpy "
-        f"{m['numpy']}, numba {m['numba']}, daqp {m['daqp']}; load average {load} at the start, "
-        f"{load_end} at the end (a shared machine). Mode: {r['mode']}; {r['wall_s']:.0f} s.",
-        "",
-        "## Targets",
-        "",
-    ]
-    for t in r["targets"].values():
-        lines.append(
-            f"- [{'x' if t['met'] else ' '}] {t['text']} {t['sense']} {t['bound']:g}: "
-            f"{fmt(t['value'], 3)}"
-        )
-    lines += ["", "## A shield step, stage by stage (median / p95 ms over the recorded steps)", ""]
-    lines += ["| stage | paper loop | env scenes | quadrotor scenes |", "|---|---:|---:|---:|"]
-    for key, label in STAGE_LABELS.items():
-        cells = [r[w]["stages"][key] for w in ("paper", "env", "quadrotor")]
-        lines.append(
-            f"| {label} | "
-            + " | ".join(f"{fmt(c['median'])} / {fmt(c['p95'])}" for c in cells)
-            + " |"
-        )
-    for name in ("paper", "env", "quadrotor"):
-        w = r[name]
-        lines.append(
-            f"\n{name}: {w['steps']} steps, {w['passes']} replays; QP rows median "
-            f"{fmt(w['qp_rows']['median'], 0)}, DAQP iterations median "
-            f"{fmt(w['iterations']['median'], 0)}; {w['infeasible_steps']} steps with an "
-            f"infeasible QP (median {fmt(w['infeasible_step_ms']['median'])} ms); mean step "
-            f"{fmt(w['step_ms_mean'])} ms; statuses {w['statuses']}."
-        )
-    c = r["certificate"]
-    lines += [
-        "",
-        "## The certificate's cost (env scenes, the same recorded steps)",
-        "",
-        f"Committed trajectories (the car's default, `BackupArcs`): step median "
-        f"{fmt(c['step_ms'])} ms, certificate {fmt(c['certificate_ms'])} ms "
-        f"({100 * c['share']:.0f}% of the step); the one-step gate of two rings "
-        f'(`backup="circles"`): {fmt(c["step_ms_one_step"])} ms, certificate '
-        f"{fmt(c['certificate_ms_one_step'])} ms ({100 * c['share_one_step']:.0f}%); ratio "
-        f"**{c['ratio']:.2f}x**.",
-    ]
-    pp = r["pipeline"]
-    lines += [
-        "",
-        "## The paper's pipeline on the paper loop's states",
-        "",
-        f"Every row, the row-form QP rebuilt, ECOS via qpsolvers, no certificate: median "
-        f"{fmt(pp['step_ms']['median'])} ms, **{r['pipeline_ratio']:.1f}x** the shield's step; "
-        f"counting only the time inside `ecos.solve` {fmt(pp['ecos_only_step_ms']['median'])} "
-        f"ms, {r['pipeline_ratio_ecos_only']:.1f}x.",
-        "",
-        "## Backends on identical QPs (reference: quadprog on the condensed form)",
-        "",
-    ]
-    for name, table in r["solvers"].items():
-        lines += [
-            f"{name}: {table['qps']} QPs ({table['infeasible_qps']} infeasible by tight PIQP).",
-            "",
-            "| backend | median ms | p95 ms | infeasible QPs ms | max rel. objective diff | "
-            "max abs v0 diff | solved | verdicts differing |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for cand, row in table.items():
-            if not isinstance(row, dict):
-                continue
-            obj, v0 = row.get("max_rel_objective_diff"), row.get("max_v0_diff")
-            lines.append(
-                f"| {cand} | {fmt(row['median_ms'])} | {fmt(row['p95_ms'])} | "
-                f"{fmt(row['median_ms_infeasible'])} | "
-                f"{'n/a' if obj is None else f'{obj:.1e}'} | {'n/a' if v0 is None else f'{v0:.1e}'}"
-                f" | {row.get('solved', '')} | {row.get('verdicts_differing', '')} |"
-            )
-        lines.append("")
-    Ns = sorted({c["N"] for c in r["scaling"]})
-    Bs = sorted({c["barriers"] for c in r["scaling"]})
-    cell = {(c["N"], c["barriers"]): c for c in r["scaling"]}
-    ex, ex_all = r["exponents"], r["exponents_all_N"]
-    lines += [
-        "## Scaling (median Shield.step ms, paper loop in scenes of random circles; QP rows)",
-        "",
-        "| N \\ circles | " + " | ".join(map(str, Bs)) + " |",
-        "|---|" + "---:|" * len(Bs),
-    ]
-    for N in Ns:
-        lines.append(
-            f"| {N} | "
-            + " | ".join(
-                f"{cell[N, B]['step_ms']:.2f} ({cell[N, B]['qp_rows_median']:.0f})" for B in Bs
-            )
-            + " |"
-        )
-    env, ppo, jit = r["env_rate"], r["ppo"], r["jit"]
-    lines += [
-        "",
-        f"Fitted exponents (step ~ N^a barriers^b), N <= 50: a = {ex['N']:.2f}, b = "
-        f"{ex['barriers']:.2f}; with every N: a = {ex_all['N']:.2f}, b = {ex_all['barriers']:.2f}.",
-        "",
-        "## Throughput (one process, interleaved)",
-        "",
-        f"- env: bare {env['bare']:.0f} steps/s, shielded {env['shielded']:.0f} steps/s "
-        f"(ratio {env['ratio']:.2f}); per second of the thread's CPU time: bare "
-        f"{env['bare_cpu']:.0f}, shielded {env['shielded_cpu']:.0f} (ratio {env['ratio_cpu']:.2f})",
-        f"- PPO (TrainConfig defaults, n_steps {ppo['n_steps']}, {ppo['rounds']} rollouts "
-        f"each): unshielded {ppo['unshielded']:.0f}, shielded {ppo['shielded']:.0f} env steps/s "
-        f"(ratio {ppo['ratio']:.2f})",
-        "",
-        "## Import and JIT (fresh interpreters, s)",
-        "",
-        f"- numba's import: {jit['numba_import']['import_s']:.2f}",
-    ]
-    for key, label in (("cold_cache", "empty cache (compile)"), ("warm_cache", "warm cache")):
-        j = jit[key]
-        if j is not None:
-            lines.append(
-                f"- {label}: import {j['import_s']:.2f}, first step {j['first_step_s']:.2f}, "
-                f"second step {1e3 * j['second_step_s']:.2f} ms, process {j['process_s']:.2f}"
-            )
-    lines.append("")
-    if ANALYSIS.exists():  # the hand-written reading of the targets (docs/bench/analysis.md)
-        lines += [ANALYSIS.read_text()]
-    return "\n".join(lines)
+def run_info(argv: list[str]) -> dict[str, Any]:
+    """Which run: when (UTC), on which commit, with which command."""
+    return {
+        "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "commit": commit(),
+        "command": " ".join(["scripts/bench.py", *argv]),
+    }
+
+
+def protocol(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
+    """``--processes`` / ``--pin-cpu``: the whole bench in fresh processes, the median report
+    (``scripts/bench_protocol.py``), its targets ticked on the medians."""
+    child = [*(["--quick"] if args.quick else []), *(["--no-jit"] if args.no_jit else [])]
+    t0, info = time.perf_counter(), run_info(argv)
+    ran = bench_protocol.run_processes(child, args.processes, args.pin_cpu)
+    reports = ran.pop("reports")
+    report = bench_protocol.aggregate(reports)
+    report["run"] = info
+    report["machine"]["load_average_start"] = ran["load_average_start"]
+    report["machine"]["load_average_end"] = ran["load_average_end"]
+    report["wall_s"] = time.perf_counter() - t0
+    report["targets"] = targets(report)
+    paths = {**{k: path for k, (_, path, _, _) in TARGETS.items()}, **bench_protocol.SPREAD_PATHS}
+    report["protocol"] = {**ran, "spread": bench_protocol.spread(reports, paths)}
+    return report
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=output_dir, default=Path("docs/bench"), help="output directory")
     p.add_argument("--quick", action="store_true", help="a few steps of everything (seconds)")
     p.add_argument("--no-jit", action="store_true", help="skip the empty-cache compile")
+    p.add_argument(
+        "--processes",
+        type=positive_int,
+        default=1,
+        help="run the whole bench in this many fresh processes, one after another, and report "
+        "the median of each figure (default 1: this process)",
+    )
+    p.add_argument(
+        "--pin-cpu",
+        type=bench_protocol.cpu,
+        default=None,
+        help="pin each fresh process to this CPU with taskset -c (where taskset exists)",
+    )
     p.add_argument(
         "--certificate-only",
         action="store_true",
@@ -363,9 +323,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         (args.out / "certificate.json").write_text(json.dumps(cost, indent=2) + "\n")
         print(json.dumps(cost, indent=2))
         return cost
-    report = run(args.quick, not args.no_jit)
+    if args.processes > 1 or args.pin_cpu is not None:
+        report = protocol(args, argv)
+    else:
+        report = run(args.quick, not args.no_jit, argv)
     (args.out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
-    text = markdown(report)
+    text = bench_report.markdown(report)
     (args.out / "bench.md").write_text(text)
     print(text)
     return report

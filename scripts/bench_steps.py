@@ -140,14 +140,20 @@ def _record_random(name: str, bare: Any, steps: int, seed: int) -> Workload:
     return Workload(name, plant.model, plant.dt, "minimal", 50, out)
 
 
-def breakdown(work: Workload, passes: int, backup: str | None = None) -> dict[str, Any]:
-    """Per-stage times of every recorded step (median over ``passes`` replays), their medians
-    and 95th percentiles, and the steps whose QP was infeasible; ``backup`` names the shield's
-    backup family (``Shield(backup=...)``; None: the model's default)."""
-    shield = Shield(
+def make_shield(work: Workload, backup: str | None = None) -> Shield:
+    """A fresh shield of the workload's settings; ``backup`` names the shield's backup family
+    (``Shield(backup=...)``; None: the model's default)."""
+    return Shield(
         work.model, work.dt, backup=backup, weights=work.weights,
         filter_options={"horizon": work.horizon},
     )  # fmt: skip
+
+
+def breakdown(work: Workload, passes: int, backup: str | None = None) -> dict[str, Any]:
+    """Per-stage times of every recorded step (median over ``passes`` replays), their medians
+    and 95th percentiles, and the steps whose QP was infeasible; ``backup`` as in
+    ``make_shield``."""
+    shield = make_shield(work, backup)
     filt = shield.filter
     assert isinstance(filt, FMPCCBF)
     keys = (*STAGES, "filter_ms", "certificate_ms", "step_ms", "step_cpu_ms")

@@ -7,9 +7,13 @@ pair interleaved in one process; and the compiled kernels' import and first-call
 * ``ppo_throughput``: two ``stable_baselines3.PPO`` learners with ``TrainConfig``'s default PPO
   settings, one on ``SHIELDED_ENV_ID`` and one on ``ENV_ID`` (``agents.train.env_spec``),
   alternating ``learn`` calls of one rollout each (collection and update); steps/s of each.
-* ``jit_times``: fresh interpreters importing the shield and taking one step, with a cache
-  folder of their own (``NUMBA_CACHE_DIR``) that is empty (the first compile) and then warm
-  (the cached load), and numba's own import.
+* ``import_and_jit`` (what the bench calls): fresh interpreters to the first shielded steps,
+  with an empty numba cache (the first compile) and then the one it filled, through
+  ``scripts/cold_start.py``'s ``measure`` (the car's shielded env); and numba's own import.
+  Without the empty cache (``--quick``), or without ``scripts/cold_start.py``: ``jit_times``,
+  fresh interpreters importing the shield and taking one step of the paper's scene, with a
+  cache folder of their own (``NUMBA_CACHE_DIR``) that is empty and then warm, or with the
+  install's own cache only.
 """
 
 from __future__ import annotations
@@ -126,14 +130,19 @@ def _fresh(code: str, cache: str | None) -> dict[str, float]:
     return {**json.loads(proc.stdout.strip().splitlines()[-1]), "process_s": wall}
 
 
-def jit_times(cold: bool) -> dict[str, Any]:
-    """Fresh-interpreter times (s): numba's import; the shield's import and first steps with a
-    warm cache; with ``cold``, the same with an empty cache first (the compile)."""
-    numba_code = (
+def numba_import() -> dict[str, float]:
+    """numba's own import in a fresh interpreter (s)."""
+    code = (
         "import json, time; t = time.perf_counter(); import numba; "
         "print(json.dumps({'import_s': time.perf_counter() - t}))"
     )
-    out: dict[str, Any] = {"numba_import": _fresh(numba_code, None)}
+    return _fresh(code, None)
+
+
+def jit_times(cold: bool) -> dict[str, Any]:
+    """Fresh-interpreter times (s): numba's import; the shield's import and first steps with a
+    warm cache; with ``cold``, the same with an empty cache first (the compile)."""
+    out: dict[str, Any] = {"numba_import": numba_import()}
     with tempfile.TemporaryDirectory() as cache:
         if cold:
             out["cold_cache"] = _fresh(_FIRST_STEP, cache)
@@ -142,6 +151,29 @@ def jit_times(cold: bool) -> dict[str, Any]:
             out["cold_cache"] = None
             out["warm_cache"] = _fresh(_FIRST_STEP, None)  # the install's own cache
     return out
+
+
+def import_and_jit(cold: bool, platform: str = "car") -> dict[str, Any]:
+    """The bench's "Import and JIT" section and its cold-start targets (``cold_cache``'s
+    ``first_step_s`` and ``process_s``), in fresh interpreters: numba's import; with ``cold``,
+    ``scripts/cold_start.py``'s ``measure`` of ``platform``'s shielded env (its first steps)
+    with an empty cache and then with the cache it filled; without, only the warm first steps
+    with the install's own cache (``jit_times``: no compile). Where ``scripts/cold_start.py``
+    is missing, ``jit_times`` measures both (the paper scene's ``Shield``)."""
+    try:
+        from cold_start import kernel_table, measure
+    except ImportError:
+        return {**jit_times(cold), "method": "bench_throughput.jit_times"}
+    if not cold:
+        return {**jit_times(cold=False), "method": "bench_throughput.jit_times"}
+    out: dict[str, Any] = {"numba_import": numba_import()}
+    with tempfile.TemporaryDirectory(prefix="fmpc_shield-bench-cache-") as cache:
+        for key in ("cold_cache", "warm_cache"):
+            run = measure(platform, cache)
+            rows = kernel_table([{"compiles": run.pop("compiles", [])}])[:5]
+            run["slowest_compiles_s"] = {r["kernel"]: r["self_s"] + r["library_s"] for r in rows}
+            out[key] = run
+    return {**out, "method": "cold_start.measure", "platform": platform}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

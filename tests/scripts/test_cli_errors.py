@@ -24,6 +24,8 @@ SCRIPTS = ROOT / "scripts"
 NOT_HERE = {
     "cli_checks.py": "the checks the scripts share, not a script",
     "stress.py": "its inputs are checked by its parse_args (tests/scripts/test_stress.py)",
+    "bench_report.py": "bench.py's Markdown report, not a script",
+    "bench_protocol.py": "bench.py's --processes / --pin-cpu, not a script",
 }
 #: Environment variables the bench scripts set for themselves (restored after each case).
 BENCH_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -93,8 +95,12 @@ CASES = [
         ["record", "--out", "{tmp}/r.npz", "--seeds", "0"],
         ["--seeds", "'0'", ">= 1"],
     ),
-    # bench.py, bench_steps.py, bench_throughput.py, compare_solvers.py
+    # bench.py, bench_steps.py, bench_floor.py, bench_throughput.py, compare_solvers.py
     ("bench.py", ["--quick", "--out", "{file}/bench"], ["{file}/bench", "not a directory"]),
+    ("bench.py", ["--quick", "--processes", "0"], ["--processes", "'0'", ">= 1"]),
+    ("bench.py", ["--quick", "--pin-cpu", "-1"], ["--pin-cpu", "'-1'", "CPUs"]),
+    ("bench_floor.py", ["--workload", "nope"], ["'nope'", "env", "quadrotor"]),
+    ("bench_floor.py", ["--passes", "0"], ["--passes", "'0'", ">= 1"]),
     ("bench_steps.py", ["--workload", "nope"], ["'nope'", "paper", "quadrotor"]),
     ("bench_steps.py", ["--steps", "0"], ["--steps", "'0'"]),
     ("bench_throughput.py", ["--steps", "-3"], ["--steps", "'-3'", ">= 1"]),
