@@ -33,6 +33,7 @@ nav:
       - Learning: results/learning.md
       - Certificate: results/certificate.md
       - Quadrotor: results/quadrotor.md
+      - The alternatives: results/alternatives.md
   - Design notes:
       - Architecture: design/architecture.md
       - The maths: design/math.md

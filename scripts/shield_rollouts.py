@@ -10,7 +10,15 @@ seed) on the registered environment (``fmpc_shield/AckermannBarriersShielded-v0`
 ``--shield`` takes the vocabulary of every script (``off``, ``fmpc_cbf``, ``ecbf``);
 ``--filter-weights`` the FMPC-CBF objective weights (``minimal`` by default, the
 minimal-intervention ones agents train with; the paper's tables pass ``paper``;
-``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``). Writes ``DIR/summary.json``:
+``fmpc_shield.filters.fmpc.FILTER_WEIGHTS``). ``--baseline NAME`` (the car only) puts one of
+the alternatives the shield is measured against in the shield's place as its filter
+(``fmpc_shield.filters.baselines``: ``nmpc_cbf``, the nonlinear MPC-CBF in CasADi + IPOPT,
+which needs the ``baselines`` extra; ``cbf_qp``, the one-step HOCBF QP with hard rows;
+``cbf_qp_relaxed``, with a slack on each row), with the gatekeeper unless ``--no-certify``::
+
+    python scripts/shield_rollouts.py --episodes 20 --baseline nmpc_cbf --no-certify --out DIR
+
+Writes ``DIR/summary.json``:
 
 | key                        | meaning                                                     |
 |----------------------------|-------------------------------------------------------------|
@@ -40,6 +48,7 @@ import argparse
 import json
 import multiprocessing as mp
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
@@ -54,20 +63,40 @@ from fmpc_shield.agents.extras import import_extra
 from fmpc_shield.agents.heuristics import CAR_POLICIES, POLICIES, make_policy
 from fmpc_shield.agents.rollouts import Episode, run_episode, timing_summary
 from fmpc_shield.agents.train import env_spec
+from fmpc_shield.filters.baselines import BASELINES, make_baseline
 
 tqdm = import_extra("tqdm", "rl", "scripts/shield_rollouts.py").tqdm
 
 
 def make_env(args: argparse.Namespace):
-    """The env of one rollout, inside the shield unless ``--shield off``."""
+    """The env of one rollout, inside the shield unless ``--shield off``; with
+    ``--baseline``, the shield's filter is that baseline."""
+    baseline = getattr(args, "baseline", None)
     config = TrainConfig(
         platform=args.platform,
-        shield=args.shield,
+        shield="fmpc_cbf" if baseline else args.shield,
         certify=not args.no_certify,
         filter_weights=args.filter_weights,
         env_config={"moving": args.moving, "appear": args.appear},
     )
-    return make_registered_env(*env_spec(config, evaluation=True))
+    env_id, kwargs = env_spec(config, evaluation=True)
+    if baseline:
+        kwargs.pop("weights", None)  # the FMPC-CBF's weights: a baseline has its own objective
+        model, dt = plant_model(config.platform, args.moving, args.appear)
+        kwargs["filter"] = make_baseline(baseline, model, dt)
+    return make_registered_env(env_id, kwargs)
+
+
+@lru_cache(maxsize=8)
+def plant_model(platform: str, moving: bool, appear: bool):
+    """``(model, dt)`` of the plant of these settings (read off a bare env, once a process)."""
+    scene = {"moving": moving, "appear": appear}
+    config = TrainConfig(platform=platform, shield="off", env_config=scene)
+    env = make_registered_env(*env_spec(config, evaluation=True))
+    try:
+        return env.unwrapped.model, env.unwrapped.dt
+    finally:
+        env.close()
 
 
 def _episode(job: tuple[int, argparse.Namespace]) -> Episode:
@@ -84,12 +113,16 @@ def summarise(episodes: list[Episode], args: argparse.Namespace) -> dict:
     (``SafetyCounters.summary``), and the names the module doc's table lists."""
     total = sum((e.counters for e in episodes), SafetyCounters())
     rates = total.summary()
+    baseline = getattr(args, "baseline", None)
     return {
         "platform": args.platform,
         "policy": args.policy,
-        "shield": args.shield,
+        "shield": baseline or args.shield,
+        "baseline": baseline,
         "certify": not args.no_certify,
-        "filter_weights": args.filter_weights if args.shield == "fmpc_cbf" else None,
+        "filter_weights": args.filter_weights
+        if args.shield == "fmpc_cbf" and not baseline
+        else None,
         "moving": args.moving,
         "appear": args.appear,
         "seed": args.seed,
@@ -119,18 +152,32 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--appear", action="store_true", help="barriers appear during episodes")
     p.add_argument("--no-certify", action="store_true", help="filter alone, no gatekeeper")
     add_filter_weights_argument(p)
+    p.add_argument(
+        "--baseline",
+        choices=BASELINES,
+        default=None,
+        help="the shield's filter is this alternative instead (the car only; nmpc_cbf: the "
+        "nonlinear MPC-CBF, CasADi + IPOPT, the baselines extra; cbf_qp: the one-step HOCBF "
+        "QP, hard rows; cbf_qp_relaxed: a slack on each row); --no-certify: without the "
+        "gatekeeper",
+    )
     p.add_argument("--jobs", type=positive_int, default=1, help="worker processes")
     args = p.parse_args(argv)
     if args.platform != "car" and args.policy in CAR_POLICIES:
         p.error(f"--policy {args.policy} steers the car; with --platform {args.platform} use "
                 f"one of {sorted(set(POLICIES) - set(CAR_POLICIES))}")  # fmt: skip
+    if args.baseline is not None and args.platform != "car":
+        p.error(f"--baseline {args.baseline} filters the car; it needs --platform car")
+    if args.baseline is not None and args.shield == "off":
+        p.error(f"--baseline {args.baseline} is the shield's filter; it needs a shield, not "
+                "--shield off")  # fmt: skip
     return args
 
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     jobs = [(seed, args) for seed in range(args.seed, args.seed + args.episodes)]
-    desc = f"{args.platform}/{args.policy}/{args.shield}"
+    desc = f"{args.platform}/{args.policy}/{args.baseline or args.shield}"
     with tqdm(total=len(jobs), desc=desc, unit="ep", file=sys.stderr) as bar:
         if args.jobs == 1:
             episodes = []

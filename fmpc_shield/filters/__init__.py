@@ -7,6 +7,8 @@
 | `ecbf`     | `ECBF`, the paper's baseline on the car's relative-degree-2 barriers   |
 | `fallback` | `Fallback`: the plan's tail, then the backup, when a QP is not solved  |
 | `result`   | `FilterResult`, `FilterStatus`, `StepTiming`                           |
+| `baselines`| the alternatives it is measured against: `NMPCCBF` (CasADi, an extra), |
+|            | `CBFQP` (one step, control-affine); imported only on demand            |
 
 Imports ``qp``, ``safe_set``, ``certificates`` (the backup protocol the fallback flies) and
 below.

@@ -372,15 +372,12 @@ def approximate_safe_set_unchecked(
     if len(A_blocks) == 1:  # (memoised keep-in rows are read-only: _from_rows copies them)
         A, b, source, fallback = A_blocks[0], b_blocks[0], src_blocks[0], fb_blocks[0]
     else:
-        A = np.concatenate(A_blocks)
-        b = np.concatenate(b_blocks)
-        source = np.concatenate(src_blocks)
-        fallback = np.concatenate(fb_blocks)
+        A, b = np.concatenate(A_blocks), np.concatenate(b_blocks)
+        source, fallback = np.concatenate(src_blocks), np.concatenate(fb_blocks)
     if reach is not None or position_reach is not None:
-        keep = _within(
-            A, b, z, np.inf if reach is None else reach,
-            np.inf if position_reach is None else position_reach, output_dim,
-        )  # fmt: skip
+        inf = np.inf
+        far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
+        keep = _within(A, b, z, *far, output_dim)
         A, b, source, fallback = A[keep], b[keep], source[keep], fallback[keep]
     return Polytope._from_rows(A, b, source, fallback)
 
@@ -394,12 +391,9 @@ def _within(
     r, n = A.shape
     keep = np.empty(r, dtype=np.bool_)
     for i in range(r):
-        dist = b[i]
+        dist, position_only = b[i], True
         for j in range(n):
             dist -= A[i, j] * z[j]
-        position_only = True
-        for j in range(q, n):
-            if A[i, j] != 0.0:
-                position_only = False
+            position_only = position_only and (j < q or A[i, j] == 0.0)
         keep[i] = dist <= reach and (dist <= position_reach or not position_only)
     return keep

@@ -151,6 +151,26 @@ def test_shield_rollouts_takes_the_shared_vocabulary(capsys: pytest.CaptureFixtu
     env.close()
 
 
+def test_shield_rollouts_flies_a_baseline_filter(tmp_path: Path, capsys) -> None:
+    script = _script("shield_rollouts.py")
+    for bad, why in ((["--shield", "off"], "needs a shield"),
+                     (["--platform", "quadrotor"], "needs --platform car")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            script.parse_args(["--baseline", "cbf_qp", *bad, "--out", "x"])
+        assert why in capsys.readouterr().err
+    args = script.parse_args(["--baseline", "cbf_qp_relaxed", "--no-certify", "--out", "x"])
+    env = script.make_env(args)
+    shield = env.get_wrapper_attr("shield")
+    assert shield.filter_name == "CBFQP" and shield.filter.params.relaxed
+    assert shield.gatekeeper is None and env.spec.max_episode_steps == 500
+    env.close()
+    common = ["--baseline", "cbf_qp", "--episodes", "2", "--policy", "nominal"]
+    summary = script.main([*common, "--out", str(tmp_path / "gate")])
+    assert summary["shield"] == summary["baseline"] == "cbf_qp" and summary["certify"]
+    assert summary["filter_weights"] is None and summary["steps"] > 0
+    assert summary["violation_episodes"] == 0  # behind the gatekeeper, whatever the filter does
+
+
 def test_shield_rollouts_drives_the_quadrotor(tmp_path: Path, capsys) -> None:
     script = _script("shield_rollouts.py")
     with pytest.raises(SystemExit):  # the car's adversarial steering cannot fly it
