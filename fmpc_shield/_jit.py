@@ -44,16 +44,26 @@ module) goes to the same places under the package's key, with numba's check of i
 (numba's ``NUMBA_CACHE_LOCATOR_CLASSES``, when set, replaces the locator and the key with it.)
 
 **Clearing it.** Old keys' folders are left behind (a change of sources or of numba leaves the
-previous folder; a key's folders hold up to about 10 MB). To remove them all (the next process
-compiles afresh)::
+previous folder; a key's folders hold up to about 10 MB). ``python -m fmpc_shield cache``
+lists them (``cache_folders``: every ``fmpc_shield-*`` folder at the four places above),
+``python -m fmpc_shield cache clear`` removes them all (``clear_cache``; the next process
+compiles afresh). Caches written before the key existed (``*.nbi``, ``*.nbc`` directly in
+``__pycache__``) can be deleted as well.
 
-    python -c "import fmpc_shield._jit as j; print(*j.cache_folders(), sep='\\n')"  # list
-    python -c "import fmpc_shield._jit as j; j.clear_cache()"                       # remove
-
-``cache_folders`` finds every ``fmpc_shield-*`` folder at the four places above (the package's
-``__pycache__`` folders, ``$NUMBA_CACHE_DIR``, the user cache folder, the temporary one).
-Caches written before the key existed (``*.nbi``, ``*.nbc`` directly in ``__pycache__``) can be
-deleted as well.
+**The cold start.** A process with an empty cache compiles each kernel the first time it is
+called (numba compiles lazily; no kernel has an eager signature, so importing compiles nothing
+and a platform compiles only the kernels its steps call), and says so in one log line per batch
+of compiles (``fmpc_shield._compile_log``: logger ``fmpc_shield._jit``, INFO, with the count,
+the seconds and the folder). ``python -m fmpc_shield warmup`` compiles ahead of time what each
+platform's first steps compile (``fmpc_shield.__main__``); ``scripts/cold_start.py`` measures
+the cold and warm first steps and each kernel's compile. One option of ``kernel`` cuts compile
+time where a kernel allows it: ``opt``, LLVM's optimisation level of the kernel's own passes,
+through numba's per-function ``pipeline_class`` (a compiler whose code library runs LLVM's
+function and module passes at that level; the machine code generation and every other kernel
+keep numba's level). It changes no result bit (LLVM keeps IEEE semantics at every level;
+``tests/test_kernel_cache.py`` checks it), and a kernel's options are in its module's source,
+so the key follows a change of them. (numba's ``inline="always"`` was measured too: it made a
+cold car step's compile about 1.5 times as long, numba's IR inliner types each call site anew.)
 """
 
 from __future__ import annotations
@@ -69,7 +79,7 @@ import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, overload
 
 import numba
 from numba.core import config as numba_config
@@ -77,7 +87,21 @@ from numba.core.caching import FunctionCache, _CacheLocator
 from numba.core.dispatcher import Dispatcher
 from numba.misc.appdirs import AppDirs
 
-__all__ = ["cache_folders", "clear_cache", "kernel", "kernel_modules", "source_key"]
+from fmpc_shield import _compile_log
+from fmpc_shield._compile_log import cache_location, kernel_stats
+from fmpc_shield._compile_log import flush as flush_compile_log
+from fmpc_shield.errors import InvalidArgumentError
+
+__all__ = [
+    "cache_folders",
+    "cache_location",
+    "clear_cache",
+    "flush_compile_log",
+    "kernel",
+    "kernel_modules",
+    "kernel_stats",
+    "source_key",
+]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -217,10 +241,96 @@ class _KeyedCache(FunctionCache):
     _impl_class = _KeyedCacheImpl
 
 
-def kernel(fn: F) -> F:
+def _lean_pipelines() -> Callable[[int], type] | None:
+    """``opt -> `` a numba compiler class whose kernels' LLVM passes run at ``opt`` (numba's
+    ``pipeline_class`` option: per kernel, no setting of numba's changed); None where this
+    numba's code library lacks the methods it overrides (``opt`` is then ignored)."""
+    from numba.core import codegen
+    from numba.core.compiler import Compiler
+
+    base = codegen.JITCodeLibrary
+    if not all(hasattr(base, name) for name in ("_optimize_functions", "_optimize_final_module")):
+        return None
+    gen = codegen.JITCPUCodegen
+    if not all(hasattr(gen, name) for name in ("_function_pass_manager", "_module_pass_manager")):
+        return None
+
+    class LeanLibrary(base):  # type: ignore[misc, valid-type]
+        """numba's JIT code library with its function and full module passes at ``opt``."""
+
+        opt: ClassVar[int] = 3
+
+        def _optimize_functions(self, ll_module: Any) -> None:
+            ll_module.data_layout = self._codegen._data_layout
+            for func in ll_module.functions:
+                fpm, pb = self._codegen._function_pass_manager(opt=self.opt)
+                fpm.run(func, pb)
+
+        def _optimize_final_module(self) -> None:
+            cg = self._codegen
+            cheap, cheap_pb = cg._module_pass_manager(
+                loop_vectorize=cg._loopvect, slp_vectorize=False, opt=cg._opt_level, cost="cheap"
+            )
+            cheap.run(self._final_module, cheap_pb)
+            if not numba_config.LLVM_REFPRUNE_PASS:
+                self._final_module = codegen.remove_redundant_nrt_refct(self._final_module)
+            full, full_pb = cg._module_pass_manager(opt=self.opt)
+            full.run(self._final_module, full_pb)
+
+    @functools.cache
+    def pipeline(opt: int) -> type:
+        library = type(f"LeanLibraryO{opt}", (LeanLibrary,), {"opt": opt})
+
+        class LeanCompiler(Compiler):
+            """numba's compiler with a ``LeanLibrary`` at ``opt`` for the kernel's code."""
+
+            def compile_extra(self, func: Callable[..., Any]) -> Any:
+                if self.state.library is None:
+                    codegen_ = self.state.targetctx.codegen()
+                    self.state.library = library(codegen_, func.__qualname__)
+                    self.state.library.enable_object_caching()
+                return super().compile_extra(func)
+
+        LeanCompiler.__name__ = LeanCompiler.__qualname__ = f"LeanCompilerO{opt}"
+        return LeanCompiler
+
+    return pipeline
+
+
+_LEAN_PIPELINES = _lean_pipelines()
+
+
+@overload
+def kernel(fn: F, /) -> F: ...
+@overload
+def kernel(*, opt: int | None = None) -> Callable[[F], F]: ...
+
+
+def kernel(fn: F | None = None, /, *, opt: int | None = None) -> F | Callable[[F], F]:
     """``fn`` compiled by ``numba.njit`` in nopython mode, cached on disk under the key of the
-    package's kernel sources (module docstring)."""
-    dispatcher = numba.njit(cache=False)(fn)
+    package's kernel sources (module docstring): ``@kernel``, or ``@kernel(opt=...)`` with
+    ``opt`` LLVM's optimisation level (0-3) of the passes over this kernel's code, for a kernel
+    whose speed does not matter (less compile time, the same results); None is numba's
+    (``NUMBA_OPT``, 3). Per kernel: no setting of numba's is changed, and the machine code
+    generation keeps numba's level.
+
+    Raises:
+        InvalidArgumentError: ``opt`` out of its range.
+    """
+    if opt is not None and (not isinstance(opt, int) or isinstance(opt, bool) or not 0 <= opt <= 3):
+        raise InvalidArgumentError(f"kernel: opt must be None or 0, 1, 2, 3; got {opt!r}")
+    if fn is None:
+        return functools.partial(_declare, opt=opt, stacklevel=2)  # type: ignore[return-value]
+    return _declare(fn, opt, stacklevel=3)
+
+
+def _declare(fn: F, opt: int | None, stacklevel: int) -> F:
+    """``kernel``'s work: the dispatcher, its cache, and the compile log's watch
+    (``stacklevel``: the warning's, at the line that declares the kernel)."""
+    options: dict[str, Any] = {}
+    if opt is not None and _LEAN_PIPELINES is not None:
+        options["pipeline_class"] = _LEAN_PIPELINES(opt)
+    dispatcher = numba.njit(cache=False, **options)(fn)
     if not isinstance(dispatcher, Dispatcher):  # NUMBA_DISABLE_JIT: the plain function
         return dispatcher
     try:
@@ -230,8 +340,9 @@ def kernel(fn: F) -> F:
             f"fmpc_shield: no writable folder for numba's cache; {fn.__qualname__} is compiled "
             "in every process (set NUMBA_CACHE_DIR to a writable folder)",
             RuntimeWarning,
-            stacklevel=2,
+            stacklevel=stacklevel,
         )
+    _compile_log.watch(dispatcher)
     return dispatcher
 
 

@@ -20,9 +20,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import fmpc_shield._jit as jit
+from fmpc_shield.errors import InvalidArgumentError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -111,6 +113,13 @@ def _assigned(tree: ast.Module) -> dict[str, ast.AST]:
     return out
 
 
+def _is_kernel(decorator: ast.expr) -> bool:
+    """``@kernel`` or ``@kernel(...)``."""
+    if isinstance(decorator, ast.Call):
+        decorator = decorator.func
+    return isinstance(decorator, ast.Name) and decorator.id == "kernel"
+
+
 def test_kernels_read_only_kernel_modules():
     """What a kernel reads from the package, besides its arguments (kernels it calls, constants,
     and what those constants are computed from), is defined in a kernel module: the key covers
@@ -145,9 +154,7 @@ def test_kernels_read_only_kernel_modules():
     kernels = 0
     for module, tree in trees.items():
         for node in ast.walk(tree):
-            if isinstance(node, ast.FunctionDef) and any(
-                isinstance(d, ast.Name) and d.id == "kernel" for d in node.decorator_list
-            ):
+            if isinstance(node, ast.FunctionDef) and any(map(_is_kernel, node.decorator_list)):
                 kernels += 1
                 check(module, {n.id for n in ast.walk(node) if isinstance(n, ast.Name)})
     assert kernels > 40
@@ -241,3 +248,52 @@ def test_an_edit_of_a_called_kernels_module_recompiles_its_callers(runs):
     assert again["hits"] >= 1 and again["misses"] == 0 and again["value"] == edited["value"]
     keys = sorted(p.name for p in cache.glob("fmpc_shield-*"))
     assert len(keys) == 2
+
+
+# ------------------------------------------------------------------------------ the options
+_BODY = """
+def {name}(x, y):
+    acc = 0.0
+    for i in range(x.size):
+        acc += math.sqrt(x[i] * x[i] + y[i]) / (1.0 + abs(y[i]))
+    return acc
+"""
+#: The same body as Python, as a kernel with each option (each its own function: numba's cache
+#: files are per function), and a caller of the inlined one.
+_OPTIONS = "import math\nfrom fmpc_shield._jit import kernel\n" + "".join(
+    f"\n{decorator}{_BODY.format(name=name)}"
+    for name, decorator in [("body", ""), ("plain", "@kernel"), ("lean", "@kernel(opt=1)"),
+                            ("flat", "@kernel(opt=0)")]
+) + "\n\n@kernel(opt=1)\ndef caller(x, y):\n    return plain(x, y) + 1.0\n"  # fmt: skip
+
+
+def _module(path: Path, source: str):
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_options_are_checked():
+    for bad in (4, -1, True, "1", 1.0):
+        with pytest.raises(InvalidArgumentError, match="opt"):
+            jit.kernel(opt=bad)
+
+
+def test_a_kernel_of_lower_optimisation_gives_the_same_bits(tmp_path, monkeypatch):
+    """``opt`` changes LLVM's passes, not IEEE arithmetic: the same bits as numba's default
+    and as Python (a lean kernel calling a default one too); the code is the lean library's."""
+    monkeypatch.setattr(jit.numba_config, "CACHE_DIR", str(tmp_path / "cache"))
+    m = _module(tmp_path / "options_probe.py", _OPTIONS)
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=257), rng.uniform(0.0, 5.0, size=257)
+    expected = m.body(x, y)
+    for kernel_ in (m.plain, m.lean, m.flat):
+        assert kernel_(x, y) == expected  # bit for bit
+    assert m.caller(x, y) == expected + 1.0
+    if jit._LEAN_PIPELINES is not None:
+        (cres,) = m.lean.overloads.values()
+        assert type(cres.library).opt == 1
+    stats = jit.kernel_stats()
+    assert stats["declared"] >= 5 and stats["compiled"] >= 4

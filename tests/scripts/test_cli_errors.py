@@ -97,6 +97,9 @@ CASES = [
     ),
     # bench.py, bench_steps.py, bench_floor.py, bench_throughput.py, compare_solvers.py
     ("bench.py", ["--quick", "--out", "{file}/bench"], ["{file}/bench", "not a directory"]),
+    ("bench_alternatives.py", ["--episodes", "0"], ["--episodes", "'0'", ">= 1"]),
+    ("cold_start.py", ["--platforms", "boat"], ["boat", "car, quadrotor"]),
+    ("cold_start.py", ["--repeats", "0"], ["--repeats", "'0'", ">= 1"]),
     ("bench.py", ["--quick", "--processes", "0"], ["--processes", "'0'", ">= 1"]),
     ("bench.py", ["--quick", "--pin-cpu", "-1"], ["--pin-cpu", "'-1'", "CPUs"]),
     ("bench_floor.py", ["--workload", "nope"], ["'nope'", "env", "quadrotor"]),
