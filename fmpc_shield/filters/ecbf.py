@@ -36,6 +36,7 @@ from fmpc_shield._validate import finite_array, positive_float
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
+from fmpc_shield.filters.protocol import CheckedEntry
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.qp.backends import QPBackend, StandardQP, backend_from, solve_qp_checked
@@ -72,7 +73,7 @@ class ECBFTerms:
     gain: Array
 
 
-class ECBF:
+class ECBF(CheckedEntry):
     """Exponential-CBF safety filter on the physical input (the paper's baseline, Section V).
 
     It is the minimally invasive CBF QP (eq. 3) with the Lie-derivative condition of relative
@@ -177,21 +178,6 @@ class ECBF:
         drift = np.einsum("i,jik,k->j", pdot, H_p, pdot) + g_p @ c
         gain = g_p @ D
         return ECBFTerms(h=h, h_dot=h_dot, drift=drift, gain=gain)
-
-    def filter(
-        self, x: ArrayLike, u_nominal: ArrayLike, barriers: Iterable[Barrier]
-    ) -> FilterResult:
-        """Filter the nominal physical input ``u_nominal`` at physical state ``x``."""
-        start = time.perf_counter()
-        x = finite_array(x, "x", shape=(self.model.state_dim,))
-        u_nominal = finite_array(u_nominal, "u_nominal", shape=(self.model.input_dim,))
-        return self._filter(x, u_nominal, barrier_tuple(barriers), start)
-
-    def filter_unchecked(
-        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...]
-    ) -> FilterResult:
-        """``filter`` with trusted arguments (float arrays of the model's shapes, a tuple)."""
-        return self._filter(x, u_nominal, barriers, time.perf_counter())
 
     def filter_flat(
         self, z: ArrayLike, v_nominal: ArrayLike, barriers: Iterable[Barrier]

@@ -36,6 +36,7 @@ from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import default_backup
 from fmpc_shield.errors import ArgumentTypeError, NoSafeSetError
 from fmpc_shield.filters.fallback import Fallback, violates
+from fmpc_shield.filters.protocol import CheckedEntry
 from fmpc_shield.filters.result import FilterResult, FilterStatus, Laps, StepTiming
 from fmpc_shield.models.flat import FlatSystem, StateConstraints
 from fmpc_shield.qp.backends import QPBackend, QPOutcome, backend_from, solve_mpc_checked
@@ -65,7 +66,7 @@ def _flat_model(model: object) -> FlatSystem:
     return model
 
 
-class _FMPCBase:
+class _FMPCBase(CheckedEntry):
     """The stages both filters share, composed (see the module docstring)."""
 
     def __init__(
@@ -102,22 +103,6 @@ class _FMPCBase:
         """Forget the stored plan and drop the native solvers (start of an episode)."""
         self.fallback.reset()
         self.backend.reset()
-
-    def filter(
-        self, x: ArrayLike, u_nominal: ArrayLike, barriers: Iterable[Barrier]
-    ) -> FilterResult:
-        """Filter the physical nominal input ``u_nominal`` at physical state ``x``."""
-        start = perf_counter()
-        model = self.model
-        x = finite_array(x, "x", shape=(model.state_dim,))
-        u_nominal = finite_array(u_nominal, "u_nominal", shape=(model.input_dim,))
-        return self._filter(x, u_nominal, barrier_tuple(barriers), start)
-
-    def filter_unchecked(
-        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...]
-    ) -> FilterResult:
-        """``filter`` with trusted arguments (float arrays of the model's shapes, a tuple)."""
-        return self._filter(x, u_nominal, barriers, perf_counter())
 
     def _filter(
         self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...], start: float

@@ -11,16 +11,19 @@ filtering calls return a ``FilterResult``. The shield calls only ``filter_unchec
 from __future__ import annotations
 
 from collections.abc import Iterable
+from time import perf_counter
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import Barrier
+from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.filters.result import FilterResult
 from fmpc_shield.models.flat import FlatSystem
 
-__all__ = ["SafetyFilter"]
+__all__ = ["CheckedEntry", "SafetyFilter"]
 
 Array = NDArray[np.float64]
 
@@ -50,3 +53,31 @@ class SafetyFilter(Protocol):
     def reset(self) -> None:
         """Forget per-episode state (start of an episode)."""
         ...
+
+
+class CheckedEntry:
+    """``filter`` and ``filter_unchecked`` of a filter whose step is ``_filter(x, u_nominal,
+    barriers, start)`` (``start``: ``perf_counter()`` at the call, for ``total_ms``): the
+    arguments validated once at the public entry, trusted by the unchecked one."""
+
+    model: FlatSystem
+
+    def filter(
+        self, x: ArrayLike, u_nominal: ArrayLike, barriers: Iterable[Barrier]
+    ) -> FilterResult:
+        """Validate the arguments, then ``filter_unchecked``."""
+        start = perf_counter()
+        x = finite_array(x, "x", shape=(self.model.state_dim,))
+        u_nominal = finite_array(u_nominal, "u_nominal", shape=(self.model.input_dim,))
+        return self._filter(x, u_nominal, barrier_tuple(barriers), start)
+
+    def filter_unchecked(
+        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...]
+    ) -> FilterResult:
+        """``filter`` with trusted arguments (float arrays of the model's shapes, a tuple)."""
+        return self._filter(x, u_nominal, barriers, perf_counter())
+
+    def _filter(
+        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...], start: float
+    ) -> FilterResult:
+        raise NotImplementedError

@@ -48,19 +48,18 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import qpsolvers
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
+from fmpc_shield._validate import nonnegative_float, positive_float
 from fmpc_shield.barriers import Barrier
-from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.baselines.planar import planar_specs
+from fmpc_shield.filters.protocol import CheckedEntry
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -136,7 +135,7 @@ class HOCBFRows:
     rhs: Array
 
 
-class CBFQP:
+class CBFQP(CheckedEntry):
     """One-step CBF-QP safety filter on the control-affine car (module docstring: the QP).
 
     Args:
@@ -210,21 +209,6 @@ class CBFQP:
         return HOCBFRows(h, h_dot, drift, gain, rhs)
 
     # -- the filter --------------------------------------------------------------------------
-
-    def filter(
-        self, x: ArrayLike, u_nominal: ArrayLike, barriers: Iterable[Barrier]
-    ) -> FilterResult:
-        """Validate the arguments, then ``filter_unchecked``."""
-        start = time.perf_counter()
-        x = finite_array(x, "x", shape=(self.model.state_dim,))
-        u_nominal = finite_array(u_nominal, "u_nominal", shape=(self.model.input_dim,))
-        return self._filter(x, u_nominal, barrier_tuple(barriers), start)
-
-    def filter_unchecked(
-        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...]
-    ) -> FilterResult:
-        """``filter`` with trusted arguments (float arrays of the model's shapes, a tuple)."""
-        return self._filter(x, u_nominal, barriers, time.perf_counter())
 
     def _filter(
         self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...], start: float

@@ -43,19 +43,18 @@ extra when it is missing), so importing this module needs no casadi.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from fmpc_shield._validate import finite_array, nonnegative_float, positive_float, positive_int
+from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
 from fmpc_shield.barriers import Barrier
-from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.baselines.nlp import CarNLP, build_nlp, import_casadi
 from fmpc_shield.filters.baselines.planar import CapsuleSpec, QuadraticSpec, planar_specs
+from fmpc_shield.filters.protocol import CheckedEntry
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.qp.params import MPCParams
@@ -142,7 +141,7 @@ class NMPCSolve:
     built: bool
 
 
-class NMPCCBF:
+class NMPCCBF(CheckedEntry):
     """Nonlinear MPC-CBF safety filter for the Ackermann car (module docstring: the NLP).
 
     Args:
@@ -225,21 +224,6 @@ class NMPCCBF:
         return self._plan
 
     # -- the filter --------------------------------------------------------------------------
-
-    def filter(
-        self, x: ArrayLike, u_nominal: ArrayLike, barriers: Iterable[Barrier]
-    ) -> FilterResult:
-        """Validate the arguments, then ``filter_unchecked``."""
-        start = time.perf_counter()
-        x = finite_array(x, "x", shape=(self.model.state_dim,))
-        u_nominal = finite_array(u_nominal, "u_nominal", shape=(self.model.input_dim,))
-        return self._filter(x, u_nominal, barrier_tuple(barriers), start)
-
-    def filter_unchecked(
-        self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...]
-    ) -> FilterResult:
-        """``filter`` with trusted arguments (float arrays of the model's shapes, a tuple)."""
-        return self._filter(x, u_nominal, barriers, time.perf_counter())
 
     def _filter(
         self, x: Array, u_nominal: Array, barriers: tuple[Barrier, ...], start: float
