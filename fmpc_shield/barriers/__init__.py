@@ -5,6 +5,8 @@
 | `base`             | `Barrier`, `QuadraticKeepOut`, `Capsule`, `KeepOut`, `KeepInEllipsoid` |
 | `planar`           | `Circle`, `Ellipse`, `KeepInEllipse`                               |
 | `spatial`          | `Sphere`, `Ellipsoid`, `KeepInBox`, `rotation_zyx`                 |
+| `polygons`         | `ConvexPolygon` (and `.box`), `KeepInPolygon`, `convex_hull`       |
+| `boxes`            | `Box`: a keep-out box in 3-D, axis-aligned or rotated              |
 | `moving`           | `MovingBarrier` and its `envelope()`                               |
 | `timed`            | `KnownMotion`, `SpeedBoundedBarrier`: what a mover occupies in time |
 | `checks`           | `barrier_tuple`, the one check of a barrier list                   |
@@ -25,20 +27,25 @@ from fmpc_shield.barriers.base import (
     QuadraticKeepOut,
     rotation,
 )
+from fmpc_shield.barriers.boxes import Box
 from fmpc_shield.barriers.moving import MovingBarrier
 from fmpc_shield.barriers.planar import Circle, Ellipse, KeepInEllipse
+from fmpc_shield.barriers.polygons import ConvexPolygon, KeepInPolygon
 from fmpc_shield.barriers.spatial import Ellipsoid, KeepInBox, Sphere, rotation_zyx
 from fmpc_shield.barriers.timed import KnownMotion, SpeedBoundedBarrier, TimedBarrier
 
 __all__ = [
     "Barrier",
+    "Box",
     "Capsule",
     "Circle",
+    "ConvexPolygon",
     "Ellipse",
     "Ellipsoid",
     "KeepInBox",
     "KeepInEllipse",
     "KeepInEllipsoid",
+    "KeepInPolygon",
     "KeepOut",
     "KnownMotion",
     "MovingBarrier",

@@ -126,6 +126,13 @@ class QuadraticKeepOut(Barrier):
     def translated(self, offset: ArrayLike) -> QuadraticKeepOut:
         """The same region moved by ``offset`` (m)."""
 
+    def sweep(self, a: ArrayLike, b: ArrayLike) -> Capsule:
+        """A region holding it translated by every offset of ``[a, b]`` (m): the capsule of
+        its bounding circle (ball) along the moved centres."""
+        a = finite_array(a, "a", shape=self.center.shape)
+        b = finite_array(b, "b", shape=self.center.shape)
+        return Capsule(self.center + a, self.center + b, self.bounding_radius)
+
 
 def _ball(barrier: QuadraticKeepOut, dim: int) -> None:
     """Validate and complete a ball of dimension ``dim`` (``Circle``, ``Sphere``): its centre

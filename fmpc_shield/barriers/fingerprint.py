@@ -22,7 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from fmpc_shield.barriers.base import Capsule, KeepInEllipsoid
+from fmpc_shield.barriers.boxes import Box
 from fmpc_shield.barriers.planar import Circle, Ellipse, KeepInEllipse
+from fmpc_shield.barriers.polygons import ConvexPolygon, KeepInPolygon
 from fmpc_shield.barriers.spatial import Ellipsoid, KeepInBox, Sphere
 
 __all__ = ["BarrierKey", "barrier_key"]
@@ -30,6 +32,7 @@ __all__ = ["BarrierKey", "barrier_key"]
 #: Barrier types that ``barrier_key`` fingerprints (exact types, not subclasses).
 _FINGERPRINTED = frozenset(
     {Circle, Ellipse, Capsule, KeepInEllipse, KeepInEllipsoid, Sphere, Ellipsoid, KeepInBox}
+    | {ConvexPolygon, KeepInPolygon, Box}
 )
 
 #: A barrier's fingerprint (``barrier_key``).

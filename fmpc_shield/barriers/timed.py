@@ -3,9 +3,11 @@
 A certificate that checks a committed trajectory step by step needs, for each step's time
 interval, only the part of a moving barrier's path it can reach then; only the part flown
 forever (a backup circle, hover) must clear everything it can ever sweep, its ``envelope()``.
-Both kinds here slide a ``QuadraticKeepOut`` along a segment ``[start, end]`` of centres, so
-what they occupy during ``[t0, t1]`` (seconds from now) is a sub-capsule of the envelope: the
-centres of a parameter range ``[f_lo, f_hi] (0 <= f <= 1)`` swept by the bounding radius.
+Both kinds here slide a keep-out (``moving.MOVABLE``) along a segment ``[start, end]`` of
+centres, so what they occupy during ``[t0, t1]`` (seconds from now) is the shape swept over the
+centres of a parameter range ``[f_lo, f_hi] (0 <= f <= 1)``: a sub-capsule of the envelope for
+a circle, ellipse, sphere, ellipsoid or box (its bounding radius), the Minkowski sum of the
+polygon with the sub-segment for a ``ConvexPolygon`` (``sweep``).
 
 * ``KnownMotion``: a ``MovingBarrier`` whose law is known, seen from time ``now``
   (``MovingBarrier.since(now)``): the range of ``(1 - cos(omega t + phase)) / 2`` over the
@@ -31,8 +33,10 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, positive_float, real_float
-from fmpc_shield.barriers.base import Capsule, QuadraticKeepOut
-from fmpc_shield.barriers.moving import MovingBarrier
+from fmpc_shield.barriers.base import Barrier, QuadraticKeepOut
+from fmpc_shield.barriers.boxes import Box
+from fmpc_shield.barriers.moving import MOVABLE, MovingBarrier
+from fmpc_shield.barriers.polygons import ConvexPolygon
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["KnownMotion", "SpeedBoundedBarrier", "TimedBarrier", "segment_range"]
@@ -82,7 +86,7 @@ class TimedBarrier(ABC):
         start, end: the segment its centre stays on (m).
     """
 
-    current: QuadraticKeepOut
+    current: QuadraticKeepOut | ConvexPolygon | Box
     start: Array
     end: Array
 
@@ -95,20 +99,25 @@ class TimedBarrier(ABC):
         """The radius of the capsules it sweeps: the bounding radius of its shape."""
         return self.current.bounding_radius
 
-    def occupancy(self, t0: float, t1: float) -> Capsule:
-        """A keep-out capsule holding every position it can occupy during ``[t0, t1]``
-        (s from now; ``t1 = inf`` gives the ``envelope()``)."""
+    def occupancy(self, t0: float, t1: float) -> Barrier:
+        """A keep-out region holding every position it can occupy during ``[t0, t1]`` (s from
+        now; ``t1 = inf`` gives the ``envelope()``): its shape's ``sweep``, a capsule or a
+        convex polygon."""
         t0 = real_float(t0, "t0")
         t1 = float(t1)
         if not 0.0 <= t0 <= t1:
             raise InvalidArgumentError(f"occupancy needs 0 <= t0 <= t1, got t0={t0}, t1={t1}")
         f_lo, f_hi = segment_range(*self.row(), t0, t1)
-        seg = self.end - self.start
-        return Capsule(self.start + f_lo * seg, self.start + f_hi * seg, self.radius)
+        return self._swept(f_lo, f_hi)
 
-    def envelope(self) -> Capsule:
+    def envelope(self) -> Barrier:
         """The region it can ever occupy."""
-        return Capsule(self.start, self.end, self.radius)
+        return self._swept(0.0, 1.0)
+
+    def _swept(self, f_lo: float, f_hi: float) -> Barrier:
+        seg = self.end - self.start
+        here = self.current.center
+        return self.current.sweep(self.start + f_lo * seg - here, self.start + f_hi * seg - here)
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,7 +141,7 @@ class KnownMotion(TimedBarrier):
         object.__setattr__(self, "now", real_float(self.now, "KnownMotion: now"))
 
     @property
-    def current(self) -> QuadraticKeepOut:  # type: ignore[override]
+    def current(self) -> QuadraticKeepOut | ConvexPolygon | Box:  # type: ignore[override]
         return self.moving.at(self.now)
 
     @property
@@ -160,16 +169,16 @@ class SpeedBoundedBarrier(TimedBarrier):
         max_speed: bound (m/s) on the speed of its centre, ``> 0``.
     """
 
-    current: QuadraticKeepOut
+    current: QuadraticKeepOut | ConvexPolygon | Box
     start: Array
     end: Array
     max_speed: float
 
     def __post_init__(self) -> None:
-        if not isinstance(self.current, QuadraticKeepOut):
+        if not isinstance(self.current, MOVABLE):
             raise ArgumentTypeError(
-                "SpeedBoundedBarrier: current must be a QuadraticKeepOut (a Circle, Ellipse, "
-                f"Sphere, Ellipsoid), got {type(self.current).__name__}"
+                "SpeedBoundedBarrier: current must be a Circle, Ellipse, ConvexPolygon, Sphere, "
+                f"Ellipsoid or Box, got {type(self.current).__name__}"
             )
         shape = self.current.center.shape
         start = finite_array(self.start, "SpeedBoundedBarrier: start", shape=shape)

@@ -162,7 +162,7 @@ def test_type_errors():
         Circle([0, 0], "big")
     with pytest.raises(TypeError, match="h_fn must be callable"):
         KeepOut(1.0, lambda z: z, lambda z: z)
-    with pytest.raises(TypeError, match="base must be a Circle or Ellipse"):
+    with pytest.raises(TypeError, match="base must be a Circle, Ellipse, ConvexPolygon"):
         MovingBarrier(Capsule([0, 0], [1, 0], 1.0), [1, 1], 1.0)
     with pytest.raises(ValueError, match="dimension"):
         KeepInEllipsoid(np.eye(3), np.zeros(3)).h(np.zeros(4))
