@@ -21,6 +21,7 @@ nav:
       - envs/index.md
       - Ackermann car: envs/ackermann.md
       - Quadrotor: envs/quadrotor.md
+      - Layout files: layouts.md
   - The shield: shield.md
   - Safe RL: safe-rl.md
   - "Use it with ...": use-with.md
@@ -34,6 +35,7 @@ nav:
       - Certificate: results/certificate.md
       - Quadrotor: results/quadrotor.md
       - The alternatives: results/alternatives.md
+      - Polygons and layouts: results/polygons.md
   - Design notes:
       - Architecture: design/architecture.md
       - The maths: design/math.md

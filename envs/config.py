@@ -14,6 +14,7 @@ the two environments reject the same mistakes with the same messages.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from numbers import Integral
@@ -29,6 +30,7 @@ from fmpc_shield._validate import (
 )
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.registration import MAX_EPISODE_STEPS
+from fmpc_shield.scenarios import LAYOUTS, Layout, load_layout
 
 __all__ = [
     "BarrierEnvConfig",
@@ -36,10 +38,12 @@ __all__ = [
     "check_env_fields",
     "check_fields",
     "check_scene_fields",
+    "check_scene_file",
     "count_pair",
     "default_config",
     "flag",
     "fraction",
+    "layout_for",
     "pair",
     "positive_pair",
     "split_config",
@@ -84,6 +88,10 @@ class BarrierEnvConfig(ConfigFields):
             option at the state and the committed trajectory's (m, over ``ray_range``, clipped
             to ``[-1, 1]``), and the rays against the certification barriers (each moving
             barrier filling the capsule it sweeps).
+        scene_file: a layout file (a path, or the name of a shipped layout:
+            ``fmpc_shield.scenarios.LAYOUTS``) whose scene every episode runs
+            (``docs/layouts.md``), built and its start checked at construction; None: the
+            platform's own scenes.
     """
 
     dt: float = 0.05
@@ -98,6 +106,7 @@ class BarrierEnvConfig(ConfigFields):
     appear_max_delay: float = 2.0
     render_size: int = 480
     observe_certificate: bool = False
+    scene_file: str | None = None
 
 
 def check_fields(config: object, owner: str, checks: Mapping[str, Check]) -> None:
@@ -124,6 +133,7 @@ def check_env_fields(config: object, owner: str, extra: Mapping[str, Check] | No
         "terminate_on_violation": flag,
         "appear_guard": flag,
         "observe_certificate": flag,
+        "scene_file": _scene_file,
     }
     check_fields(config, owner, checks)
     size = config.render_size  # type: ignore[attr-defined]
@@ -156,6 +166,48 @@ def check_scene_fields(config: object, owner: str, extra: Mapping[str, Check]) -
             f"{owner}.goal_distance low must exceed goal_radius ({radius}) so that an episode "
             f"does not start at the goal, got {config.goal_distance}"  # type: ignore[attr-defined]
         )
+
+
+def _scene_file(value: object, name: str) -> str | None:
+    """None, or a non-empty path (a ``str`` or ``os.PathLike``) as a ``str``."""
+    if value is None:
+        return None
+    path = os.fspath(value) if isinstance(value, os.PathLike) else value
+    if not isinstance(path, str) or not path:
+        raise ArgumentTypeError(
+            f"{name} must be None, a path to a layout file or the name of a shipped layout "
+            f"{sorted(LAYOUTS)}, got {value!r}"
+        )
+    return path
+
+
+def check_scene_file(env: Any, scene: Any, owner: str) -> None:
+    """A ``scene_file`` fixes every episode's scene: the generator's ``moving`` and
+    ``appear``, which would be ignored, are refused with it (as with the paper's scene)."""
+    if env.scene_file is not None and (scene.moving or scene.appear):
+        raise InvalidArgumentError(
+            f"{owner}: config['scene_file'] = {env.scene_file!r} fixes the scene (its moving "
+            "barriers are the file's); it cannot be combined with moving=True or appear=True"
+        )
+
+
+def layout_for(scene_file: str | None, platform: str, owner: str) -> Layout | None:
+    """The layout ``scene_file`` names (a shipped name or a path: ``load_layout``), checked
+    to be for ``platform``; None without a file.
+
+    Raises:
+        InvalidArgumentError: the file is refused (its message names the entry) or is a
+            layout for another platform.
+    """
+    if scene_file is None:
+        return None
+    layout = load_layout(scene_file)
+    if layout.platform != platform:
+        raise InvalidArgumentError(
+            f"{owner}: config['scene_file'] = {scene_file!r} is a layout for the "
+            f"{layout.platform} (its platform), not for the {platform}"
+        )
+    return layout
 
 
 def flag(value: object, name: str) -> bool:

@@ -4,9 +4,11 @@ What the appear guard, the scene generators and the renderers measure (the range
 ray intersection, for 2-D and 3-D alike, is ``fmpc_shield.envs.rays``):
 
 * ``signed_clearance``: signed distance (m) from a point to a barrier's boundary, positive on
-  the safe side;
-* ``distance_to_ellipse``, ``point_segment_distance``, ``segment_distance``: point-to-ellipse,
-  point-to-segment and segment-to-segment distances;
+  the safe side (exact for every kind it takes: circles, ellipses, capsules, keep-in
+  ellipses, convex polygons and keep-in polygons);
+* ``distance_to_ellipse``, ``point_segment_distance``, ``segment_distance``,
+  ``polygon_distance``: point-to-ellipse, point-to-segment, segment-to-segment and signed
+  point-to-convex-polygon distances;
 * ``position_slice``, ``halfplane_polygon``: a flat-state polytope's position half-planes at a
   fixed velocity, and the polygon they cut from a box.
 
@@ -25,8 +27,10 @@ from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
+    ConvexPolygon,
     Ellipse,
     KeepInEllipse,
+    KeepInPolygon,
     rotation,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
@@ -36,6 +40,7 @@ __all__ = [
     "distance_to_ellipse",
     "halfplane_polygon",
     "point_segment_distance",
+    "polygon_distance",
     "position_slice",
     "segment_distance",
     "signed_clearance",
@@ -123,6 +128,20 @@ def point_segment_distance(p: Array, a: Array, b: Array) -> Array:
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
+def polygon_distance(vertices: Array, points: ArrayLike) -> Array:
+    """Signed distance (m) from each point ``(..., 2)`` to the convex polygon of
+    counter-clockwise ``vertices (m, 2)`` (trusted): the distance to it outside, minus the
+    depth inside (``ConvexPolygon.h``: ``max_i (n_i . p - c_i)`` inside)."""
+    p = np.asarray(points, float)
+    a, b = vertices, np.roll(vertices, -1, axis=0)
+    e = b - a
+    normals = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.hypot(e[:, 0], e[:, 1])[:, None]
+    excess = (p[..., None, :] * normals).sum(-1) - (normals * a).sum(-1)
+    dist = point_segment_distance(p[..., None, :], a, b).min(axis=-1)
+    worst = excess.max(axis=-1)
+    return np.where(worst > 0.0, dist, worst)
+
+
 def _cross(u: Array, v: Array) -> Array:
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
@@ -176,6 +195,18 @@ def _(barrier: Capsule, p: Array) -> float:
 def _(barrier: KeepInEllipse, p: Array) -> float:
     dist = float(distance_to_ellipse(p, barrier.center, barrier.semi_axes, barrier.angle))
     return dist if float(barrier.h(p)) >= 0.0 else -dist
+
+
+@signed_clearance.register
+def _(barrier: ConvexPolygon, p: Array) -> float:
+    return float(barrier.h(p))  # its h is the signed distance already
+
+
+@signed_clearance.register
+def _(barrier: KeepInPolygon, p: Array) -> float:
+    # inside, h = min_i (c_i - n_i . p) is the distance to the boundary; outside it is only a
+    # bound, so the distance to the region (the same outline as a keep-out polygon) is used
+    return -float(polygon_distance(barrier.vertices, p))
 
 
 # ------------------------------------------------------------------------------- polygons

@@ -20,6 +20,14 @@ compiled (``_nearest``).
 o_i) / d_i`` over the faces ahead (``bound_i`` the upper face where ``d_i > 0``, the lower where
 ``d_i < 0``); from outside the range is 0.
 
+**Polytopes** (``RayPolytope``: convex and keep-in polygons, 3-D boxes, ``n_i . p <= c_i`` on
+``p = z[:k]``). With ``e_i = n_i . o - c_i``, row ``i`` holds on the ray where ``e_i + t n_i . d
+<= 0``: from ``t_i = -e_i / (n_i . d)`` on if ``n_i . d < 0``, up to it if ``> 0``, always or
+never if ``= 0``. The part inside is the slab intersection ``[t_lo, t_hi]`` (exact): a keep-out
+seen from outside is hit at ``t_lo`` if ``t_lo <= t_hi``, from inside (every ``e_i <= 0``) at 0;
+a keep-in seen from inside is left at ``t_hi``, from outside at 0. A planar polygon among 3-D
+rays is a vertical prism.
+
 **Capsules.** A keep-out capsule (the region a moving barrier sweeps, ``MovingBarrier.envelope``:
 the points within ``r`` of the segment ``a + u s``, ``u`` in ``[0, 1]``) is the union of the two
 end balls and the cylinder between them, so a ray from outside first meets it at the least of
@@ -29,7 +37,7 @@ cylinder's side (the same root for the components across the axis, ``w - (w.s / 
 cylinder's flat ends lie inside the balls. From inside (``dist(o, segment) <= r``) the range is
 0. A planar capsule among 3-D rays is a vertical stadium, as a planar quadric is a cylinder.
 
-``Sweeps`` gives a range finder's view of a scene where every moving barrier fills the capsule
+``Sweeps`` gives a range finder's view of a scene where every moving barrier fills the region
 it sweeps (the observations' ``observe_certificate`` rays): the certification barriers with
 each ``TimedBarrier`` replaced by its ``envelope()``, built once per mover.
 
@@ -51,9 +59,12 @@ from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, positive_float
 from fmpc_shield.barriers import (
     Barrier,
+    Box,
     Capsule,
+    ConvexPolygon,
     KeepInBox,
     KeepInEllipse,
+    KeepInPolygon,
     QuadraticKeepOut,
     TimedBarrier,
 )
@@ -63,6 +74,7 @@ from fmpc_shield.errors import InvalidArgumentError
 __all__ = [
     "RayBox",
     "RayCapsule",
+    "RayPolytope",
     "RayQuadric",
     "Sweeps",
     "ray_distances",
@@ -104,8 +116,17 @@ class RayCapsule(NamedTuple):
     radius: float
 
 
+class RayPolytope(NamedTuple):
+    """A convex polytope ``n_i . p <= c_i`` on ``p = z[:k]``: ``normals (m, k)`` (unit rows),
+    ``offsets (m,)``; its safe side the inside when ``keep_in``, else the outside."""
+
+    normals: Array
+    offsets: Array
+    keep_in: bool
+
+
 @barrier_capability("ray hits")
-def ray_surface(barrier: Barrier) -> RayQuadric | RayBox | RayCapsule:
+def ray_surface(barrier: Barrier) -> RayQuadric | RayBox | RayCapsule | RayPolytope:
     """The surface a ray meets ``barrier``'s boundary on (``ray_ranges``)."""
 
 
@@ -129,22 +150,32 @@ def _(barrier: Capsule) -> RayCapsule:
     return RayCapsule(barrier.start, barrier.end, barrier.radius)
 
 
+@ray_surface.register(ConvexPolygon)
+@ray_surface.register(Box)
+def _(barrier: ConvexPolygon | Box) -> RayPolytope:
+    return RayPolytope(barrier.normals, barrier.offsets, False)
+
+
+@ray_surface.register
+def _(barrier: KeepInPolygon) -> RayPolytope:
+    return RayPolytope(barrier.normals, barrier.offsets, True)
+
+
 class Sweeps:
     """``sweeps(barriers)``: ``barriers`` with each moving one (a ``TimedBarrier``, e.g. the
-    ``KnownMotion`` of the certification barriers) as the capsule it can ever sweep, its
-    ``envelope()``; a ``KnownMotion``'s capsule is built once per ``MovingBarrier`` (its
-    sweep never changes), for the last ``CACHE`` movers (a plain dict: it copies and pickles
-    with its env)."""
+    ``KnownMotion`` of the certification barriers) as the region it can ever sweep, its
+    ``envelope()``, built once per ``MovingBarrier`` (its sweep never changes), for the last
+    ``CACHE`` movers (a plain dict: it copies and pickles with its env)."""
 
     CACHE = 64
 
     def __init__(self) -> None:
-        self._capsules: dict[object, Capsule] = {}
+        self._capsules: dict[object, Barrier] = {}
 
     def __call__(self, barriers: Sequence[Barrier | TimedBarrier]) -> list[Barrier]:
         return [self._envelope(b) if isinstance(b, TimedBarrier) else b for b in barriers]
 
-    def _envelope(self, barrier: TimedBarrier) -> Capsule:
+    def _envelope(self, barrier: TimedBarrier) -> Barrier:
         mover = getattr(barrier, "moving", None)  # KnownMotion's law: the same sweep always
         if mover is None:
             return barrier.envelope()
@@ -173,12 +204,16 @@ def ray_ranges(
     best = np.full(directions.shape[0], max_range)
     quadrics: dict[tuple[int, bool], list[RayQuadric]] = {}
     capsules: dict[int, list[RayCapsule]] = {}
+    polytopes: dict[tuple[int, bool], list[RayPolytope]] = {}
     for surface in surfaces:
         if isinstance(surface, RayQuadric):
             quadrics.setdefault((surface.center.shape[0], surface.keep_in), []).append(surface)
             continue
         if isinstance(surface, RayCapsule):
             capsules.setdefault(surface.start.shape[0], []).append(surface)
+            continue
+        if isinstance(surface, RayPolytope):
+            polytopes.setdefault((surface.normals.shape[1], surface.keep_in), []).append(surface)
             continue
         lo, hi = surface.lower, surface.upper
         if not (np.all(origin > lo) and np.all(origin < hi)):
@@ -201,6 +236,11 @@ def ray_ranges(
         radii = np.array([c.radius for c in caps], dtype=np.float64)
         d = np.ascontiguousarray(directions[:, :k])
         _capsule_nearest(np.ascontiguousarray(origin[:k]), d, starts, ends, radii, best)
+    for (k, keep_in), group in polytopes.items():
+        rows = np.cumsum([0] + [len(g.offsets) for g in group], dtype=np.int64)
+        n, c = np.vstack([g.normals for g in group]), np.concatenate([g.offsets for g in group])
+        o, d = np.ascontiguousarray(origin[:k]), np.ascontiguousarray(directions[:, :k])
+        _polytope_nearest(o, d, n, c, rows, keep_in, best)
     return np.clip(best, 0.0, max_range)
 
 
@@ -213,8 +253,7 @@ def ray_distances(
     Args:
         origin: ray origin ``(2,)`` (m).
         angles: ray directions ``(n,)`` (rad, world frame).
-        barriers: barriers with a ``ray_surface`` (``QuadraticKeepOut``: ``Circle``,
-            ``Ellipse``; ``KeepInEllipse``; ``KeepInBox``; ``Capsule``).
+        barriers: barriers with a ``ray_surface`` (module docstring).
         max_range: cap (m), ``> 0``.
 
     Returns:
@@ -318,5 +357,42 @@ def _capsule_nearest(
                     u = (ws + hit * ds) / ss
                     if 0.0 <= u <= 1.0 and hit < t:
                         t = hit
+            if t < best[n]:
+                best[n] = t
+
+
+@kernel
+def _polytope_nearest(
+    o: Array, D: Array, normals: Array, offsets: Array, rows: Array, keep_in: bool, best: Array
+) -> None:
+    """Lower ``best (n,)`` to each ray's (``D (n, k)`` from ``o (k,)``) hit on the polytopes
+    ``normals, offsets[rows[j]:rows[j + 1]]`` (the module docstring's slabs)."""
+    k = o.shape[0]
+    for j in range(rows.shape[0] - 1):
+        lo, hi = rows[j], rows[j + 1]
+        worst = -math.inf  # max_i e_i: > 0 outside
+        for i in range(lo, hi):
+            e = -offsets[i]
+            for a in range(k):
+                e += normals[i, a] * o[a]
+            worst = max(worst, e)
+        if (worst <= 0.0) if not keep_in else (worst >= 0.0):
+            for n in range(D.shape[0]):
+                best[n] = 0.0
+            continue
+        for n in range(D.shape[0]):
+            t_lo, t_hi = 0.0, math.inf
+            for i in range(lo, hi):
+                e, nd = -offsets[i], 0.0
+                for a in range(k):
+                    e += normals[i, a] * o[a]
+                    nd += normals[i, a] * D[n, a]
+                if nd < 0.0:
+                    t_lo = max(t_lo, -e / nd)
+                elif nd > 0.0:
+                    t_hi = min(t_hi, -e / nd)
+                elif e > 0.0:  # parallel to the face, outside it: never inside
+                    t_lo = math.inf
+            t = t_hi if keep_in else (t_lo if t_lo <= t_hi else math.inf)
             if t < best[n]:
                 best[n] = t

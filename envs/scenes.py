@@ -22,7 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import nonnegative_float, positive_float, positive_int
-from fmpc_shield.barriers import Barrier, Capsule, KnownMotion, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Capsule, ConvexPolygon, KnownMotion, MovingBarrier
+from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.barriers.timed import TimedBarrier
 from fmpc_shield.certificates.backup import BackupPolicy, default_backup
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
@@ -61,13 +62,13 @@ class SceneLayout:
     """
 
     arena: Any
-    static: tuple[QuadraticKeepOut, ...]
+    static: tuple[Barrier, ...]
     moving: tuple[MovingBarrier, ...]
     x0: Array
     goal: Array
-    appear: tuple[tuple[float, QuadraticKeepOut], ...] = ()
+    appear: tuple[tuple[float, Barrier], ...] = ()
 
-    def scheduled(self, t: float) -> tuple[QuadraticKeepOut, ...]:
+    def scheduled(self, t: float) -> tuple[Barrier, ...]:
         """Barriers whose appear event is scheduled at or before ``t`` (s)."""
         return tuple(b for time, b in self.appear if time <= t)
 
@@ -85,10 +86,9 @@ class SceneLayout:
     def certification_barriers(
         self, t: float, appeared: Sequence[Barrier] | None = None
     ) -> tuple[Barrier | TimedBarrier, ...]:
-        """What a backup option must clear from time ``t`` (s) on: arena, static, each moving
-        barrier seen from ``t`` (``KnownMotion(m, now=t)``: each finite piece of a backup is
-        checked against what it occupies then, the part flown for ever against its envelope),
-        appeared (as in ``barriers_at``)."""
+        """What a backup option must clear from ``t`` (s) on: arena, static, each moving one
+        seen from ``t`` (``KnownMotion(m, now=t)``: a backup's finite pieces clear what it
+        occupies then, the part flown for ever its envelope), appeared (``barriers_at``)."""
         extra = self.scheduled(t) if appeared is None else tuple(appeared)
         return (self.arena, *self.static, *self.known_motion(t), *extra)
 
@@ -103,7 +103,7 @@ def appear_events(
     is_barrier: Callable[[object], bool],
     kinds: str,
     check: Callable[[Any, str], None] | None = None,
-) -> tuple[tuple[float, QuadraticKeepOut], ...]:
+) -> tuple[tuple[float, Barrier], ...]:
     """The appear events as ``(time_s, barrier)`` pairs sorted by time; ``TypeError`` for an
     event that is not a pair with a barrier ``is_barrier`` accepts (``kinds`` names them).
     ``check(barrier, "appear[i]")``, if given, vets each barrier further (raising)."""
@@ -175,7 +175,7 @@ def place_obstacles(
 
 
 def shuttle(
-    rng: np.random.Generator, cfg: Any, shape: QuadraticKeepOut, end: Array, length: float
+    rng: np.random.Generator, cfg: Any, shape: Barrier, end: Array, length: float
 ) -> MovingBarrier:
     """``shape`` shuttling to ``end`` (``length`` m away) and back, at a speed drawn up to
     ``cfg.moving_speed_max``, from a random phase."""
@@ -242,7 +242,8 @@ def generator_arguments(
     model = model_type() if model is None else model
     if not isinstance(model, model_type):
         raise ArgumentTypeError(
-            f"model must be a {_article(model_type)}, got {type(model).__name__}"
+            f"model must be {'an' if model_type.__name__[0] in 'AEIOU' else 'a'} "
+            f"{model_type.__name__}, got {type(model).__name__}"
         )
     names = ("max_scene_tries", "max_start_tries", "max_place_tries")
     checked = tuple(positive_int(v, name) for v, name in zip(tries, names, strict=True))
@@ -252,12 +253,6 @@ def generator_arguments(
     elif not isinstance(backup, BackupPolicy):
         raise ArgumentTypeError(f"backup must be a BackupPolicy, got {type(backup).__name__}")
     return cfg, model, dt, checked, backup  # type: ignore[return-value]
-
-
-def _article(cls: type) -> str:
-    """``"an Ackermann"``, ``"a Quadrotor"``: the class name with its article."""
-    name = cls.__name__
-    return f"{'an' if name[0] in 'AEIOU' else 'a'} {name}"
 
 
 def capsule_meets(distance: Callable[[Array], Array], capsule: Capsule, n: int = 33) -> bool:
@@ -290,21 +285,34 @@ def _regions(scene: Any) -> list[tuple[str, str, Barrier]]:
     ]
     for i, m in enumerate(scene.moving):
         e = m.envelope()
-        what = (
-            f"a moving {type(m.base).__name__}: the region it sweeps, its envelope, the "
-            f"Capsule from {e.start.tolist()} to {e.end.tolist()} of radius {e.radius:g} m"
-        )
+        what = f"a moving {type(m.base).__name__}: the region it sweeps, its envelope, {_words(e)}"
         out.append((f"moving[{i}]", what, e))
     for i, (time, b) in enumerate(scene.appear):
         out.append((f"appear[{i}]", f"a {type(b).__name__} appearing at t = {time:g} s", b))
     return out
 
 
+@barrier_capability("region in words")
+def _words(e: Barrier) -> str:
+    """A moving barrier's envelope in words, for a message."""
+
+
+@_words.register
+def _(e: Capsule) -> str:
+    return f"the Capsule from {e.start.tolist()} to {e.end.tolist()} of radius {e.radius:g} m"
+
+
+@_words.register
+def _(e: ConvexPolygon) -> str:
+    return f"the ConvexPolygon of vertices {np.round(e.vertices, 6).tolist()}"
+
+
 def check_scene_regions(
     scene: Any, meets_arena: Callable[[Barrier], bool], *, owner: str, plant: str
 ) -> None:
     """Check the barriers of ``scene`` against its arena and its goal; ``meets_arena(region)``
-    says whether a keep-out region has a point inside the arena (the platform's geometry).
+    says whether a keep-out region (a polygon, or a moving one's envelope: a polygon for a
+    polygon, else a capsule) has a point inside the arena (the platform's geometry).
 
     Raises:
         InvalidArgumentError: naming the field: a barrier (static, a moving one's envelope, an
@@ -342,14 +350,10 @@ def check_start_barriers(
 ) -> None:
     """Check the start of ``scene`` against its barriers (``check_start``'s shared rules).
 
-    Args:
-        scene: the scene (``SceneLayout``, with ``x0`` and ``goal``).
-        position: the start's position, named ``where`` in the messages (``"x0[:2]"``).
-        sample: what each barrier's ``h`` reads at the start (the state or its flat state).
-        certificate: the backup policy that must certify the start.
-        owner: the scene type's name, heading each message.
-        plant: what the certificate keeps safe (``"car"``), for the message.
-        meets_arena: ``check_scene_regions``'s.
+    Args: the ``scene`` (``SceneLayout``), the start's ``position`` (named ``where`` in the
+    messages, ``"x0[:2]"``), the ``sample`` each barrier's ``h`` reads at the start (the state
+    or its flat state), the ``certificate`` that must certify it, the ``owner`` heading each
+    message, the ``plant`` it keeps safe (``"car"``), ``check_scene_regions``'s ``meets_arena``.
 
     Raises:
         ValueError: the start or the goal outside the arena, the start inside a barrier
@@ -380,12 +384,8 @@ def check_start_barriers(
 
 def requested_scene(options: dict[str, Any] | None, fixed: Any, scene_type: type) -> Any:
     """The scene a ``reset(options=...)`` asks for: ``options["scene"]``, else the platform's
-    ``fixed`` scene, else None (draw one).
-
-    Raises:
-        InvalidArgumentError: ``options`` holds a key other than ``"scene"``.
-        ArgumentTypeError: ``options["scene"]`` is not a ``scene_type``.
-    """
+    ``fixed`` scene, else None (draw one). Raises ``InvalidArgumentError`` for a key other than
+    ``"scene"``, ``ArgumentTypeError`` when ``options["scene"]`` is not a ``scene_type``."""
     options = {} if options is None else dict(options)
     unknown = sorted(set(options) - {"scene"})
     if unknown:

@@ -6,8 +6,9 @@ The public surface (``__all__``), in one screen:
   ``ShieldResult``, and its Gymnasium wrapper ``FMPCShield``;
 * flat models: ``Ackermann`` (the paper's car, eq. 13-16), ``Quadrotor`` (thrust and two body
   rates), ``DoubleIntegrator`` (a planar point mass);
-* barriers: ``Barrier``; in the plane ``Circle``, ``Ellipse``, ``Capsule``, ``KeepInEllipse``;
-  in space ``Sphere``, ``Ellipsoid``, ``KeepInBox``, ``KeepInEllipsoid``; ``MovingBarrier`` and,
+* barriers: ``Barrier``; in the plane ``Circle``, ``Ellipse``, ``Capsule``, ``ConvexPolygon``
+  (walls, parked cars: ``ConvexPolygon.box``), ``KeepInEllipse``, ``KeepInPolygon``; in space
+  ``Sphere``, ``Ellipsoid``, ``Box``, ``KeepInBox``, ``KeepInEllipsoid``; ``MovingBarrier`` and,
   for certificates, what it occupies in time: ``KnownMotion``, ``SpeedBoundedBarrier``;
 * filters: ``FMPCCBF`` (eq. 11), ``FMPCCLFCBF`` (eq. 12), ``ECBF`` (the paper's baseline), with
   their parameters ``MPCParams``, all returning ``FilterResult`` with a ``FilterStatus``;
@@ -32,7 +33,8 @@ it may import; the layers are checked by import-linter):
 * ``filters``: the FMPC-CBF stage pipeline, ECBF, the fallback and the filters' result.
 
 At the top, the front door: ``shield``, ``wrappers`` (``FMPCShield``), ``interface`` (the plant
-handoff), ``registration``, ``simulate`` and ``scenarios`` (the paper's scene), ``errors``;
+handoff), ``registration``, ``simulate`` and ``scenarios`` (the paper's scene, and scenes
+from a layout file: ``load_layout``), ``errors``;
 beside them the environments (``fmpc_shield.envs``: the car and the quadrotor) and PPO
 training (``fmpc_shield.agents``, the ``rl`` extra).
 
@@ -45,13 +47,16 @@ is a cost only) and ``...ConstrainedShielded-v0``.
 from fmpc_shield._version import __version__
 from fmpc_shield.barriers import (
     Barrier,
+    Box,
     Capsule,
     Circle,
+    ConvexPolygon,
     Ellipse,
     Ellipsoid,
     KeepInBox,
     KeepInEllipse,
     KeepInEllipsoid,
+    KeepInPolygon,
     KnownMotion,
     MovingBarrier,
     SpeedBoundedBarrier,
@@ -101,9 +106,11 @@ __all__ = [
     "BackupCircles",
     "BackupPolicy",
     "Barrier",
+    "Box",
     "BrakingBackup",
     "Capsule",
     "Circle",
+    "ConvexPolygon",
     "DoubleIntegrator",
     "Ellipse",
     "Ellipsoid",
@@ -120,6 +127,7 @@ __all__ = [
     "KeepInBox",
     "KeepInEllipse",
     "KeepInEllipsoid",
+    "KeepInPolygon",
     "KnownMotion",
     "MPCParams",
     "MovingBarrier",

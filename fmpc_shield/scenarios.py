@@ -1,4 +1,9 @@
-"""Named scenarios: the paper's Section V set-up."""
+"""Named scenarios: the paper's Section V set-up, and scenes from layout files.
+
+``paper_scenario`` is the paper's set-up; ``load_layout`` reads a layout file
+(``docs/layouts.md``) or a shipped layout (``LAYOUTS``, ``shipped_layout``) into a ``Layout``
+(``fmpc_shield.layout``).
+"""
 
 from __future__ import annotations
 
@@ -10,9 +15,19 @@ from numpy.typing import NDArray
 from fmpc_shield._validate import finite_array, positive_float, positive_int
 from fmpc_shield.barriers import Barrier, Circle, KeepInEllipse
 from fmpc_shield.errors import ArgumentTypeError
+from fmpc_shield.layout import LAYOUTS, Layout, load_layout, parse_layout, shipped_layout
 from fmpc_shield.models.ackermann import Ackermann
 
-__all__ = ["PAPER_OBSTACLE_CENTERS", "Scenario", "paper_scenario"]
+__all__ = [
+    "LAYOUTS",
+    "PAPER_OBSTACLE_CENTERS",
+    "Layout",
+    "Scenario",
+    "load_layout",
+    "paper_scenario",
+    "parse_layout",
+    "shipped_layout",
+]
 
 Array = NDArray[np.float64]
 

@@ -16,6 +16,8 @@ quadrotor's shield step in its random scenes under random actions:
   in passes interleaved with the steps', means and medians and their ratios; and the function
   calls a step makes (``scripts/bench_floor.py``);
 * the certificate's cost: committed trajectories against the one-step gate (issue 22);
+* polygons' cost: random car scenes with half their obstacles polygons and boxes against the
+  same scenes with each polygon replaced by its bounding ellipse (``scripts/bench_polygons.py``);
 * the paper's pipeline on the paper workload's states (every row, the QP rebuilt, ECOS via
   qpsolvers) and its ratio to the shield's step, with the ECOS-only ratio beside it;
 * every backend on identical QPs against a tight reference (``scripts/compare_solvers.py``);
@@ -54,6 +56,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_floor
+import bench_polygons
 import bench_protocol
 import bench_report
 import bench_steps
@@ -99,6 +102,12 @@ TARGETS = {
     "certificate_ratio": (
         "Shield.step, committed trajectories / one-step gate, env scenes",
         ("certificate", "ratio"),
+        1.5,
+        "<=",
+    ),
+    "polygon_ratio": (
+        "Shield.step, polygon scenes / the same with bounding ellipses",
+        ("polygons", "ratio"),
         1.5,
         "<=",
     ),
@@ -165,6 +174,7 @@ def run(quick: bool, jit: bool, argv: list[str] | None = None) -> dict[str, Any]
     report["floor"] = {name: bench_floor.floor(work, passes) for name, work in works.items()}
     report["calls"] = {name: bench_floor.profile_calls(work) for name, work in works.items()}
     report["certificate"] = certificate_cost(works["env"], passes)
+    report["polygons"] = bench_polygons.polygon_cost(60 if quick else 1000, passes)
 
     pipe = bench_steps.paper_pipeline(works["paper"])
     shield_ms = report["paper"]["stages"]["step_ms"]["median"]

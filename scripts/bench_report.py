@@ -146,6 +146,18 @@ def markdown(r: dict[str, Any]) -> str:
         f"{fmt(c['certificate_ms_one_step'])} ms ({100 * c['share_one_step']:.0f}%); ratio "
         f"**{c['ratio']:.2f}x**.",
     ]
+    g = r.get("polygons")
+    if g is not None:
+        lines += [
+            "",
+            "## Polygons (car scenes, half the obstacles polygons and boxes)",
+            "",
+            f"{g['episodes']} scenes ({g['static_polygons']} static polygons; {g['left_out']} "
+            f"left out, their twin refused), {g['steps']['polygons']} steps: step median "
+            f"{fmt(g['step_ms_polygons'])} ms with the polygons, {fmt(g['step_ms_ellipses'])} "
+            f"ms with each replaced by its bounding ellipse; ratio **{g['ratio']:.2f}x** "
+            f"(per pass {', '.join(f'{x:.2f}' for x in g['ratio_per_pass'])}).",
+        ]
     pp = r["pipeline"]
     lines += [
         "",

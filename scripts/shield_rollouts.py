@@ -14,7 +14,10 @@ minimal-intervention ones agents train with; the paper's tables pass ``paper``;
 the alternatives the shield is measured against in the shield's place as its filter
 (``fmpc_shield.filters.baselines``: ``nmpc_cbf``, the nonlinear MPC-CBF in CasADi + IPOPT,
 which needs the ``baselines`` extra; ``cbf_qp``, the one-step HOCBF QP with hard rows;
-``cbf_qp_relaxed``, with a slack on each row), with the gatekeeper unless ``--no-certify``::
+``cbf_qp_relaxed``, with a slack on each row), with the gatekeeper unless ``--no-certify``.
+``--polygons F`` makes that fraction of each random scene's obstacles polygons and boxes (the
+car's ``polygon_fraction``: parked cars, containers, wall pieces, small convex polygons; the
+quadrotor's ``box_fraction``: buildings)::
 
     python scripts/shield_rollouts.py --episodes 20 --baseline nmpc_cbf --no-certify --out DIR
 
@@ -53,7 +56,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
 
-from cli_checks import nonnegative_int, output_dir, positive_int
+from cli_checks import finite_float, nonnegative_int, output_dir, positive_int
 
 from fmpc_shield.agents.cli import add_filter_weights_argument, add_shield_choice
 from fmpc_shield.agents.config import PLATFORMS, TrainConfig
@@ -67,6 +70,25 @@ from fmpc_shield.filters.baselines import BASELINES, make_baseline
 
 tqdm = import_extra("tqdm", "rl", "scripts/shield_rollouts.py").tqdm
 
+#: The scene key ``--polygons`` sets, per platform.
+POLYGON_KEYS = {"car": "polygon_fraction", "quadrotor": "box_fraction"}
+
+
+def fraction(text: str) -> float:
+    """A number in ``[0, 1]``."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text!r}")
+    return value
+
+
+def scene_config(args: argparse.Namespace) -> dict:
+    """The env config of the scene options."""
+    config = {"moving": args.moving, "appear": args.appear}
+    if args.polygons:
+        config[POLYGON_KEYS[args.platform]] = args.polygons
+    return config
+
 
 def make_env(args: argparse.Namespace):
     """The env of one rollout, inside the shield unless ``--shield off``; with
@@ -77,7 +99,7 @@ def make_env(args: argparse.Namespace):
         shield="fmpc_cbf" if baseline else args.shield,
         certify=not args.no_certify,
         filter_weights=args.filter_weights,
-        env_config={"moving": args.moving, "appear": args.appear},
+        env_config=scene_config(args),
     )
     env_id, kwargs = env_spec(config, evaluation=True)
     if baseline:
@@ -125,6 +147,7 @@ def summarise(episodes: list[Episode], args: argparse.Namespace) -> dict:
         else None,
         "moving": args.moving,
         "appear": args.appear,
+        "polygons": args.polygons,
         "seed": args.seed,
         **rates,
         "violation_episodes": total.violating_episodes,
@@ -151,6 +174,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--moving", action="store_true", help="barriers move along segments")
     p.add_argument("--appear", action="store_true", help="barriers appear during episodes")
     p.add_argument("--no-certify", action="store_true", help="filter alone, no gatekeeper")
+    p.add_argument(
+        "--polygons", type=fraction, default=0.0,
+        help="fraction of each scene's obstacles that are polygons / boxes",
+    )  # fmt: skip
     add_filter_weights_argument(p)
     p.add_argument(
         "--baseline",

@@ -16,6 +16,7 @@ HOMES = {
     "fmpc_shield.barriers": [
         "Barrier", "Capsule", "Circle", "Ellipse", "Ellipsoid", "KeepInBox", "KeepInEllipse",
         "KeepInEllipsoid", "KnownMotion", "MovingBarrier", "SpeedBoundedBarrier", "Sphere",
+        "ConvexPolygon", "KeepInPolygon", "Box",
     ],
     "fmpc_shield.certificates": [
         "BackupArcs", "BackupCircles", "BackupPolicy", "BrakingBackup", "Gatekeeper",

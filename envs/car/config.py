@@ -80,6 +80,11 @@ class SceneConfig(ConfigFields):
         circle_radius: radius of a circular obstacle (and of an appearing barrier).
         ellipse_semi_axes: range of each semi-axis of an elliptic obstacle.
         ellipse_fraction: probability that an obstacle is an ellipse rather than a circle.
+        polygon_fraction: probability that an obstacle is a convex polygon (drawn first; the
+            others are circles and ellipses as ``ellipse_fraction`` says): a parked car, a
+            container, a wall piece or a small polygon at a random angle
+            (``fmpc_shield.envs.car.polygon_draws``); 0 draws none, and the scenes of every
+            seed are those drawn before polygons existed.
         min_gap: least clearance between obstacles, and between an obstacle and the arena wall.
         start_speed: initial speed; must lie in the car's speed box.
         goal_distance: straight-line distance from the start to the goal; low > goal_radius.
@@ -103,6 +108,7 @@ class SceneConfig(ConfigFields):
     circle_radius: tuple[float, float] = (2.0, 6.0)
     ellipse_semi_axes: tuple[float, float] = (2.0, 7.0)
     ellipse_fraction: float = 0.3
+    polygon_fraction: float = 0.0
     min_gap: float = 1.0
     start_speed: tuple[float, float] = (3.0, 8.0)
     goal_distance: tuple[float, float] = (20.0, 80.0)
@@ -131,6 +137,7 @@ class SceneConfig(ConfigFields):
             "ellipse_semi_axes": positive_pair,
             "appear_time": pair,
             "ellipse_fraction": fraction,
+            "polygon_fraction": fraction,
             "n_appear": _appear_count,
         }
         check_scene_fields(self, "SceneConfig", extra)
@@ -157,8 +164,8 @@ def split_config(
     SceneConfig, full mapping)`` (``config_checks.split_config``).
 
     Raises:
-        ValueError: an unknown key, an invalid value, or the paper's scenario with moving or
-            appearing barriers.
+        ValueError: an unknown key, an invalid value, the paper's scenario with moving or
+            appearing barriers, or a ``scene_file`` with them or with the paper's scenario.
         TypeError: ``config`` is not a mapping, or a value is of the wrong type.
     """
     env, scene, cfg = config_checks.split_config(
@@ -169,4 +176,11 @@ def split_config(
             "config['scenario'] = 'paper' is the paper's fixed static scene; "
             "it cannot be combined with moving=True or appear=True"
         )
+    if env.scenario != "random" and env.scene_file is not None:
+        raise InvalidArgumentError(
+            f"AckermannBarrierEnv: config['scene_file'] = {env.scene_file!r} and "
+            f"config['scenario'] = {env.scenario!r} each fix the scene: give one of them "
+            "(scene_file with the default scenario 'random')"
+        )
+    config_checks.check_scene_file(env, scene, "AckermannBarrierEnv")
     return env, scene, cfg

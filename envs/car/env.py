@@ -1,6 +1,7 @@
 """``AckermannBarrierEnv``: the paper's Ackermann car (eq. 13) among barriers, as a Gymnasium env.
 
-The car drives in a keep-in ellipse among keep-out circles and ellipses (eq. 8, 17), optionally
+The car drives in a keep-in ellipse among keep-out circles and ellipses (eq. 8, 17) (and
+convex polygons: ``polygon_fraction``; a layout's keep-in polygon, ``scene_file``), optionally
 with obstacles that shuttle along segments and barriers that appear during the episode, and must
 reach a goal disc. It cannot stop (speed box ``[3, 12]`` m/s) and turns no tighter than 10 m.
 The environment itself does nothing to keep the car safe: ``fmpc_shield.wrappers.FMPCShield``
@@ -28,7 +29,8 @@ every entry is clipped into its bounds:
 |--------------|--------------------------------------------------------------|----------|
 | 0            | speed ``s / s_max``                                          | [0, 1]   |
 | 1, 2         | ``sin(theta)``, ``cos(theta)`` of the heading                | [-1, 1]  |
-| 3            | distance to the goal / arena diameter (``2 max(semi-axes)``) | [0, 1]   |
+| 3            | distance to the goal / arena diameter (``2 max(semi-axes)``; | [0, 1]   |
+|              | a keep-in polygon's: its widest pair of vertices)            |          |
 | 4, 5         | sin, cos of the goal's bearing in the car frame (0 = ahead)  | [-1, 1]  |
 | 6, 7         | previous applied action (zeros after reset)                  | [-1, 1]  |
 | 8 .. 8+n-1   | range along ray ``k`` / ``ray_range``, ray ``k`` at angle    | [0, 1]   |
@@ -49,9 +51,10 @@ observation goes on with the view of what blocks the car
 | 10+n .. 10+2n-1  | range along ray ``k`` / ``ray_range`` (the same rays) with | [0, 1]   |
 |                  | each moving obstacle filling the capsule it sweeps         |          |
 
-Ray ranges are exact (closed-form ray-quadric and ray-capsule intersection,
-``fmpc_shield.envs.rays.ray_distances``) against the current barriers: keep-out circles and
-ellipses (moving ones where they are now, or the capsules they sweep) and the arena wall;
+Ray ranges are exact (closed-form ray-quadric, ray-capsule and ray-polygon intersection,
+``fmpc_shield.envs.rays.ray_distances``) against the current barriers: keep-out circles,
+ellipses and polygons (moving ones where they are now, or the regions they sweep) and the
+arena wall;
 ``1`` means nothing within ``ray_range``, ``0`` that the car is inside a barrier (or a sweep).
 
 ## Rewards
@@ -97,8 +100,11 @@ Nothing in ``info`` depends on wall time.
 
 ``scenario="random"`` draws a scene at every reset from ``self.np_random`` (``generate_scene``,
 its start certified by the certificate in use), ``"paper"`` runs the paper's scene,
-``reset(options={"scene": scene})`` a given ``Scene``, checked like the paper's by
-``check_start`` (``ValueError`` naming the rule). Moving obstacles follow ``MovingBarrier.at``;
+``scene_file`` the scene of a layout file (``docs/layouts.md``; a path or a shipped layout,
+``fmpc_shield.scenarios.LAYOUTS``: its arena may be a keep-in polygon, its barriers convex
+polygons, boxes and unions of them), ``reset(options={"scene": scene})`` a given ``Scene``,
+each checked by ``check_start`` (``ValueError`` naming the rule; a layout's at construction
+too). Moving obstacles follow ``MovingBarrier.at``;
 ``certification_barriers`` holds each one as ``KnownMotion`` (its law from now: a committed
 trajectory's pieces clear where it can be during their interval, the ring flown for ever its
 whole sweep). Appearing barriers are guarded (``fmpc_shield.envs.events``: on a shielded step
@@ -131,8 +137,10 @@ from fmpc_shield.envs.barrier_env import BarrierEnv
 from fmpc_shield.envs.car.config import default_config, split_config
 from fmpc_shield.envs.car.events import EpisodeBarriers
 from fmpc_shield.envs.car.observation import Observer
-from fmpc_shield.envs.car.path import StepArc, least_h
+from fmpc_shield.envs.car.path import StepArc
 from fmpc_shield.envs.car.scenes import Scene, check_start, generate_scene, paper_scene
+from fmpc_shield.envs.car.state_check import least_h
+from fmpc_shield.envs.config import layout_for
 from fmpc_shield.models.ackermann import Ackermann
 
 if TYPE_CHECKING:
@@ -187,6 +195,12 @@ class AckermannBarrierEnv(BarrierEnv[Scene]):
         super().__init__(config, render_mode, **overrides)
         if self.env_config.scenario == "paper":
             self._fixed_scene = paper_scene()
+        layout = layout_for(self.env_config.scene_file, "car", "AckermannBarrierEnv")
+        if layout is not None:  # every episode runs it: its start checked once here
+            self._fixed_scene = Scene(
+                layout.arena, layout.static, layout.moving, layout.start, layout.goal
+            )
+            check_start(self._fixed_scene, self.model, self._certificate)
         self._input_lo, self._input_hi = self.model.input_lower, self.model.input_upper
         # the box as floats, for the one-action fast path of the action maps
         self._box = (self._input_lo.tolist(), (self._input_hi - self._input_lo).tolist())

@@ -1,8 +1,9 @@
 """The Ackermann barrier env's observation: its space and its entries.
 
 ``Observer`` builds the ``Box`` of size ``8 + n_rays`` and the observation of a state (the
-table in ``fmpc_shield.envs.car.env``): speed, heading, goal distance and bearing, the
-previous action, and the exact range along each ray (``fmpc_shield.envs.rays``).
+table in ``fmpc_shield.envs.car.env``): speed, heading, goal distance (over the arena's
+diameter, ``fmpc_shield.envs.car.arena.arena_diameter``) and bearing, the previous action,
+and the exact range along each ray (``fmpc_shield.envs.rays``).
 
 With ``observe_certificate`` it appends ``2 + n_rays`` entries, the view of what blocks the
 car: the clearance (m) of the certificate's best option at the state (``max`` of
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.envs.car.arena import arena_diameter
 from fmpc_shield.envs.car.scenes import Scene
 from fmpc_shield.envs.rays import Sweeps, ray_distances_unchecked
 from fmpc_shield.errors import InvalidArgumentError
@@ -83,7 +85,7 @@ class Observer:
         to_goal = scene.goal - p
         distance = float(np.hypot(*to_goal))
         bearing = float(np.arctan2(to_goal[1], to_goal[0])) - theta if distance > 0 else 0.0
-        diameter = 2.0 * float(np.max(scene.arena.semi_axes))
+        diameter = arena_diameter(scene.arena)  # an ellipse's 2 max(semi-axes)
         angles = theta + self.offsets
         parts = [
             [s / self.speed_max, np.sin(theta), np.cos(theta)],

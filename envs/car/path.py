@@ -29,7 +29,12 @@ barrier present during the step (moving ones where they are at each instant). Wr
   ``|kappa| L < 2 pi`` at most one of them is inside; otherwise the whole circle is flown and
   one of them is its nearest point). Every candidate is a point of the path, so the minimum
   is exact up to rounding: the step is flagged iff the path enters the disc.
-* Other barriers, static (ellipses, the keep-in arena): samples along the arc, at most
+* Convex polygons, static, keep-out or keep-in (an arena): exact. The least of the
+  polygon's ``h`` over the arc is found at a finite set of points of the arc that holds a
+  minimiser (its ends, its nearest points to each vertex, where it runs parallel to an edge,
+  where it crosses the tie line of two edges: ``fmpc_shield.envs.car.arc_polygon``); the step
+  is flagged iff that least is negative: iff the path enters the polygon (leaves the keep-in).
+* Other barriers, static (ellipses, the keep-in ellipse): samples along the arc, at most
   ``delta`` apart in arc length. Every point of the path is then within ``delta / 2`` of a
   sample (the chord is no longer than the arc). The depth is 1-Lipschitz in the point, so a
   point at depth ``d > delta / 2`` puts the sample next to it at depth ``> d - delta / 2 > 0``:
@@ -42,13 +47,13 @@ barrier present during the step (moving ones where they are at each instant). Wr
 
 With ``delta = RESOLUTION = 2 mm``: **every step whose path goes deeper than 1 mm into a
 barrier is flagged, every flagged step did enter one (h < 0 at a point of its path), and a
-static disc is judged exactly.**
+static disc or convex polygon is judged exactly.**
 
 **Cheap when nothing is near.** The arc is cut into chunks of at most ``CHUNK`` m; every
 point of a chunk of length ``l`` lies within ``l / 2`` of its middle ``m``. A keep-out region
 within its bounding disc ``(c, R_b)`` is out of reach when ``|m - c| - R_b > l / 2``, a moving
 one when a disc holding the capsule it sweeps over all time (``MovingBarrier.envelope``) is;
-the keep-in arena
+the keep-in ellipse
 when the depth of ``m`` inside it is more than ``l / 2``, with the lower bound
 ``(1 - rho) a_minor`` on that depth (``rho = sqrt((m - c)^T E (m - c)) < 1``: the disc of
 radius ``(1 - rho) a_minor`` about ``m`` lies in ``rho K + (1 - rho) K = K``). Only chunks within
@@ -63,6 +68,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,16 +77,19 @@ from fmpc_shield._jit import kernel
 from fmpc_shield.barriers import (
     Barrier,
     Circle,
-    Ellipse,
+    ConvexPolygon,
     KeepInEllipse,
+    KeepInPolygon,
     MovingBarrier,
     QuadraticKeepOut,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.envs.car.arc_polygon import arc_keep_in_clearance, arc_polygon_clearance
+from fmpc_shield.envs.car.state_check import least_h
 from fmpc_shield.envs.path import FiledBarriers
 from fmpc_shield.models.ackermann import Ackermann
 
-__all__ = ["CHUNK", "RESOLUTION", "PathBarriers", "StepArc", "least_h"]
+__all__ = ["CHUNK", "RESOLUTION", "PathBarriers", "StepArc", "least_h"]  # least_h: re-exported
 
 Array = NDArray[np.float64]
 
@@ -124,6 +133,11 @@ class StepArc:
             self.a_s * self.dt
         )
         object.__setattr__(self, "max_speed", max(self.speed, end_speed))
+
+    @cached_property
+    def row(self) -> Array:
+        """``(p_0x, p_0y, theta_0, kappa, L)``: what the compiled polygon checks read."""
+        return np.array([self.start[0], self.start[1], self.heading, self.kappa, self.length])
 
     @classmethod
     def of(cls, model: Ackermann, x: Array, u: Array, dt: float) -> StepArc:
@@ -176,6 +190,8 @@ class _Parts:
     reach: list[float] = field(default_factory=list)
     is_circle: list[bool] = field(default_factory=list)
     keep_in: list[tuple[KeepInEllipse, float]] = field(default_factory=list)  # with a_minor
+    is_polygon: list[bool] = field(default_factory=list)  # per keep-out: judged exactly
+    keep_in_polygons: list[KeepInPolygon] = field(default_factory=list)  # judged exactly
 
 
 @barrier_capability("path check")
@@ -189,6 +205,7 @@ def _(barrier: Circle, parts: _Parts) -> None:
     parts.centres.append(barrier.center)
     parts.reach.append(barrier.radius)
     parts.is_circle.append(True)
+    parts.is_polygon.append(False)
 
 
 @_add_barrier.register(QuadraticKeepOut)
@@ -197,11 +214,26 @@ def _(barrier: QuadraticKeepOut, parts: _Parts) -> None:
     parts.centres.append(barrier.center)
     parts.reach.append(barrier.bounding_radius)
     parts.is_circle.append(False)
+    parts.is_polygon.append(False)
 
 
 @_add_barrier.register(KeepInEllipse)
 def _(barrier: KeepInEllipse, parts: _Parts) -> None:
     parts.keep_in.append((barrier, float(np.min(barrier.semi_axes))))
+
+
+@_add_barrier.register(ConvexPolygon)
+def _(barrier: ConvexPolygon, parts: _Parts) -> None:
+    parts.keep_out.append(barrier)
+    parts.centres.append(barrier.center)
+    parts.reach.append(barrier.bounding_radius)
+    parts.is_circle.append(False)
+    parts.is_polygon.append(True)
+
+
+@_add_barrier.register(KeepInPolygon)
+def _(barrier: KeepInPolygon, parts: _Parts) -> None:
+    parts.keep_in_polygons.append(barrier)
 
 
 @kernel
@@ -260,7 +292,8 @@ class PathBarriers(FiledBarriers):
 
     Args:
         static: the barriers that do not move (arena, static obstacles): ``Circle``, any
-            other ``QuadraticKeepOut``, ``KeepInEllipse``.
+            other ``QuadraticKeepOut``, ``ConvexPolygon``, ``KeepInEllipse``,
+            ``KeepInPolygon``.
         moving: the ``MovingBarrier`` obstacles.
 
     ``add`` files a barrier that appeared. Raises ``UnsupportedBarrierError`` for another kind.
@@ -269,10 +302,10 @@ class PathBarriers(FiledBarriers):
     def __init__(self, static: Sequence[Barrier], moving: Sequence[MovingBarrier]) -> None:
         self._parts = _Parts()
         self._moving = tuple(moving)
-        # a disc holding the capsule each sweeps over all time (MovingBarrier.envelope)
+        # a disc holding the region each sweeps over all time (MovingBarrier.envelope)
         self._sweep = [
             (0.5 * (m.start + m.end), 0.5 * float(np.linalg.norm(m.end - m.start)) + r)
-            for m, r in ((m, m.envelope().radius) for m in self._moving)
+            for m, r in ((m, m.base.bounding_radius) for m in self._moving)
         ]
         self._moving_speed = np.array([m.max_speed for m in self._moving])
         self._file_all(static)
@@ -287,6 +320,7 @@ class PathBarriers(FiledBarriers):
         self._centres = np.array(parts.centres).reshape(-1, 2)
         self._reach = np.array(parts.reach)
         self._is_circle = np.array(parts.is_circle, dtype=bool)
+        self._is_polygon = np.array(parts.is_polygon, dtype=bool)
         centres = [*parts.centres, *(c for c, _ in self._sweep)]
         self._disc_centres = np.array(centres, float).reshape(-1, 2)
         self._disc_radii = np.array([*parts.reach, *(r for _, r in self._sweep)], float)
@@ -307,6 +341,10 @@ class PathBarriers(FiledBarriers):
         )  # fmt: skip
         if hit.any() and self._keep_out_hit(arc, t0, near, hit, delta):
             return True
+        row = arc.row
+        for arena in self._parts.keep_in_polygons:
+            if arc_keep_in_clearance(row, arena.vertices, arena.normals, arena.offsets) < 0.0:
+                return True
         for j, (arena, _) in enumerate(self._parts.keep_in):
             chunks = np.flatnonzero(shallow[:, j])
             if len(chunks):
@@ -324,15 +362,20 @@ class PathBarriers(FiledBarriers):
         delta: float,
     ) -> bool:
         """Whether the path enters a keep-out barrier whose disc ``hit`` marks (``near``: chunk
-        by disc within reach): static circles exactly, other static barriers at the samples of
-        their chunks, moving ones by their relative motion."""
+        by disc within reach): static circles and polygons exactly, other static barriers at
+        the samples of their chunks, moving ones by their relative motion."""
         k = len(self._reach)
         circles = hit[:k] & self._is_circle
         if circles.any() and np.any(arc.nearest_to(self._centres[circles]) < self._reach[circles]):
             return True
         for j in np.flatnonzero(hit[:k] & ~self._is_circle):
+            b = self._parts.keep_out[j]
+            if self._is_polygon[j]:
+                if arc_polygon_clearance(arc.row, b.vertices, b.normals, b.offsets) < 0.0:
+                    return True
+                continue
             sigma = _chunk_samples(np.flatnonzero(near[:, j]), len(near), arc.length, delta)
-            if np.any(self._parts.keep_out[j].h(arc.points(sigma)) < 0.0):
+            if np.any(b.h(arc.points(sigma)) < 0.0):
                 return True
         return any(self._moving_hit(arc, t0, j, delta) for j in np.flatnonzero(hit[k:]))
 
@@ -355,45 +398,3 @@ class PathBarriers(FiledBarriers):
         """``r = p(t) - (c(t) - c(0))`` at times ``t0 + tau``."""
         shift = mover.center_at(t0 + tau[:, None]) - mover.start
         return arc.points(arc.arc_length(tau)) - shift
-
-
-#: Relative bound (times ``scale (sum |E_ab d_a d_b| + 1)``) on the difference between two
-#: roundings of ``h`` of a disc or ellipse: hundreds of times the few ulps either has.
-_H_TOLERANCE = 1e-12
-
-
-def least_h(z: Array, barriers: Sequence[Barrier]) -> float:
-    """``min(float(b.h(z)) for b in barriers)``, the same float. Discs, ellipses and keep-in
-    ellipses (their exact types, whose ``h`` is a quadratic form) are first bounded in one
-    compiled pass (``_could_be_least``); only those whose bound reaches the least upper bound
-    are evaluated by their own ``h``, every other barrier always is."""
-    rows: list[float] = []
-    for b in barriers:
-        kind = type(b)
-        if kind is Circle or kind is Ellipse:
-            rows += [*b.center.tolist(), *b.E.ravel().tolist(), b.scale, 1.0]
-        elif kind is KeepInEllipse:
-            rows += [*b.center.tolist(), *b.W.ravel().tolist(), 1.0, -1.0]
-    if not rows:
-        return min(float(b.h(z)) for b in barriers)
-    keep = iter(_could_be_least(float(z[0]), float(z[1]), np.array(rows).reshape(-1, 8)).tolist())
-    quadratic = (Circle, Ellipse, KeepInEllipse)
-    return min(float(b.h(z)) for b in barriers if type(b) not in quadratic or next(keep))
-
-
-@kernel
-def _could_be_least(px: float, py: float, rows: Array) -> NDArray[np.bool_]:
-    """Which of the quadratic barriers ``rows (k, 8)`` (``cx, cy, E00, E01, E10, E11, scale,
-    sign``: ``h = sign scale ((p - c)^T E (p - c) - 1)``) could have the least ``h`` at ``p``:
-    ``h - err <= min(h + err)`` with ``err`` the ``_H_TOLERANCE`` bound on its rounding."""
-    k = rows.shape[0]
-    low, high = np.empty(k), np.empty(k)
-    for j in range(k):
-        dx, dy = px - rows[j, 0], py - rows[j, 1]
-        terms = (rows[j, 2] * dx * dx, rows[j, 3] * dx * dy, rows[j, 4] * dy * dx,
-                 rows[j, 5] * dy * dy)  # fmt: skip
-        h = rows[j, 7] * rows[j, 6] * (terms[0] + terms[1] + terms[2] + terms[3] - 1.0)
-        size = abs(terms[0]) + abs(terms[1]) + abs(terms[2]) + abs(terms[3]) + 1.0
-        err = _H_TOLERANCE * rows[j, 6] * size
-        low[j], high[j] = h - err, h + err
-    return low <= high.min()

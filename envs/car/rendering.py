@@ -27,12 +27,15 @@ from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
+    ConvexPolygon,
     Ellipse,
     KeepInEllipse,
+    KeepInPolygon,
     QuadraticKeepOut,
     rotation,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.envs.car.arena import arena_extent
 from fmpc_shield.envs.car.scenes import Scene
 from fmpc_shield.envs.geometry import halfplane_polygon, position_slice
 from fmpc_shield.envs.rendering import SceneRenderer, capsule_outline, legend_patch, scene_legend
@@ -113,23 +116,27 @@ def _(barrier: Capsule, **style: Any) -> patches.Patch:
     return patches.Polygon(capsule_outline(barrier), closed=True, **style)
 
 
+@barrier_patch.register(ConvexPolygon)
+@barrier_patch.register(KeepInPolygon)
+def _(barrier: ConvexPolygon | KeepInPolygon, **style: Any) -> patches.Patch:
+    return patches.Polygon(barrier.vertices, closed=True, **style)
+
+
 def _ellipse(center: Array, semi_axes: Array, angle: float, style: dict) -> patches.Patch:
     return patches.Ellipse(
         tuple(center), 2 * semi_axes[0], 2 * semi_axes[1], angle=np.degrees(angle), **style
     )
 
 
-def view_box(arena: KeepInEllipse) -> tuple[float, float, float, float]:
+def view_box(arena: KeepInEllipse | KeepInPolygon) -> tuple[float, float, float, float]:
     """``(xmin, xmax, ymin, ymax)``: a square 5 % larger than the arena's bounding box."""
-    a, b = arena.semi_axes
-    c, s = np.cos(arena.angle), np.sin(arena.angle)
-    half = np.array([np.hypot(a * c, b * s), np.hypot(a * s, b * c)])
+    center, half = arena_extent(arena)
     half = np.full(2, half.max()) * 1.05  # square view: the frame is square
     return (
-        float(arena.center[0] - half[0]),
-        float(arena.center[0] + half[0]),
-        float(arena.center[1] - half[1]),
-        float(arena.center[1] + half[1]),
+        float(center[0] - half[0]),
+        float(center[0] + half[0]),
+        float(center[1] - half[1]),
+        float(center[1] + half[1]),
     )
 
 

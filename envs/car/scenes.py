@@ -1,8 +1,9 @@
 """Scenes of the Ackermann barrier environment, and the random scene generator.
 
-A ``Scene`` is a keep-in arena (the paper's keep-in ellipse, eq. 8), static keep-out circles and
-ellipses (eq. 17), barriers that shuttle along a segment (``MovingBarrier``), barriers that
-appear during the episode, a start state and a goal. ``generate_scene`` draws one from a
+A ``Scene`` is a keep-in arena (the paper's keep-in ellipse, eq. 8, or a keep-in convex
+polygon), static keep-out circles, ellipses (eq. 17) and convex polygons, barriers that
+shuttle along a segment (``MovingBarrier``), barriers that appear during the episode, a start
+state and a goal. ``generate_scene`` draws one from a
 ``SceneConfig`` with a ``numpy.random.Generator`` (deterministic given the generator's state)
 and guarantees:
 
@@ -16,8 +17,9 @@ and guarantees:
   ``docs/design/safety.md``). Starts, then whole scenes, are redrawn until this holds, a
   bounded number of times.
 
-``SceneConfig`` (``fmpc_shield.envs.car.config``) says what is drawn; the distances come
-from ``fmpc_shield.envs.geometry``.
+``SceneConfig`` (``fmpc_shield.envs.car.config``) says what is drawn (polygons:
+``fmpc_shield.envs.car.polygon_draws``); the distances come from ``fmpc_shield.envs.geometry``
+and what an arena is asked from ``fmpc_shield.envs.car.arena``.
 
 Whether an appearing barrier may actually appear is decided by the environment at the event
 time (it must not revoke the car's certificate), not here.
@@ -40,18 +42,23 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import (
-    Capsule,
+    Barrier,
     Circle,
+    ConvexPolygon,
     Ellipse,
     KeepInEllipse,
+    KeepInPolygon,
     MovingBarrier,
     QuadraticKeepOut,
     rotation,
 )
+from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.barriers.ellipse_distance import MIN_EIGENVALUE_RATIO
 from fmpc_shield.certificates.backup import BackupPolicy
 from fmpc_shield.envs import scenes as common
+from fmpc_shield.envs.car.arena import meets_arena
 from fmpc_shield.envs.car.config import SceneConfig
+from fmpc_shield.envs.car.polygon_draws import draw_polygon
 from fmpc_shield.envs.geometry import distance_to_ellipse, segment_distance
 from fmpc_shield.envs.scenes import Footprint
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
@@ -82,8 +89,25 @@ def _check_conditioning(barrier: QuadraticKeepOut | KeepInEllipse, where: str) -
         )
 
 
+@barrier_capability("scene shape check")
+def _check_shape(barrier: Barrier, where: str) -> None:
+    """Raise unless the backup certificate supports ``barrier``'s shape."""
+
+
+_check_shape.register(QuadraticKeepOut, _check_conditioning)
+_check_shape.register(KeepInEllipse, _check_conditioning)
+_check_shape.register(ConvexPolygon, lambda barrier, where: None)  # any convex outline
+_check_shape.register(KeepInPolygon, lambda barrier, where: None)
+
+#: The keep-out kinds of a car scene (static, a moving one's base, appearing), on ``p``
+#: ``(2,)``, and its arenas.
+KEEP_OUT, ARENAS = (QuadraticKeepOut, ConvexPolygon), (KeepInEllipse, KeepInPolygon)
+_KEEP_OUT_NAMES = "Circle, Ellipse or ConvexPolygon"
+
+
 def _is_keep_out(barrier: object) -> bool:
-    return isinstance(barrier, QuadraticKeepOut)
+    """A planar keep-out of ``KEEP_OUT`` (a sphere is a 3-D ``QuadraticKeepOut``)."""
+    return isinstance(barrier, KEEP_OUT) and barrier.center.shape == (2,)
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,37 +115,43 @@ class Scene(common.SceneLayout):
     """One environment layout.
 
     Attributes:
-        arena: keep-in ellipse (eq. 8).
-        static: keep-out circles and ellipses that never move (eq. 17).
-        moving: keep-out barriers shuttling along a segment.
+        arena: keep-in ellipse (eq. 8) or keep-in convex polygon.
+        static: keep-out circles, ellipses (eq. 17) and convex polygons that never move.
+        moving: keep-out barriers shuttling along a segment (a circle, an ellipse or a
+            polygon as the base).
         x0: start state ``[px, py, theta, s]``.
         goal: goal position (m), shape ``(2,)``.
         appear: ``(time_s, barrier)`` events, sorted by time: a keep-out barrier scheduled to
             appear at ``time_s`` (the environment decides at that time whether it may).
     """
 
-    arena: KeepInEllipse
+    arena: KeepInEllipse | KeepInPolygon
 
     def __post_init__(self) -> None:
-        if not isinstance(self.arena, KeepInEllipse):
-            raise ArgumentTypeError(f"Scene: arena must be a KeepInEllipse, got {type(self.arena)}")
+        if not isinstance(self.arena, ARENAS):
+            raise ArgumentTypeError(
+                f"Scene: arena must be a KeepInEllipse or KeepInPolygon, got {type(self.arena)}"
+            )
         static = tuple(self.static)
         for i, b in enumerate(static):
-            if not isinstance(b, QuadraticKeepOut):
+            if not _is_keep_out(b):
                 raise ArgumentTypeError(
-                    f"Scene: static[{i}] must be a Circle or Ellipse, got {b!r}"
+                    f"Scene: static[{i}] must be a {_KEEP_OUT_NAMES}, got {b!r}"
                 )
         moving = tuple(self.moving)
         for i, m in enumerate(moving):
-            if not isinstance(m, MovingBarrier):
-                raise ArgumentTypeError(f"Scene: moving[{i}] must be a MovingBarrier, got {m!r}")
+            if not isinstance(m, MovingBarrier) or not _is_keep_out(m.base):
+                raise ArgumentTypeError(
+                    f"Scene: moving[{i}] must be a MovingBarrier whose base is a "
+                    f"{_KEEP_OUT_NAMES}, got {m!r}"
+                )
         events = common.appear_events(
-            self.appear, "Scene", _is_keep_out, "Circle or Ellipse", _check_conditioning
+            self.appear, "Scene", _is_keep_out, _KEEP_OUT_NAMES, _check_shape
         )
-        _check_conditioning(self.arena, "arena")
+        _check_shape(self.arena, "arena")
         for what, items in (("static", static), ("moving", [m.base for m in moving])):
             for i, b in enumerate(items):
-                _check_conditioning(b, f"{what}[{i}]")
+                _check_shape(b, f"{what}[{i}]")
         object.__setattr__(self, "static", static)
         object.__setattr__(self, "moving", moving)
         object.__setattr__(self, "appear", events)
@@ -159,7 +189,12 @@ def _clear_of(fp: Footprint, placed: list[Footprint], gap: float) -> bool:
     return common.clear_of(fp, placed, gap, segment_distance)
 
 
-def _draw_shape(rng: np.random.Generator, cfg: SceneConfig, center: Array) -> QuadraticKeepOut:
+def _draw_shape(
+    rng: np.random.Generator, cfg: SceneConfig, center: Array
+) -> QuadraticKeepOut | ConvexPolygon:
+    # with polygon_fraction = 0 no draw is spent: every seed gives the scene it gave before
+    if cfg.polygon_fraction > 0.0 and rng.uniform() < cfg.polygon_fraction:
+        return draw_polygon(rng, cfg, center)
     if rng.uniform() < cfg.ellipse_fraction:
         axes = rng.uniform(*cfg.ellipse_semi_axes, size=2)
         return Ellipse(center, axes, rng.uniform(0.0, np.pi))
@@ -175,17 +210,20 @@ def _place(
     moving: bool,
     circle_only: bool,
     tries: int,
-) -> tuple[QuadraticKeepOut | MovingBarrier, Footprint] | None:
+) -> tuple[QuadraticKeepOut | ConvexPolygon | MovingBarrier, Footprint] | None:
     """Draw an obstacle clear of ``placed`` and of the arena wall, or ``None`` after ``tries``."""
     for _ in range(tries):
         center = _uniform_in_ellipse(rng, arena)
         if circle_only:
-            shape: QuadraticKeepOut = Circle(center, rng.uniform(*cfg.circle_radius))
+            shape: QuadraticKeepOut | ConvexPolygon = Circle(
+                center, rng.uniform(*cfg.circle_radius)
+            )
         else:
             shape = _draw_shape(rng, cfg, center)
+        center = shape.center  # a polygon's centroid (the point it moves about), as computed
         radius = shape.bounding_radius
         end = center
-        item: QuadraticKeepOut | MovingBarrier = shape
+        item: QuadraticKeepOut | ConvexPolygon | MovingBarrier = shape
         if moving:
             length = rng.uniform(*cfg.moving_segment)
             heading = rng.uniform(0.0, 2.0 * np.pi)
@@ -324,30 +362,6 @@ def _try_scene(
     return Scene(arena, tuple(static), tuple(moving), start[1], goal, tuple(events))
 
 
-def _outside_distance(arena: KeepInEllipse, p: Array) -> Array:
-    """Distance (m) from each point ``p (..., 2)`` to the arena, 0 inside."""
-    d = distance_to_ellipse(p, arena.center, arena.semi_axes, arena.angle)
-    return np.where(arena.h(p) > 0.0, 0.0, d)
-
-
-def _meets_arena(arena: KeepInEllipse, region: Any) -> bool:
-    """Whether the keep-out ``region`` (a ``QuadraticKeepOut``, or a ``Capsule``: a moving
-    barrier's envelope) has a point inside ``arena``. An ellipse is judged in the arena's frame,
-    ``p = c + M q`` with ``M = R diag(a, b)``, where the arena is the unit disc and the barrier
-    the ellipse ``(q - q_b)^T M^T E M (q - q_b) <= 1``: they meet iff it comes closer than 1 to
-    the origin (rounding taken to meet)."""
-    if isinstance(region, Capsule):
-        return common.capsule_meets(lambda p: _outside_distance(arena, p), region)
-    M = rotation(arena.angle) * arena.semi_axes
-    q = np.linalg.solve(M, region.center - arena.center)
-    shape = M.T @ region.E @ M
-    if float(q @ q) < 1.0 or float(q @ shape @ q) <= 1.0:  # a centre inside the other
-        return True
-    lam, vectors = np.linalg.eigh(shape)
-    angle = float(np.arctan2(vectors[1, 0], vectors[0, 0]))
-    return float(distance_to_ellipse(np.zeros(2), q, 1.0 / np.sqrt(lam), angle)) < 1.0 + 1e-9
-
-
 def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> None:
     """Check that an episode can start on ``scene`` (a scene given from outside).
 
@@ -366,7 +380,7 @@ def check_start(scene: Scene, model: Ackermann, certificate: BackupPolicy) -> No
             f"Scene: the start speed x0[3] must lie in the car's speed range [{s_lo}, {s_hi}] "
             f"m/s, got {x0[3]}"
         )
-    meets = partial(_meets_arena, scene.arena)
+    meets = partial(meets_arena, scene.arena)
     common.check_start_barriers(
         scene,
         x0[:2],

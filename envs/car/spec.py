@@ -54,7 +54,12 @@ ACKERMANN = EnvSpec(
         ObservationEntry(0, 1, "speed `s / s_max`", 0.0, 1.0),
         ObservationEntry(1, 2, "`sin(theta)`, `cos(theta)` of the heading", -1.0, 1.0),
         ObservationEntry(
-            3, 1, "distance to the goal / arena diameter (`2 max(semi-axes)`)", 0.0, 1.0
+            3,
+            1,
+            "distance to the goal / arena diameter (`2 max(semi-axes)`; a polygon's: its widest "
+            "pair of vertices)",
+            0.0,
+            1.0,
         ),
         ObservationEntry(
             4, 2, "sin, cos of the goal's bearing in the car frame (0 = ahead)", -1.0, 1.0

@@ -76,6 +76,10 @@ class QuadrotorSceneConfig(ConfigFields):
         sphere_radius: radius of a spherical obstacle (and of an appearing barrier).
         ellipsoid_semi_axes: range of each semi-axis of an ellipsoid (randomly rotated).
         ellipsoid_fraction: probability that a static obstacle is an ellipsoid, not a sphere.
+        box_fraction: probability that a static obstacle is a box (a ``Box``, a building;
+            half of them yawed), in ``[0, 1]``; moving and appearing obstacles stay spheres; 0
+            draws none (every seed's scene is the one drawn before boxes existed).
+        box_size: range of each side of a box.
         min_gap: least clearance between obstacles, and between an obstacle and the arena.
         start_speed: initial speed (direction uniform), level at hover thrust.
         goal_distance: straight-line distance from the start to the goal; low > goal_radius.
@@ -97,6 +101,8 @@ class QuadrotorSceneConfig(ConfigFields):
     sphere_radius: tuple[float, float] = (0.5, 3.0)
     ellipsoid_semi_axes: tuple[float, float] = (0.5, 3.0)
     ellipsoid_fraction: float = 0.4
+    box_fraction: float = 0.0
+    box_size: tuple[float, float] = (1.0, 6.0)
     min_gap: float = 1.0
     start_speed: tuple[float, float] = (0.0, 2.0)
     goal_distance: tuple[float, float] = (10.0, 40.0)
@@ -126,6 +132,8 @@ class QuadrotorSceneConfig(ConfigFields):
             "ellipsoid_semi_axes": positive_pair,
             "appear_time": positive_pair,
             "ellipsoid_fraction": fraction,
+            "box_fraction": fraction,
+            "box_size": positive_pair,
             "n_appear": _count,
         }
         check_scene_fields(self, owner, extra)
@@ -148,10 +156,13 @@ def split_config(
     QuadrotorSceneConfig, full mapping)`` (``config_checks.split_config``).
 
     Raises:
-        ValueError: an unknown key (``max_steps`` with where the episode limit is), or an
-            invalid value.
+        ValueError: an unknown key (``max_steps`` with where the episode limit is), an
+            invalid value, or a ``scene_file`` with moving or appearing barriers.
         TypeError: ``config`` is not a mapping, or a value is of the wrong type.
     """
-    return config_checks.split_config(
-        QuadrotorEnvConfig, QuadrotorSceneConfig, config, overrides, owner="QuadrotorBarrierEnv"
+    owner = "QuadrotorBarrierEnv"
+    env, scene, cfg = config_checks.split_config(
+        QuadrotorEnvConfig, QuadrotorSceneConfig, config, overrides, owner=owner
     )
+    config_checks.check_scene_file(env, scene, owner)
+    return env, scene, cfg

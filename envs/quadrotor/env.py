@@ -94,8 +94,10 @@ Nothing in ``info`` depends on wall time.
 ## Scenes, moving and appearing barriers; rendering
 
 Each reset draws a scene from ``self.np_random`` (``generate_quadrotor_scene``, its start
-certified by the certificate in use) or takes ``options["scene"]``, a ``QuadrotorScene``
-checked by ``check_quadrotor_start``. Moving spheres are certified by the capsules they sweep;
+certified by the certificate in use), runs the scene of the layout file ``scene_file``
+(``docs/layouts.md``; a path or a shipped layout, ``fmpc_shield.scenarios.LAYOUTS``) or takes
+``options["scene"]``, a ``QuadrotorScene``, each checked by ``check_quadrotor_start`` (a
+layout's at construction too). Moving spheres are certified by the capsules they sweep;
 appearing barriers are guarded (``fmpc_shield.envs.quadrotor.events``) until
 ``appear_guard=False``. The certificate is the env's own braking to hover (margin ``margin``)
 until a shield's ``attach(certificate)``. ``render()`` draws two orthographic views, x-y and
@@ -114,6 +116,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.envs.barrier_env import BarrierEnv
+from fmpc_shield.envs.config import layout_for
 from fmpc_shield.envs.quadrotor.config import default_config as _default_config
 from fmpc_shield.envs.quadrotor.config import split_config
 from fmpc_shield.envs.quadrotor.events import QuadrotorEpisodeBarriers
@@ -180,6 +183,12 @@ class QuadrotorBarrierEnv(BarrierEnv[QuadrotorScene]):
         self._lost = False  # the state left the flight envelope (set by _judge)
         super().__init__(config, render_mode, **overrides)
         self._input_hi = self.model.input_upper
+        layout = layout_for(self.env_config.scene_file, "quadrotor", "QuadrotorBarrierEnv")
+        if layout is not None:  # every episode runs it (a start of 3 numbers: hover there)
+            self._fixed_scene = QuadrotorScene(
+                layout.arena, layout.static, layout.moving, layout.start, layout.goal
+            )
+            check_quadrotor_start(self._fixed_scene, self.model, self._certificate)
 
     @property
     def state(self) -> Array:

@@ -8,7 +8,8 @@ option and revokes none (the state-only rule: its gatekeeper commits no trajecto
 one retried for ``max_delay`` s, then dropped); every ``advance`` that ends uncertified
 counted. Two pieces are the quadrotor's: the path check
 (``fmpc_shield.envs.quadrotor.path.QuadrotorPathBarriers``) and the clearance of a barrier from
-the position ``x[:3]`` (``clearance_3d``, one ``barrier_capability``).
+the position ``x[:3]`` (``clearance_3d``, one ``barrier_capability``: exact for spheres, boxes
+and polygons as vertical prisms, ``a_min (rho - 1)`` for ellipsoids).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield.barriers import Barrier, QuadraticKeepOut, Sphere
+from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut, Sphere
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.envs.events import BarrierTimeline
 from fmpc_shield.envs.quadrotor.path import QuadrotorPathBarriers
@@ -46,6 +47,13 @@ def _(barrier: QuadraticKeepOut, p: Array) -> float:
     rho = float(np.sqrt(d @ barrier.E @ d))
     a_min = 1.0 / float(np.sqrt(np.linalg.eigvalsh(barrier.E)[-1]))
     return a_min * (rho - 1.0)
+
+
+@clearance_3d.register(Box)
+@clearance_3d.register(ConvexPolygon)
+def _(barrier: Box | ConvexPolygon, p: Array) -> float:
+    # h is the signed distance (a polygon's on p[:2]: the vertical prism's), exact
+    return float(barrier.h(p))
 
 
 class QuadrotorEpisodeBarriers(BarrierTimeline):

@@ -4,7 +4,8 @@
 (the table in ``fmpc_shield.envs.quadrotor.env``): the goal relative to the quadrotor, the
 velocity, the thrust axis and thrust, the previous action, and the exact range along each
 ray (``fmpc_shield.envs.rays.ray_ranges``, the car's intersection in three dimensions: spheres
-and ellipsoids, a planar quadric as a vertical cylinder, the keep-in box's faces). The rays
+and ellipsoids, a planar quadric as a vertical cylinder, rotated boxes and convex polygons (as
+vertical prisms) by their faces' slabs, the keep-in box's faces). The rays
 point along a Fibonacci lattice of the sphere (``ray_directions``), fixed in the world frame:
 with its heading held (``b2 . e1 = 0``) the quadrotor has no yaw of its own to turn them with.
 

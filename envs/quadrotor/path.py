@@ -36,7 +36,13 @@ else within** ``TUBE`` **= 1 um of its path).**
 region keeps farther than that (a keep-out region's bounding ball, a moving one's swept
 capsule, the depth of ``p_0`` inside the keep-in box) is not sampled. Barriers are filed per
 kind by one ``barrier_capability``, ``_add_barrier``: any ``QuadraticKeepOut`` on ``z[:d]``
-(spheres and ellipsoids; a planar one is a vertical cylinder) and ``KeepInBox``.
+(spheres and ellipsoids; a planar one is a vertical cylinder), ``Box`` (rotated) and
+``ConvexPolygon`` (on ``z[:2]``: a vertical prism), all keep-outs held in their bounding balls
+about their centres for the reach test, and ``KeepInBox``. The sampling argument needs of a
+barrier only that ``h < 0`` exactly inside it (the depth, not ``h``, is what is 1-Lipschitz):
+``Box.h`` and ``ConvexPolygon.h`` are the signed distances themselves (inside, minus the
+distance to the nearest face), so a box is judged as a sphere is; a moving box or polygon by
+its base and the relative path, as above.
 """
 
 from __future__ import annotations
@@ -50,7 +56,14 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield.barriers import Barrier, KeepInBox, MovingBarrier, QuadraticKeepOut
+from fmpc_shield.barriers import (
+    Barrier,
+    Box,
+    ConvexPolygon,
+    KeepInBox,
+    MovingBarrier,
+    QuadraticKeepOut,
+)
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.envs.geometry import point_segment_distance
 from fmpc_shield.envs.path import FiledBarriers
@@ -168,9 +181,11 @@ class FlightPath:
 
 @dataclass
 class _Parts:
-    """Static barriers by how the check treats them: keep-out quadrics, keep-in boxes."""
+    """Static barriers by how the check treats them: keep-outs (quadrics, boxes, polygons;
+    each with a ``center``, a ``bounding_radius`` about it and ``h < 0`` exactly inside),
+    keep-in boxes."""
 
-    keep_out: list[QuadraticKeepOut] = field(default_factory=list)
+    keep_out: list[QuadraticKeepOut | Box | ConvexPolygon] = field(default_factory=list)
     keep_in: list[KeepInBox] = field(default_factory=list)
 
 
@@ -180,7 +195,9 @@ def _add_barrier(barrier: Barrier, parts: _Parts) -> None:
 
 
 @_add_barrier.register(QuadraticKeepOut)
-def _(barrier: QuadraticKeepOut, parts: _Parts) -> None:
+@_add_barrier.register(Box)
+@_add_barrier.register(ConvexPolygon)
+def _(barrier: QuadraticKeepOut | Box | ConvexPolygon, parts: _Parts) -> None:
     parts.keep_out.append(barrier)
 
 
@@ -193,9 +210,9 @@ class QuadrotorPathBarriers(FiledBarriers):
     """One episode's barriers as the path check reads them (module docstring).
 
     Args:
-        static: the barriers that do not move: the arena (``KeepInBox``) and any
-            ``QuadraticKeepOut`` (spheres, ellipsoids).
-        moving: the ``MovingBarrier`` obstacles (any dimension of base).
+        static: the barriers that do not move: the arena (``KeepInBox``), any
+            ``QuadraticKeepOut`` (spheres, ellipsoids), ``Box`` and ``ConvexPolygon``.
+        moving: the ``MovingBarrier`` obstacles (any base, any dimension).
 
     ``add`` files a barrier that appeared. Raises ``UnsupportedBarrierError`` for another kind.
     """
@@ -203,8 +220,9 @@ class QuadrotorPathBarriers(FiledBarriers):
     def __init__(self, static: Sequence[Barrier], moving: Sequence[MovingBarrier]) -> None:
         self._parts = _Parts()
         self._moving = tuple(moving)
-        # the capsule each sweeps (MovingBarrier.envelope), for the reach test
-        self._sweeps = [(m.start, m.end, m.envelope().radius) for m in self._moving]
+        # the capsule of its bounding ball it sweeps (MovingBarrier.envelope of a ball), for the
+        # reach test: it holds a polygon's swept polygon too
+        self._sweeps = [(m.start, m.end, m.base.bounding_radius) for m in self._moving]
         self._file_all(static)
 
     def _file(self, barrier: Barrier) -> None:

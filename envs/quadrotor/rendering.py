@@ -5,7 +5,10 @@ plane) and from the side (the x-z plane), at one scale, with a legend beside the
 is the orthogonal projection onto its plane, so every barrier is drawn as its shadow, exactly:
 a ball or an ellipsoid ``(p - c)^T E (p - c) <= 1`` projects to the ellipse whose inverse shape
 matrix is ``P E^-1 P^T`` (``P`` picks the view's two axes), a capsule to the capsule of its
-projected segment, the arena box to a rectangle (one dispatch, ``view_patch``). The shield's
+projected segment, a rotated box (a building) to the convex hull of its projected corners (the
+union of its faces' shadows), a planar polygon (a vertical prism) to itself from above and to
+the vertical strip over its extent from the side, the arena box to a rectangle (one dispatch,
+``view_patch``). The shield's
 safe-set polytope ``A z <= b`` over ``z = (p, v, a)`` is sliced through the current flat state:
 its rows on the position at the current ``v, a`` and at the current coordinate off the view
 (the altitude from above, ``y`` from the side). ``QuadrotorRenderer`` is the shared
@@ -27,8 +30,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
-from fmpc_shield.barriers import Barrier, Capsule, KeepInBox, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Box, Capsule, ConvexPolygon, KeepInBox, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.barriers.polygons import convex_hull
 from fmpc_shield.envs.geometry import halfplane_polygon
 from fmpc_shield.envs.quadrotor.scenes import QuadrotorScene
 from fmpc_shield.envs.rendering import SceneRenderer, capsule_outline, legend_patch, scene_legend
@@ -43,6 +47,8 @@ VIEWS = (("from above (x-y)", (0, 1)), ("from the side (x-z)", (0, 2)))
 _VIEW_WIDTH = 0.72
 #: Length (m) of the thrust-axis stroke drawn at the quadrotor.
 _AXIS = 2.5
+#: Half height (m) of the strip a vertical prism is drawn as from the side (the axes clip it).
+_PRISM_HEIGHT = 1e4
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +105,20 @@ def _(barrier: QuadraticKeepOut, axes: tuple[int, int], **style: Any) -> patches
 def _(barrier: Capsule, axes: tuple[int, int], **style: Any) -> patches.Patch:
     flat = Capsule(barrier.start[list(axes)], barrier.end[list(axes)], barrier.radius)
     return patches.Polygon(capsule_outline(flat), closed=True, **style)
+
+
+@view_patch.register
+def _(barrier: Box, axes: tuple[int, int], **style: Any) -> patches.Patch:
+    return patches.Polygon(convex_hull(barrier.vertices[:, list(axes)]), closed=True, **style)
+
+
+@view_patch.register
+def _(barrier: ConvexPolygon, axes: tuple[int, int], **style: Any) -> patches.Patch:
+    if max(axes) < 2:  # from above: the polygon itself
+        return patches.Polygon(barrier.vertices[:, list(axes)], closed=True, **style)
+    across = barrier.vertices[:, axes[0]]  # from the side: unbounded in z
+    lo, hi = float(across.min()), float(across.max())
+    return patches.Rectangle((lo, -_PRISM_HEIGHT), hi - lo, 2.0 * _PRISM_HEIGHT, **style)
 
 
 @view_patch.register
@@ -181,6 +201,14 @@ def _draw_view(ax: Axes, frame: QuadrotorFrame, title: str, axes: tuple[int, int
     ax.plot(*p, marker="o", color="#2244cc", markeredgecolor="black", ms=6, zorder=8)
 
 
+def _static_label(scene: QuadrotorScene) -> str:
+    """The static obstacles' legend entry: ``"sphere, ellipsoid"``, with the polytope kinds the
+    scene has after it."""
+    kinds = [("box", Box), ("prism", ConvexPolygon)]
+    extra = [name for name, kind in kinds if any(isinstance(b, kind) for b in scene.static)]
+    return ", ".join(["sphere", "ellipsoid", *extra])
+
+
 def _legend(frame: QuadrotorFrame) -> list[Any]:
     """Legend entries for what ``frame`` shows (moving, appeared and shield items only when
     there are any)."""
@@ -190,7 +218,7 @@ def _legend(frame: QuadrotorFrame) -> list[Any]:
         Line2D([], [], color="#222288", lw=1, label="path flown"),
         legend_patch("goal", facecolor="#33aa33", alpha=0.6),
         legend_patch("arena (keep-in box)", facecolor="white", edgecolor="black"),
-        legend_patch("sphere, ellipsoid", facecolor="#777777", edgecolor="black"),
+        legend_patch(_static_label(frame.scene), facecolor="#777777", edgecolor="black"),
     ]
     return items + scene_legend(frame, moving="moving sphere", safe_set="shield's safe set (slice)")
 

@@ -1,14 +1,19 @@
 """Scenes of the quadrotor barrier environment, and the random 3-D scene generator.
 
 A ``QuadrotorScene`` is a keep-in box (the arena, ``fmpc_shield.barriers.KeepInBox``), static
-keep-out spheres and rotated ellipsoids, spheres that shuttle along a segment
-(``MovingBarrier`` with a 3-D base), barriers that appear during the episode, a start state
-and a goal. ``generate_quadrotor_scene`` draws one from a ``QuadrotorSceneConfig`` with a
-``numpy.random.Generator`` (deterministic given the generator's state) and guarantees:
+keep-out spheres, rotated ellipsoids and rotated boxes (``Box``: buildings), keep-outs that
+shuttle along a segment (``MovingBarrier`` with a 3-D base), barriers that appear during the
+episode, a start state and a goal. ``generate_quadrotor_scene`` draws one from a
+``QuadrotorSceneConfig`` with a ``numpy.random.Generator`` (deterministic given the generator's
+state) and guarantees:
 
 * every obstacle (a moving one: the capsule it sweeps, ``MovingBarrier.envelope``) lies inside
   the arena at least ``min_gap`` from its faces and from every other obstacle (each region
-  held in its bounding ball, or the capsule of that ball swept along the segment);
+  held in its bounding ball, or the capsule of that ball swept along the segment); a static
+  obstacle is a box with probability ``box_fraction`` (sides in ``box_size``, axis-aligned or,
+  half of the time, turned by a uniform yaw), placed by the same rejection (its bounding
+  ball); with ``box_fraction = 0`` (the default) no number is drawn for it, so a seed gives
+  the scene it gave before boxes existed;
 * the goal ball of radius ``goal_radius`` lies inside the arena and clears every obstacle
   (moving envelopes and appearing barriers included);
 * the start is level at hover thrust with a speed in ``start_speed``, outside every barrier,
@@ -35,6 +40,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array
 from fmpc_shield.barriers import (
+    Box,
     Capsule,
     Ellipsoid,
     KeepInBox,
@@ -44,6 +50,7 @@ from fmpc_shield.barriers import (
     rotation_zyx,
 )
 from fmpc_shield.certificates.backup import BackupPolicy
+from fmpc_shield.certificates.box_polytopes import box_sat_gap
 from fmpc_shield.envs import scenes as common
 from fmpc_shield.envs.quadrotor.config import QuadrotorSceneConfig
 from fmpc_shield.envs.scenes import Footprint
@@ -61,7 +68,15 @@ __all__ = [
 Array = NDArray[np.float64]
 
 
+#: The kinds a quadrotor scene holds, as its error messages name them.
+_KINDS = "Sphere, Ellipsoid or Box"
+
+
 def _is_3d_keep_out(barrier: object) -> bool:
+    """A 3-D keep-out a quadrotor scene holds: a ``QuadraticKeepOut`` on the position or a
+    ``Box``."""
+    if isinstance(barrier, Box):
+        return True
     return isinstance(barrier, QuadraticKeepOut) and barrier.center.shape == (3,)
 
 
@@ -71,8 +86,9 @@ class QuadrotorScene(common.SceneLayout):
 
     Attributes:
         arena: the keep-in box, on the position ``z[:3]``.
-        static: keep-out spheres and ellipsoids (any 3-D ``QuadraticKeepOut``) that never move.
-        moving: keep-out barriers with a 3-D base shuttling along a segment.
+        static: keep-out spheres, ellipsoids (any 3-D ``QuadraticKeepOut``) and boxes
+            (``Box``) that never move.
+        moving: keep-out barriers with a 3-D base (one of those) shuttling along a segment.
         x0: start state ``[p, v, alpha, beta, c]`` (``fmpc_shield.models.quadrotor.Quadrotor``).
         goal: goal position (m), shape ``(3,)``.
         appear: ``(time_s, barrier)`` events, sorted by time: a 3-D keep-out barrier scheduled
@@ -90,19 +106,17 @@ class QuadrotorScene(common.SceneLayout):
         for i, b in enumerate(static):
             if not _is_3d_keep_out(b):
                 raise ArgumentTypeError(
-                    f"QuadrotorScene: static[{i}] must be a Sphere or Ellipsoid (a 3-D "
-                    f"QuadraticKeepOut), got {b!r}"
+                    f"QuadrotorScene: static[{i}] must be a {_KINDS} (a 3-D "
+                    f"QuadraticKeepOut or a Box), got {b!r}"
                 )
         moving = tuple(self.moving)
         for i, m in enumerate(moving):
             if not isinstance(m, MovingBarrier) or not _is_3d_keep_out(m.base):
                 raise ArgumentTypeError(
-                    f"QuadrotorScene: moving[{i}] must be a MovingBarrier with a 3-D base, "
-                    f"got {m!r}"
+                    f"QuadrotorScene: moving[{i}] must be a MovingBarrier with a 3-D base (a "
+                    f"{_KINDS}), got {m!r}"
                 )
-        events = common.appear_events(
-            self.appear, "QuadrotorScene", _is_3d_keep_out, "Sphere or Ellipsoid"
-        )
+        events = common.appear_events(self.appear, "QuadrotorScene", _is_3d_keep_out, _KINDS)
         object.__setattr__(self, "static", static)
         object.__setattr__(self, "moving", moving)
         object.__setattr__(self, "appear", events)
@@ -167,7 +181,22 @@ def _unit(rng: np.random.Generator) -> Array:
     return v / np.linalg.norm(v)
 
 
+#: ``box_size`` before ``QuadrotorSceneConfig`` has the key: sides (m) of a drawn box.
+_BOX_SIZE = (1.0, 6.0)
+
+
+def _draw_box(rng: np.random.Generator, cfg: QuadrotorSceneConfig, center: Array) -> Box:
+    """A box of sides uniform in ``box_size``, axis-aligned or (half of the time) yawed."""
+    size = rng.uniform(*getattr(cfg, "box_size", _BOX_SIZE), size=3)
+    yaw = 0.0 if rng.uniform() < 0.5 else rng.uniform(-np.pi, np.pi)
+    return Box(center, size, rotation_zyx(yaw))
+
+
 def _draw_shape(rng: np.random.Generator, cfg: QuadrotorSceneConfig, center: Array, sphere: bool):
+    # no draw for the box's coin without boxes: the scenes of before, bit for bit
+    boxes = float(getattr(cfg, "box_fraction", 0.0))
+    if not sphere and boxes > 0.0 and rng.uniform() < boxes:
+        return _draw_box(rng, cfg, center)
     if sphere or rng.uniform() >= cfg.ellipsoid_fraction:
         return Sphere(center, rng.uniform(*cfg.sphere_radius))
     axes = rng.uniform(*cfg.ellipsoid_semi_axes, size=3)
@@ -184,13 +213,13 @@ def _place(
     moving: bool,
     sphere: bool,
     tries: int,
-) -> tuple[QuadraticKeepOut | MovingBarrier, Footprint] | None:
+) -> tuple[QuadraticKeepOut | Box | MovingBarrier, Footprint] | None:
     """Draw an obstacle clear of ``placed`` and of the arena's faces, or ``None``."""
     for _ in range(tries):
         center = rng.uniform(arena.lower, arena.upper)
         shape = _draw_shape(rng, cfg, center, sphere or moving)
         radius, end = shape.bounding_radius, center
-        item: QuadraticKeepOut | MovingBarrier = shape
+        item: QuadraticKeepOut | Box | MovingBarrier = shape
         if moving:
             length = rng.uniform(*cfg.moving_segment)
             end = center + length * _unit(rng)
@@ -304,13 +333,16 @@ def _try_scene(
 
 
 def _meets_box(arena: KeepInBox, region: Any) -> bool:
-    """Whether the keep-out ``region`` (a ``QuadraticKeepOut``, or a ``Capsule``: a moving
-    barrier's envelope) has a point inside ``arena``. An ellipsoid meets the box iff the least
+    """Whether the keep-out ``region`` (a ``QuadraticKeepOut``, a ``Box``, or a ``Capsule``: a
+    moving barrier's envelope) has a point inside ``arena``. Two boxes meet iff no separating
+    axis has a positive gap (``box_sat_gap``). An ellipsoid meets the box iff the least
     of ``(p - c)^T E (p - c)`` over the box is below 1 (rounding taken to meet): the least lies
     inside one face (the box's interior, a facet, an edge or a corner), where it is the minimum
     over the face's span with the fixed coordinates at their bounds, so the least over the
     3^3 faces of those minima that fall inside the box is exact."""
     lo, hi = arena.lower, arena.upper
+    if isinstance(region, Box):
+        return box_sat_gap(lo, hi, region.center, region.rotation, region.half, np.inf) <= 0.0
     if isinstance(region, Capsule):
         return common.capsule_meets(
             lambda p: np.linalg.norm(p - np.clip(p, lo, hi), axis=-1), region

@@ -9,10 +9,13 @@ only inputs whose next state is certified.
 | `arcs`          | compiled clearance of a constant-curvature path (held steps, holds)      |
 | `ring_kernels`  | compiled clearance of a ring flown for ever                              |
 | `planar_scene`  | the car's barriers as the compiled kernels read them                     |
+| `polygon_rows`  | convex polygons (static, moving, keep-in) as the car's kernels read them |
+| `polygon_arcs`  | an arc's clearance from polygons, and from a whole planar scene          |
 | `committed`     | committed trajectories: the plan's prefix, then a backup                 |
 | `braking`       | `BrakingBackup`, the point mass's braking to rest (its default)          |
 | `hover_braking` | `HoverBraking`, the quadrotor's braking to hover (its default)           |
 | `box_clearance` | the quadrotor's per-step bounding boxes against its barriers             |
+| `box_polytopes` | compiled clearance of bounding boxes from rotated boxes and prisms       |
 | `gatekeeper`    | `Gatekeeper`: commit a certified plan, else fly the committed trajectory |
 
 Each certificate module registers itself as its model's ``default_backup``; importing this

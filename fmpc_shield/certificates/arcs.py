@@ -27,6 +27,9 @@ its points from the barriers, less the margin (``docs/design/safety.md``, "Commi
 Nearly straight arcs (sagitta ``|kappa| L^2 / 8 < STRAIGHT``) are taken as their chord, less the
 sagitta (every point of the arc is within it of the chord): the arc's centre would be too far
 for the rounding of ``|q - O| - R``.
+
+Convex polygons are cleared by ``polygon_arcs`` (with ``segment_arc`` over a superset of their
+boundary); ``polygon_arcs.arc_scene_clearance`` is an arc's clearance from a whole scene.
 """
 
 from __future__ import annotations

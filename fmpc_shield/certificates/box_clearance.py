@@ -23,6 +23,10 @@ region: the box's first ``d`` coordinates are what it sees. Per kind, one
   B) - r`` (``capsule_gap``), exact: ``dist(a + t s, B)^2`` is a convex piecewise quadratic
   in ``t`` whose pieces end where a coordinate crosses a face; each piece is minimised in
   closed form;
+* keep-out ``Box`` (rotated), and ``ConvexPolygon`` as the vertical prism over it (the box's
+  first two coordinates against the polygon): the exact distance of the two convex polytopes
+  when they are apart, the separating-axis bound (``<= 0``) when they meet
+  (``fmpc_shield.certificates.box_polytopes``, monotone);
 * keep-in ``KeepInBox``: the least gap between faces, exact;
 * keep-in ellipsoid on the position (``KeepInEllipse``; a ``KeepInEllipsoid`` whose ``W`` has
   only its position block): a convex set holds the box iff it holds the corners, and a point
@@ -32,9 +36,11 @@ region: the box's first ``d`` coordinates are what it sees. Per kind, one
   ``c + (q - c) / rho``; the least corner value (the depth is concave: least at a corner),
   monotone for boxes inside ``K`` since ``rho`` is convex.
 
-A barrier in time (``TimedBarrier``) counts as its ``envelope()``, what braking flown for
-ever must clear; the quadrotor's held steps clear only its occupancy during each step
-(``fmpc_shield.certificates.hover_paths``, with ``capsule_gap``).
+A barrier in time (``TimedBarrier``) counts as its ``envelope()`` (a ``Box``'s: the capsule of
+its bounding ball; a polygon's: the polygon swept), what braking flown for ever must clear;
+the quadrotor's held steps clear only its occupancy during each step (the capsule of its
+bounding ball over the centres it can reach then: ``fmpc_shield.certificates.hover_paths``,
+with ``capsule_gap``).
 
 The barriers are compiled into stacked arrays (``compile_scene``) on each call: no memo, so no
 fingerprint of the scene is taken, as for the car's backup circles
@@ -54,7 +60,9 @@ from numpy.typing import NDArray
 from fmpc_shield._jit import kernel
 from fmpc_shield.barriers import (
     Barrier,
+    Box,
     Capsule,
+    ConvexPolygon,
     KeepInBox,
     KeepInEllipse,
     KeepInEllipsoid,
@@ -63,6 +71,7 @@ from fmpc_shield.barriers import (
 )
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.certificates.box_polytopes import oriented_boxes, prisms
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 
 __all__ = ["Scene3D", "box_clearance", "capsule_gap", "compile_scene"]
@@ -76,7 +85,7 @@ DIM = 3
 class _Group(NamedTuple):
     """Barriers of one kind on the first ``d`` coordinates, their data stacked per field."""
 
-    kind: str  # "quadric", "capsule", "box", "ellipsoid"
+    kind: str  # "quadric", "capsule", "obb", "prism", "box", "ellipsoid"
     d: int
     data: tuple[Array, ...]
 
@@ -119,11 +128,23 @@ def _(barrier: Capsule, parts: _Parts, where: str) -> None:
     parts.add("capsule", where, barrier.start, barrier.end - barrier.start, barrier.radius)
 
 
+@_add_barrier.register(Box)
+def _(barrier: Box, parts: _Parts, where: str) -> None:
+    parts.add("obb", where, barrier.center, barrier.rotation, barrier.half,
+              barrier.bounding_radius)  # fmt: skip
+
+
+@_add_barrier.register(ConvexPolygon)
+def _(barrier: ConvexPolygon, parts: _Parts, where: str) -> None:
+    parts.add("prism", where, barrier.center, barrier.bounding_radius, barrier.vertices,
+              barrier.normals, barrier.offsets)  # fmt: skip
+
+
 @_add_barrier.register(TimedBarrier)
 def _(barrier: TimedBarrier, parts: _Parts, where: str) -> None:
-    # braking is judged as one box over its whole duration: the envelope
-    env = barrier.envelope()
-    parts.add("capsule", where, env.start, env.end - env.start, env.radius)
+    # braking is judged as one box over its whole duration: the envelope (a capsule, or a
+    # polygon for a polygon)
+    _add_barrier(barrier.envelope(), parts, where)
 
 
 @_add_barrier.register(KeepInBox)
@@ -159,11 +180,22 @@ def _compile(barriers: Sequence[Barrier], flat_dim: int) -> Scene3D:
         _add_barrier(barrier, parts, f"barriers[{i}]")
     groups = []
     for (kind, d), rows in parts.rows.items():
-        data = tuple(np.array(column, float) for column in zip(*rows, strict=True))
+        data = tuple(_stack(column) for column in zip(*rows, strict=True))
         for arr in data:
             arr.setflags(write=False)
         groups.append(_Group(kind, d, data))
     return Scene3D(tuple(groups))
+
+
+def _stack(column: tuple[Array | float, ...]) -> Array:
+    """The rows of one field stacked; rows of different lengths (polygons' vertices, normals,
+    offsets) padded to the longest by repeating their first entry (the kernels read a repeated
+    vertex as a zero-length edge, a repeated face as the same face)."""
+    if all(np.shape(v) == np.shape(column[0]) for v in column):
+        return np.array(column, float)
+    longest = max(len(v) for v in column)  # type: ignore[arg-type]
+    pad = [np.concatenate([v, np.repeat(v[:1], longest - len(v), axis=0)]) for v in column]
+    return np.array(pad, float)
 
 
 def compile_scene(barriers: Sequence[Barrier], flat_dim: int) -> Scene3D:
@@ -342,6 +374,8 @@ def _keep_in_ellipsoid(lo: Array, hi: Array, centre: Array, E: Array, a_min: Arr
 _CLEARANCE = {
     "quadric": _quadric,
     "capsule": _capsule,
+    "obb": oriented_boxes,
+    "prism": prisms,
     "box": _keep_in_box,
     "ellipsoid": _keep_in_ellipsoid,
 }

@@ -27,6 +27,9 @@ Its clearance (m) per barrier kind, one ``barrier_capability`` ("braking-box cle
   they meet, else the least vertex-to-edge distance of the two convex polygons);
 * keep-out ellipse (any other ``QuadraticKeepOut``): that of its circumscribed disc (a lower
   bound);
+* keep-out ``ConvexPolygon``: ``dist(P, B) - margin``, exact when they are apart (the least
+  vertex-to-polygon distance of the two), the separating-axis bound (``<= 0``) when they meet
+  (``fmpc_shield.certificates.box_polytopes``); a moving polygon by the polygon it sweeps;
 * keep-in ellipse ``K`` (also a ``KeepInEllipsoid`` on the position): the least depth of a box
   corner inside ``K``, minus ``margin`` (the depth is concave on ``K``, so the corners are the
   box's shallowest points); the depth is the dual lower bound of
@@ -49,6 +52,7 @@ from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
+    ConvexPolygon,
     KeepInEllipse,
     KeepInEllipsoid,
     QuadraticKeepOut,
@@ -62,6 +66,7 @@ from fmpc_shield.barriers.ellipse_distance import (
     ellipse_row,
 )
 from fmpc_shield.certificates.backup import BackupPolicy, check_option, default_backup
+from fmpc_shield.certificates.box_polytopes import prisms
 from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.models.double_integrator import DoubleIntegrator
 
@@ -129,6 +134,16 @@ def _(barrier: Capsule, lo: Array, hi: Array, flat_dim: int, where: str) -> Arra
     return np.where(meets, 0.0, np.minimum(apart, corner)) - barrier.radius
 
 
+@_box_clearance.register(ConvexPolygon)
+def _(barrier: ConvexPolygon, lo: Array, hi: Array, flat_dim: int, where: str) -> Array:
+    lo, hi = np.broadcast_arrays(lo, hi)
+    lo2, hi2 = (np.ascontiguousarray(a.reshape(-1, 2), dtype=float) for a in (lo, hi))
+    ball = np.array([barrier.bounding_radius])
+    value = prisms(lo2, hi2, barrier.center[None], ball, barrier.vertices[None],
+                   barrier.normals[None], barrier.offsets[None])  # fmt: skip
+    return value.reshape(lo.shape[:-1])
+
+
 def _keep_in_depth(center: Array, E: Array, lo: Array, hi: Array, what: str) -> Array:
     """Least depth (m) of the boxes' corners inside the ellipse ``(p - center)^T E (p - center)
     <= 1`` (negative outside), a lower bound, shape ``(...)``."""
@@ -168,7 +183,8 @@ class BrakingBackup:
 
     ``clearance``, ``certify`` and ``box`` accept one state ``(4,)`` or a batch ``(..., 4)``.
     Supported barriers: ``Circle``, any ``QuadraticKeepOut`` (``Ellipse``, by its bounding
-    circle), ``Capsule``, ``KeepInEllipse`` and a ``KeepInEllipsoid`` acting on the position;
+    circle), ``Capsule``, ``ConvexPolygon``, ``KeepInEllipse`` and a ``KeepInEllipsoid`` acting
+    on the position;
     anything else raises ``TypeError``.
 
     A ``PeriodicBackupPolicy``: a gatekeeper stepping another control period refuses it.

@@ -24,7 +24,11 @@ ring of centre ``O`` and radius ``R``:
   to its farthest point; ``O`` inside ``K`` leaves only the enclosing case;
 * keep-out capsule (segment ``[a, b]``, radius ``r``):
   ``max(d_seg - r - R - margin, R - margin - r - max(|O - a|, |O - b|))``;
-* keep-in ellipse: ``-sd(O, K) - R - margin`` (the ring's depth inside the boundary).
+* keep-in ellipse: ``-sd(O, K) - R - margin`` (the ring's depth inside the boundary);
+* keep-out convex polygon ``Q`` (a moving one: its whole envelope): ``d - margin`` with ``d``
+  the distance between the ring and ``Q``'s boundary when the ring lies outside ``Q``
+  (``ring_kernels``, exact), negative when it meets or lies inside ``Q``;
+* keep-in convex polygon ``{n_i . p <= c_i}``: ``min_i (c_i - n_i . O) - R - margin``.
 
 The ellipse distances are bounds in the safe direction, by duality
 (``fmpc_shield.barriers.ellipse_distance``), tight at convergence. Before the solve, cheap bounds
@@ -72,7 +76,7 @@ Array = NDArray[np.float64]
 @kernel
 def _ring_clearance(
     X: Array, curvature: Array, margin: float, circles: Array, capsules: Array,
-    ellipses: Array, timed: Array,
+    ellipses: Array, timed: Array, verts: Array, polys: Array,
 ) -> tuple[Array, int]:  # fmt: skip
     """The clearance ``(M, 2)`` of each option at the states ``X (M, 4)`` (module docstring)
     from the rows of ``PlanarParts``; the second output is the first ellipse ``ellipse_axes``
@@ -85,7 +89,8 @@ def _ring_clearance(
     for i in range(M):
         for o in range(2):
             out[i, o] = pose_ring(X[i, 0], X[i, 1], X[i, 2], curvature[o], margin, circles,
-                                  capsules, ellipses, consts, timed, math.inf)  # fmt: skip
+                                  capsules, ellipses, consts, timed, verts, polys,
+                                  math.inf)  # fmt: skip
     return out, -1
 
 
@@ -98,8 +103,10 @@ class BackupCircles:
     box), ``n = (-sin theta, cos theta)``. See the module docstring for the clearance of each
     barrier kind; an option's clearance is the minimum over the barriers (``+inf`` with none).
     Supported barriers: ``Circle``, any ``QuadraticKeepOut`` (``Ellipse``), ``Capsule`` (the
-    envelope of a ``MovingBarrier``), ``KeepInEllipse`` and a ``KeepInEllipsoid`` whose ``W``
-    acts on the position only; anything else raises ``TypeError``.
+    envelope of a ``MovingBarrier``), ``ConvexPolygon``, ``KeepInPolygon``, ``KeepInEllipse``,
+    a ``KeepInEllipsoid`` whose ``W`` acts on the position only, and the planar barriers in
+    time (``fmpc_shield.barriers.timed``, by their envelopes); anything else raises
+    ``TypeError``.
 
     ``clearance``, ``certify`` and ``circles`` accept one state ``(4,)`` or a batch ``(..., 4)``
     (each state's clearance is computed on its own: a batch gives each row's bits alone).
@@ -158,10 +165,10 @@ class BackupCircles:
     def clearance(self, x: ArrayLike, barriers: Sequence[Barrier]) -> Array:
         """Signed clearance (m) of each option, shape ``(..., 2)``; ``>= 0`` is certified.
 
-        Exact for discs and capsules. For ellipses every term that can be ``>= 0`` is a bound
-        in the safe direction (module docstring), equal to the exact value up to rounding once
-        the Newton solve has converged, so a nonnegative clearance is never above the true
-        one. ``+inf`` without barriers.
+        Exact for discs, capsules and polygons. For ellipses every term that can be ``>= 0``
+        is a bound in the safe direction (module docstring), equal to the exact value up to
+        rounding once the Newton solve has converged, so a nonnegative clearance is never
+        above the true one. ``+inf`` without barriers.
 
         Raises:
             UnsupportedBarrierError: a barrier kind the certificate cannot handle.
@@ -173,7 +180,9 @@ class BackupCircles:
             barrier_tuple(barriers, allow_timed=True), self.model.flat_dim, "BackupCircles"
         )
         X = np.ascontiguousarray(x.reshape(-1, 4))
-        out, bad = _ring_clearance(X, self._curvature, self.margin, *parts.arrays())
+        out, bad = _ring_clearance(
+            X, self._curvature, self.margin, *parts.arrays(), *parts.polygon_arrays()
+        )
         if bad >= 0:
             refuse_ellipse(parts, bad)
         return out.reshape(*x.shape[:-1], 2)

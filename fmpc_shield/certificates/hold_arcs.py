@@ -7,7 +7,7 @@ options: hold ``kappa_min``, ``0`` or ``kappa_max`` for ``n = round(T / dt)`` st
 speed command that keeps the current speed (``s_c = -(a_s / b_s) s``, clipped into the box),
 then fly the tightest ring from the state where the hold ends, for ever: (``kappa_min`` then
 left), (``0`` then left), (``0`` then right), (``kappa_max`` then right); the two others are
-options 0 and 1. An option is certified when its hold arc (``fmpc_shield.certificates.arcs``,
+options 0 and 1. An option is certified when its hold arc (``arcs``, ``polygon_arcs``,
 against what each barrier occupies during the hold's time interval) and its ring (against
 every barrier's envelope, ``ring_kernels.ring_one``) both keep the margin; its clearance is the
 lesser of the two. Both are flown exactly: the hold is ``n`` held steps (``expand``), the ring
@@ -32,7 +32,7 @@ from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.certificates.arcs import arc_clearance, arc_point
+from fmpc_shield.certificates.arcs import arc_point
 from fmpc_shield.certificates.backup import (
     BackupPolicy,
     check_option,
@@ -41,6 +41,7 @@ from fmpc_shield.certificates.backup import (
 )
 from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
+from fmpc_shield.certificates.polygon_arcs import arc_scene_clearance
 from fmpc_shield.certificates.ring_kernels import ellipse_consts, pose_ring
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
@@ -84,6 +85,7 @@ def _rollout(x0: Array, U: Array, dt: float, a_s: float, b_s: float) -> Array:
 def _steps(
     X: Array, U: Array, dt: float, t0: float, a_s: float, b_s: float, margin: float,
     circles: Array, capsules: Array, ellipses: Array, consts: Array, timed: Array,
+    verts: Array, polys: Array,
 ) -> Array:  # fmt: skip
     """Each held step's arc clearance, ``-inf`` after the first negative one."""
     k = U.shape[0]
@@ -92,9 +94,9 @@ def _steps(
     for i in range(k):
         s_ss = (-b_s / a_s) * U[i, 0]
         L = s_ss * dt + (X[i, 3] - s_ss) * expm
-        c = arc_clearance(
+        c = arc_scene_clearance(
             X[i, 0], X[i, 1], X[i, 2], U[i, 1], L, t0 + i * dt, t0 + (i + 1) * dt, margin,
-            circles, capsules, ellipses, consts, timed,
+            circles, capsules, ellipses, consts, timed, verts, polys,
         )  # fmt: skip
         out[i] = c
         if c < 0.0:
@@ -106,7 +108,7 @@ def _steps(
 def _options(
     X: Array, T: Array, dt: float, hold_steps: NDArray[np.int64], a_s: float, b_s: float,
     speed: Array, curv: Array, margin: float, circles: Array, capsules: Array,
-    ellipses: Array, consts: Array, timed: Array, first: bool,
+    ellipses: Array, consts: Array, timed: Array, verts: Array, polys: Array, first: bool,
 ) -> tuple[Array, int]:  # fmt: skip
     """Each option's clearance at the states ``X`` and times ``T`` (module docstring); with
     ``first``, the rows after the first state with a certified option are not computed (the
@@ -118,7 +120,7 @@ def _options(
     out = np.full((M, 2 + 4 * hold_steps.shape[0]), -math.inf)
     for i in range(M):
         px, py, th, s = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        scene = (circles, capsules, ellipses, consts, timed)
+        scene = (circles, capsules, ellipses, consts, timed, verts, polys)
         out[i, 0] = pose_ring(px, py, th, k_hi, margin, *scene, math.inf)
         out[i, 1] = pose_ring(px, py, th, k_lo, margin, *scene, math.inf)
         s_c = min(max(-(a_s / b_s) * s, speed[0]), speed[1])
@@ -128,7 +130,7 @@ def _options(
             L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
             for c in range(4):
                 kh, kt = holds[c]
-                v = arc_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
+                v = arc_scene_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
                 if v >= 0.0:
                     qx, qy = arc_point(px, py, th, kh, L)
                     v = pose_ring(qx, qy, th + kh * L, kt, margin, *scene, v)
@@ -141,7 +143,7 @@ def _options(
 @dataclass(frozen=True, eq=False)
 class CarScene:
     """A scene compiled by ``BackupArcs.compile``: the kernels' arrays (circles, capsules,
-    ellipses, their constants, barriers in time)."""
+    ellipses, their constants, barriers in time, the polygons' vertex and polygon rows)."""
 
     arrays: tuple[Array, ...]
 
@@ -151,8 +153,9 @@ class BackupArcs:
     """The car's hold-then-circle backups (module docstring): options 0 and 1 the tightest
     left and right rings, then four per hold time.
 
-    Supports the barriers of ``BackupCircles`` and the barriers in time of
-    ``fmpc_shield.barriers.timed``. ``clearance``, ``certify`` take one state or a batch.
+    Supports the barriers of ``BackupCircles`` (convex polygons included) and the barriers
+    in time of ``fmpc_shield.barriers.timed`` (a moving polygon by what it occupies during
+    each arc's interval). ``clearance``, ``certify`` take one state or a batch.
 
     Attributes:
         model: the car.
@@ -222,7 +225,7 @@ class BackupArcs:
         consts, bad = ellipse_consts(ellipses)
         if bad >= 0:
             refuse_ellipse(parts, bad)
-        return circles, capsules, ellipses, consts, timed
+        return circles, capsules, ellipses, consts, timed, *parts.polygon_arrays()
 
     def switch_clearance(
         self, states: Array, times: Array, barriers: Sequence[Barrier], first: bool = False

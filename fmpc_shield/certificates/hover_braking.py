@@ -146,8 +146,9 @@ class HoverBraking:
     """Brake to hover, per axis, in discrete time (module docstring; quadrotor.md 5-7).
 
     ``clearance``, ``certify`` and ``box`` take one state ``(9,)`` or a batch ``(..., 9)``.
-    Barriers: see ``fmpc_shield.certificates.box_clearance`` (spheres, ellipsoids, capsules, keep-in
-    boxes and ellipsoids; planar ones as vertical cylinders); anything else raises ``TypeError``.
+    Barriers: see ``fmpc_shield.certificates.box_clearance`` (spheres, ellipsoids, capsules,
+    rotated boxes, keep-in boxes and ellipsoids; planar ones, convex polygons included, as
+    vertical cylinders and prisms); anything else raises ``TypeError``.
     A ``PeriodicBackupPolicy`` (a gatekeeper stepping another control period refuses it).
 
     Attributes:

@@ -31,7 +31,11 @@ most 1.9 mm at 0.05 s (``|j| <= sqrt(2 (c_max w_max)^2 + tau_max^2)``, 89 m/s^3)
 **Barriers in time** (``fmpc_shield.barriers.timed``): step ``i`` clears each
 ``TimedBarrier``'s ``occupancy(t0 + i h, t0 + (i + 1) h)``, the capsule of ``segment_range``'s
 centres during its interval (``box_clearance.capsule_gap``, exact); every other barrier as
-``box_clearance`` does. The braking flown for ever clears the whole ``envelope()``.
+``box_clearance`` does. The braking flown for ever clears the whole ``envelope()``. The capsule
+has the radius of the shape's bounding ball about its centre (``TimedBarrier.radius``): for a
+sphere or an ellipsoid its ``occupancy``; for a ``Box`` too (``Box.sweep``); for a
+``ConvexPolygon`` (a vertical prism) it holds the polygon swept, its ``occupancy``, so a held
+step clears a superset of what the barrier occupies then: conservative.
 """
 
 from __future__ import annotations

@@ -6,6 +6,11 @@ E11, keep_in)`` and barriers in time ``(ax, ay, bx, by, r, kind, p1, p2)``
 (``fmpc_shield.barriers.timed``: the segment of centres, the bounding radius and the row of
 ``segment_range``). The rings flown for ever clear a timed barrier's whole envelope; the finite
 arcs of a committed trajectory only what it occupies during their time interval.
+
+Convex polygons (``ConvexPolygon``, ``KeepInPolygon``, and a barrier in time whose ``current`` is
+a ``ConvexPolygon``) go to a flat vertex array and a row per polygon (``polygon_rows``): no
+Python work per kernel call. A barrier in time whose ``current`` is a quadratic keep-out keeps
+its capsule row; one whose ``current`` is a 3-D ``Box`` is refused (not planar).
 """
 
 from __future__ import annotations
@@ -19,13 +24,22 @@ from fmpc_shield.barriers import (
     Barrier,
     Capsule,
     Circle,
+    ConvexPolygon,
     KeepInEllipse,
     KeepInEllipsoid,
+    KeepInPolygon,
     QuadraticKeepOut,
     TimedBarrier,
 )
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.barriers.ellipse_distance import check_axes, ellipse_axes
+from fmpc_shield.certificates.polygon_rows import (
+    KEEP_IN,
+    KEEP_OUT,
+    MOVING,
+    POLY_WIDTH,
+    VERTEX_WIDTH,
+)
 from fmpc_shield.errors import ArgumentTypeError
 
 __all__ = ["PlanarParts", "compile_planar", "refuse_ellipse"]
@@ -37,7 +51,18 @@ class PlanarParts:
     """The barriers of a scene being compiled, per kind the numbers of each barrier in one flat
     list (module docstring; ``ellipse_where``: the list index and barrier, for errors)."""
 
-    __slots__ = ("capsules", "circles", "ellipse_where", "ellipses", "flat_dim", "timed", "who")
+    __slots__ = (
+        "_count",
+        "capsules",
+        "circles",
+        "ellipse_where",
+        "ellipses",
+        "flat_dim",
+        "polys",
+        "timed",
+        "verts",
+        "who",
+    )
 
     def __init__(self, flat_dim: int, who: str) -> None:
         self.flat_dim = flat_dim
@@ -47,6 +72,31 @@ class PlanarParts:
         self.ellipses: list[float] = []
         self.timed: list[float] = []
         self.ellipse_where: list[tuple[int, Barrier]] = []
+        self.verts: list[Array] = []
+        self.polys: list[float] = []
+        self._count = 0
+
+    def polygon(
+        self,
+        vertices: Array,
+        normals: Array,
+        offsets: Array,
+        role: float,
+        sweep: Array | None = None,
+        row: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """Add a polygon of counter-clockwise ``vertices`` and their edges' half-planes
+        ``normals . p <= offsets`` (``polygon_rows``): a keep-out or keep-in (``role``), or a
+        moving keep-out whose vertices are at ``f = 0``, swept by ``sweep`` along the
+        ``segment_range`` row ``row``."""
+        m = len(vertices)
+        centre = vertices.mean(axis=0)
+        # a disc holding the polygon: a little wider than the farthest vertex (rounding)
+        rho = float(np.max(np.hypot(*(vertices - centre).T))) * (1.0 + 1e-12) + 1e-12
+        s = (0.0, 0.0) if sweep is None else (float(sweep[0]), float(sweep[1]))
+        self.verts.append(np.column_stack([vertices, normals, offsets]))
+        self.polys += [float(self._count), float(m), role, *s, *row, *centre.tolist(), rho]
+        self._count += m
 
     def ellipse(self, center: Array, E: Array, keep_in: bool, i: int, bar: Barrier) -> None:
         self.ellipses += [*center.tolist(), *E.ravel().tolist(), float(keep_in)]
@@ -60,6 +110,12 @@ class PlanarParts:
             _rows(self.ellipses, 7),
             _rows(self.timed, 8),
         )
+
+    def polygon_arrays(self) -> tuple[Array, Array]:
+        """The polygons' vertex rows ``(total, 5)`` and polygon rows ``(np, 11)``
+        (``polygon_rows``)."""
+        verts = np.vstack(self.verts) if self.verts else np.empty((0, VERTEX_WIDTH))
+        return np.ascontiguousarray(verts), _rows(self.polys, POLY_WIDTH)
 
 
 def _rows(flat: list[float], width: int) -> Array:
@@ -99,8 +155,25 @@ def _(barrier: Capsule, parts: PlanarParts, i: int) -> None:
 @_add_barrier.register(TimedBarrier)
 def _(barrier: TimedBarrier, parts: PlanarParts, i: int) -> None:
     _planar(barrier, barrier.start, i, parts.who)
+    shape = barrier.current
+    if isinstance(shape, ConvexPolygon):  # the polygon itself, swept along its segment
+        at_start = shape.vertices + (barrier.start - shape.center)
+        offsets = np.einsum("ij,ij->i", shape.normals, at_start)
+        sweep = barrier.end - barrier.start
+        parts.polygon(at_start, shape.normals, offsets, MOVING, sweep, barrier.row())
+        return
     row = [*barrier.start.tolist(), *barrier.end.tolist(), barrier.radius, *barrier.row()]
     parts.timed += row
+
+
+@_add_barrier.register(ConvexPolygon)
+def _(barrier: ConvexPolygon, parts: PlanarParts, i: int) -> None:
+    parts.polygon(barrier.vertices, barrier.normals, barrier.offsets, KEEP_OUT)
+
+
+@_add_barrier.register(KeepInPolygon)
+def _(barrier: KeepInPolygon, parts: PlanarParts, i: int) -> None:
+    parts.polygon(barrier.vertices, barrier.normals, barrier.offsets, KEEP_IN)
 
 
 @_add_barrier.register(KeepInEllipse)

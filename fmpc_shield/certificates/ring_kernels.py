@@ -5,6 +5,17 @@ of ``fmpc_shield.certificates.planar_scene`` (the formulas: ``circles`` module d
 ring's clearance against every barrier (a timed barrier by its whole envelope: a ring is flown
 for ever), ``pose_ring`` the same for the ring tangent to a pose; ``point_ellipse`` the signed
 clearance of a point from one ellipse (what the committed arcs' bisection reads).
+
+Polygons (``polygon_rows``; ``polygons_ring``, exact, ``docs/design/safety.md`` "Polygons"):
+
+* keep-out ``Q`` (a ``ConvexPolygon``, or a moving one's whole envelope ``P + [0, S]``): the
+  least ``ring_segment`` over the boundary superset of ``Q`` is the distance ``d`` between the
+  ring and ``Q``'s boundary; ``d > 0`` leaves the ring wholly outside ``Q`` (clearance ``d -
+  margin``, passing outside or enclosing it) or wholly inside (``-d - margin``), which one
+  point of the ring tells (``swept_in``); ``d = 0`` (it meets the boundary) reads ``-margin -
+  MET``;
+* keep-in ``K = {n_i . p <= c_i}``: ``min_i (c_i - n_i . O) - R - margin``, the least depth
+  ``min_i (c_i - n_i . p)`` over the ring (``n_i . p`` peaks at ``n_i . O + R``).
 """
 
 from __future__ import annotations
@@ -21,8 +32,24 @@ from fmpc_shield.barriers.ellipse_distance import (
     dual_bound,
     ellipse_axes,
 )
+from fmpc_shield.certificates.polygon_rows import (
+    KEEP_IN,
+    MET,
+    boundary_segment,
+    ring_segment,
+    segment_count,
+    swept_in,
+)
 
-__all__ = ["capsule_ring", "ellipse_consts", "point_ellipse", "pose_ring", "ring_one"]
+__all__ = [
+    "capsule_ring",
+    "ellipse_consts",
+    "point_ellipse",
+    "polygon_ring",
+    "polygons_ring",
+    "pose_ring",
+    "ring_one",
+]
 
 Array = NDArray[np.float64]
 
@@ -62,12 +89,57 @@ def capsule_ring(
 
 
 @kernel
+def polygon_ring(
+    ox: float, oy: float, R: float, margin: float, verts: Array, off: int, count: int,
+    sx: float, sy: float,
+) -> float:  # fmt: skip
+    """Clearance of the ring ``(O, R)`` from the keep-out ``P + [0, s]`` (``P`` the vertices
+    ``verts[off:off + count]``; module docstring): its signed distance less ``margin``, exact
+    when positive."""
+    d = math.inf
+    for k in range(segment_count(count, sx, sy)):
+        x0, y0, x1, y1 = boundary_segment(verts, off, count, k, 0.0, 0.0, sx, sy)
+        d = min(d, ring_segment(ox, oy, R, x0, y0, x1, y1))
+        if d <= 0.0:
+            return -margin - MET  # the ring meets the boundary
+    if swept_in(ox + R, oy, verts, off, count, 0.0, 0.0, sx, sy):
+        return -d - margin  # wholly inside
+    return d - margin
+
+
+@kernel
+def polygons_ring(
+    ox: float, oy: float, R: float, margin: float, verts: Array, polys: Array, best: float
+) -> float:
+    """The least of ``best`` and the ring's clearance from every polygon row (module
+    docstring; a moving one by its whole envelope); a keep-out whose disc bound
+    (``capsule_ring``) cannot lower the least is skipped. Stops once negative."""
+    for j in range(polys.shape[0]):
+        if best < 0.0:
+            return best
+        row = polys[j]
+        off, count = int(row[0]), int(row[1])
+        if row[2] == KEEP_IN:
+            for i in range(count):
+                v = verts[off + i]
+                best = min(best, v[4] - v[2] * ox - v[3] * oy - R - margin)
+            continue
+        sx, sy = row[3], row[4]
+        bound = capsule_ring(ox, oy, R, margin, row[8], row[9], row[8] + sx, row[9] + sy, row[10])
+        if bound >= best:
+            continue
+        best = min(best, polygon_ring(ox, oy, R, margin, verts, off, count, sx, sy))
+    return best
+
+
+@kernel
 def ring_one(
     ox: float, oy: float, R: float, margin: float, circles: Array, capsules: Array,
-    ellipses: Array, consts: Array, timed: Array, best: float,
+    ellipses: Array, consts: Array, timed: Array, verts: Array, polys: Array, best: float,
 ) -> float:  # fmt: skip
     """The clearance of the ring ``(O, R)``: the least over the barriers, starting from
-    ``best`` (``inf``; an ellipse that cannot lower it is not solved)."""
+    ``best`` (``inf``; an ellipse that cannot lower it is not solved; the polygons last, each
+    skipped when its disc bound cannot lower the least, and none once it is negative)."""
     r_out, r_in = R + margin, R - margin
     for j in range(circles.shape[0]):
         d = math.hypot(ox - circles[j, 0], oy - circles[j, 1])
@@ -104,19 +176,23 @@ def ring_one(
             d1 = dual_bound(q0, q1, a_maj, a_min, -a_maj2, -a_min2, lo1, -1.0)
             clr = max(sd - r_out, r_in - d1)  # passes outside, or encloses it
         best = min(best, clr)
-    return best
+    if polys.shape[0] == 0:
+        return best
+    return polygons_ring(ox, oy, R, margin, verts, polys, best)
 
 
 @kernel
 def pose_ring(
     px: float, py: float, th: float, kappa: float, margin: float, circles: Array,
-    capsules: Array, ellipses: Array, consts: Array, timed: Array, best: float,
+    capsules: Array, ellipses: Array, consts: Array, timed: Array, verts: Array,
+    polys: Array, best: float,
 ) -> float:  # fmt: skip
     """``ring_one`` of the ring of curvature ``kappa`` tangent to the pose ``(p, th)``: centre
     ``p + n / kappa`` with ``n = (-sin th, cos th)``, radius ``1 / |kappa|``."""
     inv = 1.0 / kappa
     ox, oy = px - math.sin(th) * inv, py + math.cos(th) * inv
-    return ring_one(ox, oy, abs(inv), margin, circles, capsules, ellipses, consts, timed, best)
+    return ring_one(ox, oy, abs(inv), margin, circles, capsules, ellipses, consts, timed, verts,
+                    polys, best)  # fmt: skip
 
 
 @kernel

@@ -33,15 +33,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._validate import finite_array, positive_float
-from fmpc_shield.barriers import Barrier
+from fmpc_shield.barriers import Barrier, KeepInPolygon
 from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.filters.protocol import CheckedEntry
 from fmpc_shield.filters.result import FilterResult, FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
 from fmpc_shield.qp.backends import QPBackend, StandardQP, backend_from, solve_qp_checked
 
-__all__ = ["ECBF", "ECBFTerms"]
+__all__ = ["ECBF", "ECBFTerms", "ecbf_pieces"]
 
 Array = NDArray[np.float64]
 
@@ -53,9 +54,40 @@ _DEGENERATE_GAIN = 1e-12
 _ACTIVE_SLACK = 1e-3
 
 
+@barrier_capability("ECBF pieces")
+def ecbf_pieces(barrier: Barrier, z: Array) -> tuple[Array, Array, Array]:
+    """``(h (r,), grad (r, n), hess (r, n, n))`` at the flat state ``z`` of the ``r`` barriers
+    the ECBF constrains for ``barrier``: the barrier itself (``r = 1``), or, for a keep-in
+    polygon, each edge's half-plane ``c_i - n_i . p`` (the conjunction is the same set).
+
+    Why the edges: ``h = min_i (c_i - n_i . p)`` has a kink where the nearest edge changes; the
+    ECBF condition on the active edge alone lets ``h'`` jump down there (to a nearer edge the car
+    heads for), and the condition on the new edge may then be unsatisfiable. Each affine
+    ``h_i`` is smooth, and imposing every one keeps each ``{h_i >= 0}``, hence their intersection,
+    invariant. The keep-out ``ConvexPolygon`` needs no split: outside it ``h`` is the distance to
+    a convex set, differentiable with a Lipschitz gradient, and its piecewise Hessian is exact
+    almost everywhere.
+    """
+
+
+@ecbf_pieces.register
+def _(barrier: Barrier, z: Array) -> tuple[Array, Array, Array]:
+    h = np.array([float(barrier.h(z))])
+    return h, np.asarray(barrier.grad(z), float)[None], np.asarray(barrier.hess(z), float)[None]
+
+
+@ecbf_pieces.register
+def _(barrier: KeepInPolygon, z: Array) -> tuple[Array, Array, Array]:
+    m, n = barrier.offsets.shape[0], z.shape[-1]
+    grad = np.zeros((m, n))
+    grad[:, :2] = -barrier.normals
+    return barrier.offsets - barrier.normals @ z[:2], grad, np.zeros((m, n, n))
+
+
 @dataclass(frozen=True)
 class ECBFTerms:
-    """Barrier values and derivatives at one state, for ``J`` barriers.
+    """Barrier values and derivatives at one state, for ``J`` constrained barriers (one per
+    barrier, one per edge of a ``KeepInPolygon``: ``ecbf_pieces``).
 
     ``h_j'' = drift_j + gain_j u`` exactly, since ``psi`` is affine in ``u``.
 
@@ -99,7 +131,9 @@ class ECBF(CheckedEntry):
     ``FilterStatus.INFEASIBLE_ZERO``.
 
     Barriers may be any ``Barrier`` whose value depends on the position ``z[:2]`` only
-    (relative degree 2); a barrier with a velocity dependence is rejected.
+    (relative degree 2); a barrier with a velocity dependence is rejected. A ``KeepInPolygon``
+    is constrained edge by edge (``ecbf_pieces``: its ``h`` is not differentiable where the
+    nearest edge changes); a ``ConvexPolygon`` keep-out by its signed distance.
 
     Args:
         model: the Ackermann car.
@@ -153,19 +187,21 @@ class ECBF(CheckedEntry):
             ValueError: a barrier depends on the velocity (not of relative degree 2).
         """
         z = self.model.to_flat(x)
-        J = len(barriers)
-        if J == 0:
+        if len(barriers) == 0:
             empty = np.zeros(0)
             return ECBFTerms(empty, empty, empty, np.zeros((0, 2)))
-        h = np.array([float(b.h(z)) for b in barriers])
-        grad = np.stack([np.asarray(b.grad(z), float) for b in barriers])
-        hess = np.stack([np.asarray(b.hess(z), float) for b in barriers])
+        pieces = [ecbf_pieces(b, z) for b in barriers]
+        h = np.concatenate([piece[0] for piece in pieces])
+        grad = np.concatenate([piece[1] for piece in pieces])
+        hess = np.concatenate([piece[2] for piece in pieces])
+        J = h.size
         off = np.concatenate(
             [grad[:, 2:], hess[:, 2:, :].reshape(J, -1), hess[:, :2, 2:].reshape(J, -1)], axis=1
         )
         off = np.abs(off).max(axis=1, initial=0.0)
         if np.any(off > 0.0):
-            bad = int(np.argmax(off > 0.0))
+            owner = np.repeat(np.arange(len(barriers)), [piece[0].size for piece in pieces])
+            bad = int(owner[np.argmax(off > 0.0)])
             raise InvalidArgumentError(
                 f"ECBF: barriers must depend on the position z[:2] only (relative degree 2); "
                 f"barrier {bad} ({type(barriers[bad]).__name__}) has a velocity dependence"

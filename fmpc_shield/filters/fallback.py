@@ -9,51 +9,114 @@ already violates a barrier gets the backup maneuver (``UNSAFE_STATE``; ``violate
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_int
-from fmpc_shield.barriers import Barrier, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut
+from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.filters.result import FilterStatus
+from fmpc_shield.safe_set.polyhedral_contacts import box_excess, polygon_excess
 from fmpc_shield.safe_set.quadratic_contacts import quadratic_forms
 
 if TYPE_CHECKING:
     from fmpc_shield.certificates.backup import BackupPolicy
     from fmpc_shield.models.flat import FlatSystem
 
-__all__ = ["Fallback", "violates"]
+__all__ = ["Fallback", "clear_test", "violates"]
 
 Array = NDArray[np.float64]
 
-#: ``violates`` settles a quadratic keep-out with one batched evaluation when
-#: ``(p - c)^T E (p - c) - 1`` exceeds this; closer ones are evaluated by their own ``h``.
+#: ``violates`` settles a batched keep-out as safe with one compiled evaluation when its test
+#: value (``(p - c)^T E (p - c) - 1`` of a quadratic, the largest excess ``n_i . p - c_i`` of a
+#: polygon or a box) exceeds this; closer ones are evaluated by their own ``h``.
 _CLEAR_MARGIN = 1e-9
+
+#: ``test(z, group)``: which barriers of a group of one kind are clearly safe at ``z``.
+ClearTest = Callable[[Array, list[Barrier]], list[bool]]
+
+
+def _quadratic_clear(z: Array, group: list[Barrier]) -> list[bool]:
+    """Circles, ellipses, spheres, ellipsoids (``h = scale ((p - c)^T E (p - c) - 1)``,
+    ``scale > 0``): safe when the quadratic form (``quadratic_forms``, per position dimension)
+    is clearly above 1."""
+    clear = [False] * len(group)
+    dims: dict[int, list[int]] = {}
+    for i, b in enumerate(group):
+        dims.setdefault(b.center.shape[0], []).append(i)  # type: ignore[attr-defined]
+    for rows in dims.values():
+        centers = np.array([group[i].center for i in rows])  # type: ignore[attr-defined]
+        form = quadratic_forms(z, centers, np.array([group[i].E for i in rows]))  # type: ignore[attr-defined]
+        for i, f in zip(rows, form.tolist(), strict=True):
+            clear[i] = f - 1.0 > _CLEAR_MARGIN
+    return clear
+
+
+def _polygon_clear(z: Array, group: list[Barrier]) -> list[bool]:
+    """Convex polygons: outside one edge's half-plane (excess ``> 0``) is outside, ``h > 0``."""
+    starts = np.zeros(len(group) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([b.offsets.shape[0] for b in group])  # type: ignore[attr-defined]
+    normals = np.concatenate([b.normals for b in group])  # type: ignore[attr-defined]
+    offsets = np.concatenate([b.offsets for b in group])  # type: ignore[attr-defined]
+    return [e > _CLEAR_MARGIN for e in polygon_excess(z, normals, offsets, starts).tolist()]
+
+
+def _box_clear(z: Array, group: list[Barrier]) -> list[bool]:
+    """3-D boxes: outside one face's slab (excess ``> 0``) is outside, ``h > 0``."""
+    centers, R, half = (np.array([getattr(b, f) for b in group])
+                        for f in ("center", "rotation", "half"))  # fmt: skip
+    return [e > _CLEAR_MARGIN for e in box_excess(z, centers, R, half).tolist()]
+
+
+@barrier_capability("batched unsafe-state test")
+def clear_test(barrier: Barrier) -> ClearTest | None:
+    """The compiled test that settles ``barrier``'s kind as clearly safe in a batch, or None
+    for a kind decided by its own ``h`` alone (``violates``)."""
+
+
+@clear_test.register
+def _(barrier: Barrier) -> ClearTest | None:
+    return None
+
+
+@clear_test.register
+def _(barrier: QuadraticKeepOut) -> ClearTest | None:
+    return _quadratic_clear
+
+
+@clear_test.register
+def _(barrier: ConvexPolygon) -> ClearTest | None:
+    return _polygon_clear
+
+
+@clear_test.register
+def _(barrier: Box) -> ClearTest | None:
+    return _box_clear
 
 
 def violates(z: Array, barriers: tuple[Barrier, ...]) -> bool:
-    """``any(b.h(z) < 0 for b in barriers)``, with the quadratic keep-outs batched.
+    """``any(b.h(z) < 0 for b in barriers)``, with the keep-outs of a compiled test batched.
 
-    A circle, ellipse, sphere or ellipsoid (``QuadraticKeepOut``: ``h = scale ((p - c)^T E
-    (p - c) - 1)``, ``scale > 0``) whose quadratic form (``quadratic_forms``, per position
-    dimension) is clearly above 1 is safe; the others, and every other barrier, are decided by
-    their own ``h`` (so the answer is ``h``'s, exactly).
+    Each kind with a ``clear_test`` (quadratics, polygons, boxes) is tested in one call per
+    kind; a barrier its test finds clearly safe (by ``_CLEAR_MARGIN``) is safe, and the others,
+    and every other barrier, are decided by their own ``h`` (so the answer is ``h``'s, exactly).
     """
-    quad: dict[int, list[QuadraticKeepOut]] = {}
+    groups: dict[ClearTest, list[Barrier]] = {}
     undecided: list[Barrier] = []
+    kinds: dict[type, ClearTest | None] = {}  # a scene has few kinds: dispatch once per kind
     for b in barriers:
-        if isinstance(b, QuadraticKeepOut):
-            quad.setdefault(b.center.shape[0], []).append(b)
-        else:
+        cls = type(b)
+        test = kinds[cls] if cls in kinds else kinds.setdefault(cls, clear_test(b))
+        if test is None:
             undecided.append(b)
-    for group in quad.values():
-        centers = np.array([b.center for b in group])
-        form = quadratic_forms(z, centers, np.array([b.E for b in group]))
-        undecided += [
-            b for b, f in zip(group, form.tolist(), strict=True) if not f - 1.0 > _CLEAR_MARGIN
-        ]
+        else:
+            groups.setdefault(test, []).append(b)
+    for test, group in groups.items():
+        undecided += [b for b, clear in zip(group, test(z, group), strict=True) if not clear]
     return any(float(b.h(z)) < 0.0 for b in undecided)
 
 

@@ -13,7 +13,7 @@ affine barrier ``h_i(z) = b_i - a_i^T z`` (Section III-C) for the MPC of eq. 11.
   paper's ambiguous ``Q``).
 * Keep-in ellipsoids ``h = 1 - (z - p)^T W (z - p)`` (eq. 8): the convex hull of points on the
   unit ``c``-sphere (``c = rank W``) is mapped onto the ellipsoid (eq. 10,
-  ``fmpc_shield.safe_set.keep_in``); a keep-in box gives its faces.
+  ``fmpc_shield.safe_set.keep_in``); a keep-in box gives its faces, a keep-in polygon its edges.
 
 Every row is scaled to a unit normal, so that ``h_i(z)`` is a signed distance in metres for
 every barrier (math.md section 5: "the decision that matters most").
@@ -33,13 +33,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, positive_float, positive_int
-from fmpc_shield.barriers import Barrier, Capsule, KeepInBox, KeepInEllipse, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.contacts import keep_out_contacts
 from fmpc_shield.safe_set.keep_in import DEFAULT_HULL_POINTS, keep_in_rows
 from fmpc_shield.safe_set.polytope import Polytope
+from fmpc_shield.safe_set.positions import check_flat_dims, position_dim
 
 __all__ = [
     "DEFAULT_HULL_POINTS",
@@ -127,53 +127,6 @@ def _state(value: ArrayLike, name: str) -> Array:
     return z
 
 
-@barrier_capability("position dimension")
-def position_dim(barrier: Barrier) -> int | None:
-    """The dimension ``d`` of the position ``z[:d]`` a position barrier reads, None for a barrier
-    on the whole flat state (``KeepInEllipsoid``, ``KeepOut``). A position barrier's
-    ``min_flat_dim`` is its ``d``."""
-
-
-@position_dim.register
-def _(barrier: Barrier) -> int | None:
-    return None
-
-
-@position_dim.register(QuadraticKeepOut)
-@position_dim.register(Capsule)
-@position_dim.register(KeepInEllipse)
-@position_dim.register(KeepInBox)
-def _(barrier: Barrier) -> int | None:
-    return barrier.min_flat_dim
-
-
-def check_flat_dims(
-    barriers: Sequence[Barrier], n: int, name: str, output_dim: int | None = None
-) -> None:
-    """Check that each barrier acts on the flat state ``name`` of dimension ``n``
-    (``Barrier.min_flat_dim``) and, given the model's ``output_dim = m``, that a position
-    barrier reads no more than the position ``z[:m]`` (``position_dim``: a planar barrier in a
-    3-D flat state is a vertical prism; a sphere in the car's state would read its velocity).
-    A filter checks its barriers with this once a step.
-
-    Raises:
-        ValueError: a barrier reads more of the state than it has, or more than the position.
-    """
-    for i, bar in enumerate(barriers):
-        d = bar.min_flat_dim
-        if n < d:
-            raise InvalidArgumentError(
-                f"barriers[{i}] ({type(bar).__name__}) reads {name}[:{d}]: "
-                f"{name} must have dimension >= {d}, got {n}"
-            )
-        if output_dim is not None and d > output_dim and position_dim(bar) is not None:
-            raise InvalidArgumentError(
-                f"barriers[{i}] ({type(bar).__name__}) is a barrier on a {d}-D position, but "
-                f"the model's position is {name}[:{output_dim}]: a barrier's position dimension "
-                f"must not exceed the model's output dimension ({output_dim})"
-            )
-
-
 def _barrier_list(barriers: object, n: int, name: str, output_dim: int | None) -> list[Barrier]:
     """A non-empty list of ``Barrier``, each acting on the flat state ``name`` of dimension
     ``n`` (``check_flat_dims``)."""
@@ -255,8 +208,10 @@ def approximate_safe_set(
       gives ``a_j = 2 Q (z_j* - d)``, ``b_j = a_j^T z_j*``, normalised; ``a_j^T d < b_j``. The
       row is tangent to the barrier at ``z_j*``, so the whole (convex) unsafe region violates
       it. Circles and ellipses are solved together by a safeguarded Newton iteration on their
-      secular equation; other keep-outs (``Capsule``, ``KeepOut``) by safeguarded Newton on the
-      KKT system (the method per kind: ``fmpc_shield.safe_set.contacts.contact_solver``). If a
+      secular equation; convex polygons and boxes exactly, by enumerating their edges, faces
+      and vertices (``fmpc_shield.safe_set.polyhedral_contacts``); other keep-outs
+      (``Capsule``, ``KeepOut``) by safeguarded Newton on the KKT system (the method per kind:
+      ``fmpc_shield.safe_set.contacts.contact_solver``). If a
       contact does not converge, a conservative valid row is used instead and flagged in
       ``Polytope.fallback``: the barrier's tangent plane at the boundary point on the ray from
       its centre through ``z`` (circles, ellipses), or at a boundary point found by bisection
@@ -265,7 +220,8 @@ def approximate_safe_set(
     * keep-in ellipsoid (eq. 10): the facets of ``unit_sphere_hull(c, hull_points)`` mapped onto
       the ellipsoid (``c = rank W``; the kinds: ``fmpc_shield.safe_set.keep_in.keep_in_facets``).
       The polytope lies inside the ellipsoid; a state in the thin shell between them has
-      ``h_i(z) < 0`` for a facet, which is not an error. A ``KeepInBox`` gives its faces.
+      ``h_i(z) < 0`` for a facet, which is not an error. A ``KeepInBox`` gives its faces and a
+      ``KeepInPolygon`` its edges, exactly.
 
     With unit rows, ``h_i(z) = b_i - a_i^T z`` is the signed distance from ``z`` to row ``i``.
 
@@ -273,8 +229,9 @@ def approximate_safe_set(
         z: current flat state ``z_t``, shape ``(n,)``; the planar barriers read ``z[:2]``, the
             3-D ones ``z[:3]``.
         barriers: non-empty sequence of ``Barrier`` (keep-out barriers, ``KeepInEllipsoid`` /
-            ``KeepInEllipse``, ``KeepInBox``); ``source`` indexes into it. A position barrier
-            may read no more than the position ``z[:output_dim]`` (``check_flat_dims``).
+            ``KeepInEllipse``, ``KeepInBox``, ``KeepInPolygon``); ``source`` indexes into it.
+            A position barrier may read no more than the position ``z[:output_dim]``
+            (``check_flat_dims``).
         beta: ellipsoid stretch along the motion, ``> 0`` (paper: 3).
         reach: if given (``> 0``, m), drop rows farther than ``reach`` from ``z``
             (``b_i - a_i^T z > reach``): rows the MPC cannot reach within its horizon

@@ -11,10 +11,11 @@ plane there gives the row ``a_j = 2 Q (z_j* - d)``, ``b_j = a_j^T z_j*``, scaled
 
 The method is chosen per barrier kind at one dispatch point, ``contact_solver``: circles and
 ellipses (``QuadraticKeepOut``) are solved together by a safeguarded Newton iteration on their
-secular equation; any other keep-out (``Capsule``, ``KeepOut``: ``h``, ``grad`` and ``hess`` are
-all it needs) by a safeguarded Newton iteration on the KKT system. Where a contact does not
-converge, a conservative row that still separates ``d`` from the barrier is used and flagged
-as a fallback; nothing is raised.
+secular equation; convex polygons (``ConvexPolygon``) and boxes (``Box``) together, exactly, by
+enumerating their edges, faces and vertices (``polyhedral_contacts``); any other keep-out
+(``Capsule``, ``KeepOut``: ``h``, ``grad`` and ``hess`` are all it needs) by a safeguarded Newton
+iteration on the KKT system. Where a contact does not converge, a conservative row that still
+separates ``d`` from the barrier is used and flagged as a fallback; nothing is raised.
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from fmpc_shield.barriers import Barrier, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
+from fmpc_shield.safe_set.polyhedral_contacts import box_contacts, polygon_contacts
 from fmpc_shield.safe_set.quadratic_contacts import MAX_ITER, quadratic_contacts
 
 __all__ = ["contact_solver", "keep_out_contacts"]
@@ -284,6 +286,35 @@ def _solve_quadratic(
     return parts[0][1] if len(parts) == 1 else _merge(parts, len(barriers), d.size)
 
 
+def _polyhedral(out: tuple, index: Sequence[int], name: str) -> _Contacts:
+    """A polyhedral kernel's output as ``_Contacts``; ``NoSafeSetError`` for ``d`` inside."""
+    z_star, lam, A, b, fallback, inside, h = out
+    if inside >= 0:
+        raise NoSafeSetError(f"{name} is inside keep-out barrier {index[inside]} (h = {h:.6g} < 0)")
+    return _Contacts(z_star, lam, A, b, fallback)
+
+
+def _solve_polygons(
+    d: Array, Q: Array, barriers: Sequence[Barrier], index: Sequence[int], name: str
+) -> _Contacts:
+    """Convex polygons, exactly, in one kernel call (``polyhedral_contacts.polygon_contacts``):
+    their edges stacked, polygon ``j``'s rows ``starts[j]:starts[j + 1]``."""
+    starts = np.zeros(len(barriers) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([bar.offsets.shape[0] for bar in barriers])  # type: ignore[attr-defined]
+    V, N, C = (np.concatenate([getattr(bar, f) for bar in barriers])
+               for f in ("vertices", "normals", "offsets"))  # fmt: skip
+    return _polyhedral(polygon_contacts(d, Q, V, N, C, starts), index, name)
+
+
+def _solve_boxes(
+    d: Array, Q: Array, barriers: Sequence[Barrier], index: Sequence[int], name: str
+) -> _Contacts:
+    """3-D boxes, exactly, in one kernel call (``polyhedral_contacts.box_contacts``)."""
+    centers, R, half = (np.array([getattr(bar, f) for bar in barriers])
+                        for f in ("center", "rotation", "half"))  # fmt: skip
+    return _polyhedral(box_contacts(d, Q, centers, R, half), index, name)
+
+
 def _solve_general(
     d: Array, Q: Array, barriers: Sequence[Barrier], index: Sequence[int], name: str
 ) -> _Contacts:
@@ -305,6 +336,16 @@ def contact_solver(barrier: Barrier) -> Solver:
 @contact_solver.register
 def _(barrier: QuadraticKeepOut) -> Solver:
     return _solve_quadratic
+
+
+@contact_solver.register
+def _(barrier: ConvexPolygon) -> Solver:
+    return _solve_polygons
+
+
+@contact_solver.register
+def _(barrier: Box) -> Solver:
+    return _solve_boxes
 
 
 @contact_solver.register

@@ -8,13 +8,14 @@ rank ``c``, is replaced by the convex hull of points on the unit ``c``-sphere ma
 the ellipsoid; a state in the thin shell between them has ``h_i(z) < 0`` for a facet.
 
 Which barrier kinds give facets is one dispatch point, ``keep_in_facets``: the ellipsoids their
-hull, a ``KeepInBox`` its ``2 d`` faces, exactly. The hull's size is chosen by the rank when not
-given (``hull_points_for``: the facet count grows like ``points^(c-1)``, 432 facets for ``c = 3``
-at the planar choice of 7 points). The unit-sphere hull depends only on ``c`` and the point
-count, and a barrier's facets only on its contents, the flat dimension and the hull size: both
-are cached, the facets exactly, keyed on the barrier's fingerprint
-(``fmpc_shield.barriers.fingerprint.barrier_key``: the bytes of every attribute, so an array mutated
-in place is a new key) for the shipped ``KeepInEllipse``, ``KeepInEllipsoid`` and ``KeepInBox``.
+hull, a ``KeepInBox`` its ``2 d`` faces and a ``KeepInPolygon`` its edges, exactly. The hull's
+size is chosen by the rank when not given (``hull_points_for``: the facet count grows like
+``points^(c-1)``, 432 facets for ``c = 3`` at the planar choice of 7 points). The unit-sphere
+hull depends only on ``c`` and the point count, and a barrier's facets only on its contents,
+the flat dimension and the hull size: both are cached, the facets exactly, keyed on the
+barrier's fingerprint (``fmpc_shield.barriers.fingerprint.barrier_key``: the bytes of every
+attribute, so an array mutated in place is a new key) for the shipped ``KeepInEllipse``,
+``KeepInEllipsoid``, ``KeepInBox`` and ``KeepInPolygon``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,14 @@ from numpy.typing import NDArray
 from scipy.spatial import ConvexHull
 
 from fmpc_shield._validate import positive_int
-from fmpc_shield.barriers import Barrier, KeepInBox, KeepInEllipse, KeepInEllipsoid, rotation
+from fmpc_shield.barriers import (
+    Barrier,
+    KeepInBox,
+    KeepInEllipse,
+    KeepInEllipsoid,
+    KeepInPolygon,
+    rotation,
+)
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.barriers.fingerprint import BarrierKey, barrier_key
 from fmpc_shield.errors import InvalidArgumentError
@@ -144,9 +152,10 @@ def _(barrier: KeepInEllipse, n: int, hull_points: int | None) -> tuple[Array, A
     return _mapped_rows(At, bt, B_inv, p)
 
 
-@keep_in_facets.register
-def _(barrier: KeepInBox, n: int, hull_points: int | None) -> tuple[Array, Array]:
-    return barrier.facets(n)  # its faces, exactly: no hull
+@keep_in_facets.register(KeepInBox)
+@keep_in_facets.register(KeepInPolygon)
+def _(barrier: Barrier, n: int, hull_points: int | None) -> tuple[Array, Array]:
+    return barrier.facets(n)  # type: ignore[attr-defined]  # its faces or edges, exactly
 
 
 def _mapped_rows(At: Array, bt: Array, B_inv: Array, p: Array) -> tuple[Array, Array]:

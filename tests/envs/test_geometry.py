@@ -17,12 +17,15 @@ from matplotlib.path import Path
 from fmpc_shield.barriers import (
     Capsule,
     Circle,
+    ConvexPolygon,
     Ellipse,
     KeepInEllipse,
     KeepInEllipsoid,
+    KeepInPolygon,
     KeepOut,
     rotation,
 )
+from fmpc_shield.barriers.polygons import convex_hull
 from fmpc_shield.envs import (
     distance_to_ellipse,
     halfplane_polygon,
@@ -31,7 +34,7 @@ from fmpc_shield.envs import (
     segment_distance,
     signed_clearance,
 )
-from fmpc_shield.envs.geometry import point_segment_distance
+from fmpc_shield.envs.geometry import point_segment_distance, polygon_distance
 from fmpc_shield.errors import UnsupportedBarrierError
 
 FAST = settings(max_examples=30, deadline=None)
@@ -107,6 +110,31 @@ def test_signed_clearance_matches_sampled_boundary(seed, kind):
         got = signed_clearance(barrier, p)
         assert type(got) is float
         assert got == pytest.approx(_sampled_clearance(barrier, p), abs=1e-6)
+
+
+@FAST
+@given(seed=st.integers(0, 10_000))
+def test_polygon_distance_and_clearance_match_a_sampled_boundary_and_membership(seed):
+    rng = np.random.default_rng(seed)
+    V = convex_hull(rng.normal(size=(int(rng.integers(3, 9)), 2)) * rng.uniform(0.5, 5.0))
+    if len(V) < 3:
+        return
+    edges = np.roll(V, -1, axis=0) - V
+    t = np.linspace(0.0, 1.0, 4001)[:, None, None]
+    boundary = (V[None] + t * edges[None]).reshape(-1, 2)  # every edge, densely
+    spacing = float(np.hypot(*edges.T).max()) / 4000
+    points = rng.normal(size=(30, 2)) * 6.0
+    inside = Path(np.vstack([V, V[:1]])).contains_points(points)
+    sampled = np.array([np.hypot(*(boundary - p).T).min() for p in points])
+    got = polygon_distance(V, points)
+    assert np.all(np.abs(got) <= sampled + 1e-12)  # never beyond a boundary point
+    assert np.all(np.abs(got) >= sampled - 0.5 * spacing - 1e-12)
+    clear = np.abs(got) > 1e-9
+    assert np.array_equal((got < 0.0)[clear], inside[clear])  # negative exactly inside
+    keep_out, keep_in = ConvexPolygon(V), KeepInPolygon(V)
+    for p, d in zip(points, got, strict=True):
+        assert signed_clearance(keep_out, p) == pytest.approx(d, abs=1e-12)
+        assert signed_clearance(keep_in, p) == pytest.approx(-d, abs=1e-12)
 
 
 # --------------------------------------------------------------------- unsupported barriers

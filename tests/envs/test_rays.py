@@ -16,15 +16,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fmpc_shield.barriers import (
+    Box,
     Circle,
+    ConvexPolygon,
     Ellipse,
     Ellipsoid,
     KeepInBox,
     KeepInEllipse,
+    KeepInPolygon,
     KeepOut,
     Sphere,
     rotation_zyx,
 )
+from fmpc_shield.barriers.polygons import convex_hull
 from fmpc_shield.envs import ray_distances
 from fmpc_shield.envs.quadrotor.observation import ray_directions
 from fmpc_shield.envs.rays import RayBox, ray_ranges, ray_surface
@@ -248,3 +252,48 @@ def test_3d_inside_outside_and_range():
     north = np.array([[0.0, 1.0, 0.0]])
     assert ray_ranges(o, north, [cylinder], 50.0)[0] == pytest.approx(2.0, abs=1e-12)
     np.testing.assert_array_equal(ray_ranges(o, ray_directions(5), [], 7.0), np.full(5, 7.0))
+
+
+# ------------------------------------------------------------------- polytopes: boxes, prisms
+
+
+def _random_polytopes_3d(rng):
+    """A keep-in box among rotated 3-D boxes and a vertical prism (a planar convex polygon on
+    the first two coordinates), sometimes inside a keep-in polygon's vertical walls."""
+    barriers = [KeepInBox(np.zeros(3), np.array([30.0, 30.0, 12.0]))]
+    for _ in range(3):
+        c = rng.uniform([4.0, 4.0, 2.0], [26.0, 26.0, 10.0])
+        R = rotation_zyx(*rng.uniform(-np.pi, np.pi, 3))
+        barriers.append(Box(c, rng.uniform(0.5, 6.0, 3), R))
+    corners = rng.uniform(-3.0, 3.0, (6, 2)) + rng.uniform(5.0, 25.0, 2)
+    barriers.append(ConvexPolygon(convex_hull(corners)))
+    if rng.random() < 0.5:
+        barriers.append(KeepInPolygon.box((15.0, 15.0), (28.0, 26.0), rng.uniform(-0.1, 0.1)))
+    return barriers
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_box_and_prism_ranges_are_exact_by_marching_and_bisection_on_h(seed):
+    rng = np.random.default_rng(seed)
+    barriers = _random_polytopes_3d(rng)
+    origin = rng.uniform([-3.0, -3.0, -2.0], [33.0, 33.0, 14.0])  # sometimes outside or inside
+    directions = ray_directions(24)
+    got = ray_ranges(origin, directions, barriers, 20.0)
+    want = np.array([march_along(origin, d, barriers, 20.0) for d in directions])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_box_rays_inside_outside_parallel_and_at_a_corner():
+    box = Box(np.array([10.0, 0.0, 0.0]), np.array([2.0, 2.0, 2.0]))
+    east, up = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    assert ray_ranges(np.zeros(3), east, [box], 50.0)[0] == 9.0
+    assert ray_ranges(np.array([10.0, 0.0, 0.5]), east, [box], 50.0)[0] == 0.0  # inside
+    assert ray_ranges(np.array([0.0, 0.0, 1.5]), east, [box], 50.0)[0] == 50.0  # above, along
+    assert ray_ranges(np.array([0.0, 0.0, 1.0]), east, [box], 50.0)[0] == 9.0  # on its top face
+    corner = np.array([[1.0, 1.0, 1.0]]) / np.sqrt(3.0)  # straight at the nearest corner
+    hit = ray_ranges(np.array([6.0, -4.0, -4.0]), corner, [box], 50.0)[0]
+    assert hit == pytest.approx(3.0 * np.sqrt(3.0), abs=1e-12)
+    prism = ConvexPolygon.box((10.0, 0.0), (2.0, 2.0))  # planar: no roof among 3-D rays
+    assert ray_ranges(np.array([10.0, 0.0, 50.0]), up, [prism], 20.0)[0] == 0.0
+    assert ray_ranges(np.array([0.0, 5.0, 0.0]), up, [prism], 20.0)[0] == 20.0

@@ -194,4 +194,9 @@ def test_keep_in_facets_dispatch_names_what_it_supports():
     with pytest.raises(UnsupportedBarrierError, match=r"keep-in facets \(eq\. 10\).*Circle") as err:
         keep_in.keep_in_facets(Circle((0.0, 0.0), 1.0), 4, 7)
     assert isinstance(err.value, TypeError) and err.value.barrier_type is Circle
-    assert set(err.value.supported) == {"KeepInBox", "KeepInEllipse", "KeepInEllipsoid"}
+    assert set(err.value.supported) == {
+        "KeepInBox",
+        "KeepInEllipse",
+        "KeepInEllipsoid",
+        "KeepInPolygon",
+    }

@@ -98,6 +98,8 @@ CASES = [
     # bench.py, bench_steps.py, bench_floor.py, bench_throughput.py, compare_solvers.py
     ("bench.py", ["--quick", "--out", "{file}/bench"], ["{file}/bench", "not a directory"]),
     ("bench_alternatives.py", ["--episodes", "0"], ["--episodes", "'0'", ">= 1"]),
+    ("bench_polygons.py", ["--fraction", "2"], ["--fraction", "'2'", "(0, 1]"]),
+    ("bench_polygons.py", ["--steps", "0"], ["--steps", "'0'"]),
     ("cold_start.py", ["--platforms", "boat"], ["boat", "car, quadrotor"]),
     ("cold_start.py", ["--repeats", "0"], ["--repeats", "'0'", ">= 1"]),
     ("bench.py", ["--quick", "--processes", "0"], ["--processes", "'0'", ">= 1"]),
@@ -185,6 +187,11 @@ CASES = [
     ("render_frame.py", ["--out", "{tmp}/f.png", "--seed", "-1"], ["--seed", "'-1'"]),
     ("render_quadrotor_frame.py", ["--out", "{file}/f.png"], ["{file}/f.png"]),
     ("render_quadrotor_frame.py", ["--out", "{tmp}/f.png", "--steps", "-5"], ["--steps", "'-5'"]),
+    # layout_demo.py
+    ("layout_demo.py", ["--out", "{file}/d"], ["{file}/d"]),
+    ("layout_demo.py", ["--out", "{tmp}/d", "--lead", "0"], ["--lead", "'0'", "> 0"]),
+    # render_layouts.py
+    ("render_layouts.py", ["--out", "{tmp}/l", "--layouts", "bogus"], ["'bogus'", "car_park"]),
     # reproduce_paper.py
     (
         "reproduce_paper.py",
@@ -198,6 +205,11 @@ CASES = [
         "shield_rollouts.py",
         ["--episodes", "1", "--seed", "-2", "--out", "{tmp}/r"],
         ["--seed", "'-2'"],
+    ),
+    (
+        "shield_rollouts.py",
+        ["--episodes", "1", "--polygons", "1.5", "--out", "{tmp}/r"],
+        ["--polygons", "'1.5'", "[0, 1]"],
     ),
     # sweep.py
     ("sweep.py", ["--spec", "{missing}", "--out", "{tmp}/s", "--dry-run"], ["{missing}"]),
