@@ -103,13 +103,15 @@ def test_targets_are_ticked_in_the_report(quick):
     assert set(report["targets"]) == {
         "step_paper", "step_env", "floor_env", "infeasible", "step_quadrotor", "pipeline",
         "env_rate", "env_ratio", "ppo_ratio", "certificate_ratio", "exp_barriers",
-        "exp_horizon", "cold_first_step", "cold_process",
+        "exp_horizon", "cold_first_step", "cold_process", "polygon_ratio",
     }  # fmt: skip
     targets = report["targets"]
     assert (targets["step_env"]["bound"], targets["floor_env"]["bound"]) == (0.3, 1.3)
     assert (targets["env_ratio"]["bound"], targets["ppo_ratio"]["bound"]) == (0.35, 0.6)
     assert (targets["cold_first_step"]["bound"], targets["cold_process"]["bound"]) == (3.0, 5.0)
     assert targets["floor_env"]["value"] == report["floor"]["env"]["mean_ratio"]
+    assert targets["polygon_ratio"]["value"] == report["polygons"]["ratio"]
+    assert report["polygons"]["static_polygons"] > 0  # the twins differ: polygons were drawn
     for key in ("cold_first_step", "cold_process"):  # not measured under --quick
         assert targets[key]["value"] is None and targets[key]["met"] is None
     for target in targets.values():
@@ -215,3 +217,23 @@ def test_aggregate_merges_leaf_by_leaf(monkeypatch):
     }  # fmt: skip
     spread = bench_protocol.spread(reports, {"a": ("a",), "gone": ("d", "nope")})
     assert spread == {"a": {"min": 1.0, "median": 2.0, "max": 3.0, "values": [1.0, 3.0, 2.0]}}
+
+
+def test_the_polygons_twin_holds_each_polygon_in_the_least_ellipse(monkeypatch):
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    import numpy as np
+    from bench_polygons import bounding_ellipse
+
+    from fmpc_shield.barriers import ConvexPolygon
+    from fmpc_shield.barriers.polygons import convex_hull
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        poly = ConvexPolygon(convex_hull(rng.normal(size=(9, 2)) * rng.uniform(0.5, 5.0)))
+        e = bounding_ellipse(poly)
+        assert np.all(e.h(poly.vertices) <= 0.0)  # every corner inside, so the polygon
+    # a rectangle's least enclosing ellipse has semi-axes (L, W) / sqrt(2) (area pi L W / 2)
+    box = bounding_ellipse(ConvexPolygon.box((1.0, 2.0), (12.2, 2.44), 0.7))
+    np.testing.assert_allclose(
+        np.sort(box.semi_axes), np.sort([12.2, 2.44]) / np.sqrt(2), rtol=1e-4
+    )
