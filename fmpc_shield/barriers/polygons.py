@@ -104,20 +104,25 @@ def _half_planes(V: Array) -> tuple[Array, Array]:
 
 
 def _centroid(V: Array) -> Array:
-    x, y = V[:, 0], V[:, 1]
+    # about the vertices' mean: far from the origin the shoelace sums would cancel, and a
+    # translated polygon's centroid would drift from the translated centroid
+    mean = V.mean(axis=0)
+    x, y = V[:, 0] - mean[0], V[:, 1] - mean[1]
     xn, yn = np.roll(x, -1), np.roll(y, -1)
     w = x * yn - xn * y
     area = 0.5 * w.sum()
-    return np.array([((x + xn) * w).sum(), ((y + yn) * w).sum()]) / (6.0 * area)
+    return mean + np.array([((x + xn) * w).sum(), ((y + yn) * w).sum()]) / (6.0 * area)
 
 
 def _complete(barrier: Barrier, V: Array) -> None:
     normals, offsets = _half_planes(V)
-    object.__setattr__(barrier, "vertices", V)
-    object.__setattr__(barrier, "normals", normals)
-    object.__setattr__(barrier, "offsets", offsets)
-    for arr in (V, normals, offsets):
+    mean = V.mean(axis=0)
+    disc = np.array([mean[0], mean[1], np.max(np.hypot(*(V - mean).T))])
+    table = np.column_stack([V, normals, offsets])
+    fields = ("vertices", V), ("normals", normals), ("offsets", offsets), ("disc", disc)
+    for name, arr in (*fields, ("edges", table)):
         arr.setflags(write=False)  # shared by translated copies and the compiled rows
+        object.__setattr__(barrier, name, arr)
 
 
 def _box_vertices(center: ArrayLike, size: ArrayLike, angle: float, owner: str) -> Array:
@@ -139,11 +144,17 @@ class ConvexPolygon(Barrier):
             counter-clockwise), no edge shorter than ``MIN_EDGE``, no collinear vertex.
         normals, offsets: the edges' unit outward half-planes ``n_i . p <= c_i``; edge ``i``
             runs from ``vertices[i]`` to ``vertices[i + 1]``.
+        disc: ``(mx, my, r)``: the vertices' mean and the largest distance of a vertex from it
+            (a disc holding the polygon, up to rounding: the compiled kernels' quick bound).
+        edges: ``(m, 5)``: per vertex ``[x, y, n_x, n_y, c]``, the vertex and the half-plane of
+            the edge leaving it (the rows the compiled kernels read).
     """
 
     vertices: Array
     normals: Array = field(init=False, repr=False)
     offsets: Array = field(init=False, repr=False)
+    disc: Array = field(init=False, repr=False)
+    edges: Array = field(init=False, repr=False)
     min_flat_dim = 2
 
     def __post_init__(self) -> None:
@@ -248,11 +259,14 @@ class KeepInPolygon(Barrier):
         vertices: as for ``ConvexPolygon``.
         normals, offsets: its unit outward half-planes; its safe-set rows are exactly these
             (``facets``), no hull needed.
+        disc, edges: as for ``ConvexPolygon``.
     """
 
     vertices: Array
     normals: Array = field(init=False, repr=False)
     offsets: Array = field(init=False, repr=False)
+    disc: Array = field(init=False, repr=False)
+    edges: Array = field(init=False, repr=False)
     keep_in = True
     min_flat_dim = 2
 

@@ -84,18 +84,25 @@ class PlanarParts:
         role: float,
         sweep: Array | None = None,
         row: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        disc: Array | None = None,
+        edges: Array | None = None,
     ) -> None:
         """Add a polygon of counter-clockwise ``vertices`` and their edges' half-planes
         ``normals . p <= offsets`` (``polygon_rows``): a keep-out or keep-in (``role``), or a
         moving keep-out whose vertices are at ``f = 0``, swept by ``sweep`` along the
-        ``segment_range`` row ``row``."""
+        ``segment_range`` row ``row``; ``disc``: the polygon's own ``disc`` (its vertices'
+        mean and farthest distance) and ``edges`` (its vertex rows), computed here when not
+        given."""
         m = len(vertices)
-        centre = vertices.mean(axis=0)
+        if disc is None:
+            centre = vertices.mean(axis=0)
+            disc = (float(centre[0]), float(centre[1]), np.max(np.hypot(*(vertices - centre).T)))
         # a disc holding the polygon: a little wider than the farthest vertex (rounding)
-        rho = float(np.max(np.hypot(*(vertices - centre).T))) * (1.0 + 1e-12) + 1e-12
+        rho = float(disc[2]) * (1.0 + 1e-12) + 1e-12
         s = (0.0, 0.0) if sweep is None else (float(sweep[0]), float(sweep[1]))
-        self.verts.append(np.column_stack([vertices, normals, offsets]))
-        self.polys += [float(self._count), float(m), role, *s, *row, *centre.tolist(), rho]
+        self.verts.append(np.column_stack([vertices, normals, offsets]) if edges is None else edges)
+        self.polys += [float(self._count), float(m), role, *s, *row, float(disc[0]),
+                       float(disc[1]), rho]  # fmt: skip
         self._count += m
 
     def ellipse(self, center: Array, E: Array, keep_in: bool, i: int, bar: Barrier) -> None:
@@ -168,12 +175,26 @@ def _(barrier: TimedBarrier, parts: PlanarParts, i: int) -> None:
 
 @_add_barrier.register(ConvexPolygon)
 def _(barrier: ConvexPolygon, parts: PlanarParts, i: int) -> None:
-    parts.polygon(barrier.vertices, barrier.normals, barrier.offsets, KEEP_OUT)
+    parts.polygon(
+        barrier.vertices,
+        barrier.normals,
+        barrier.offsets,
+        KEEP_OUT,
+        disc=barrier.disc,
+        edges=barrier.edges,
+    )
 
 
 @_add_barrier.register(KeepInPolygon)
 def _(barrier: KeepInPolygon, parts: PlanarParts, i: int) -> None:
-    parts.polygon(barrier.vertices, barrier.normals, barrier.offsets, KEEP_IN)
+    parts.polygon(
+        barrier.vertices,
+        barrier.normals,
+        barrier.offsets,
+        KEEP_IN,
+        disc=barrier.disc,
+        edges=barrier.edges,
+    )
 
 
 @_add_barrier.register(KeepInEllipse)
