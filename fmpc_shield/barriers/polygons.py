@@ -119,10 +119,13 @@ def _complete(barrier: Barrier, V: Array) -> None:
     mean = V.mean(axis=0)
     disc = np.array([mean[0], mean[1], np.max(np.hypot(*(V - mean).T))])
     table = np.column_stack([V, normals, offsets])
+    centroid = _centroid(V)
     fields = ("vertices", V), ("normals", normals), ("offsets", offsets), ("disc", disc)
-    for name, arr in (*fields, ("edges", table)):
+    for name, arr in (*fields, ("edges", table), ("centroid", centroid)):
         arr.setflags(write=False)  # shared by translated copies and the compiled rows
         object.__setattr__(barrier, name, arr)
+    radius = float(np.max(np.hypot(*(V - centroid).T)))
+    object.__setattr__(barrier, "radius", radius)
 
 
 def _box_vertices(center: ArrayLike, size: ArrayLike, angle: float, owner: str) -> Array:
@@ -148,6 +151,8 @@ class ConvexPolygon(Barrier):
             (a disc holding the polygon, up to rounding: the compiled kernels' quick bound).
         edges: ``(m, 5)``: per vertex ``[x, y, n_x, n_y, c]``, the vertex and the half-plane of
             the edge leaving it (the rows the compiled kernels read).
+        centroid, radius: ``center`` and ``bounding_radius``, computed once (every read of a
+            scene's polygons asks for them).
     """
 
     vertices: Array
@@ -155,6 +160,8 @@ class ConvexPolygon(Barrier):
     offsets: Array = field(init=False, repr=False)
     disc: Array = field(init=False, repr=False)
     edges: Array = field(init=False, repr=False)
+    centroid: Array = field(init=False, repr=False)
+    radius: float = field(init=False, repr=False)
     min_flat_dim = 2
 
     def __post_init__(self) -> None:
@@ -176,12 +183,12 @@ class ConvexPolygon(Barrier):
     @property
     def center(self) -> Array:
         """The centroid of its area (m), ``(2,)``: the point a ``MovingBarrier`` moves."""
-        return _centroid(self.vertices)
+        return self.centroid
 
     @property
     def bounding_radius(self) -> float:
         """Radius (m) of the smallest circle about ``center`` that contains it."""
-        return float(np.max(np.hypot(*(self.vertices - self.center).T)))
+        return self.radius
 
     def translated(self, offset: ArrayLike) -> ConvexPolygon:
         """The same polygon moved by ``offset`` (m)."""
@@ -259,7 +266,7 @@ class KeepInPolygon(Barrier):
         vertices: as for ``ConvexPolygon``.
         normals, offsets: its unit outward half-planes; its safe-set rows are exactly these
             (``facets``), no hull needed.
-        disc, edges: as for ``ConvexPolygon``.
+        disc, edges, centroid, radius: as for ``ConvexPolygon``.
     """
 
     vertices: Array
@@ -267,6 +274,8 @@ class KeepInPolygon(Barrier):
     offsets: Array = field(init=False, repr=False)
     disc: Array = field(init=False, repr=False)
     edges: Array = field(init=False, repr=False)
+    centroid: Array = field(init=False, repr=False)
+    radius: float = field(init=False, repr=False)
     keep_in = True
     min_flat_dim = 2
 
@@ -280,7 +289,7 @@ class KeepInPolygon(Barrier):
 
     @property
     def center(self) -> Array:
-        return _centroid(self.vertices)
+        return self.centroid
 
     def _depths(self, z: ArrayLike) -> Array:
         p = np.asarray(z, float)[..., :2]
