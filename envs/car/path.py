@@ -199,22 +199,23 @@ def _add_barrier(barrier: Barrier, parts: _Parts) -> None:
     """File ``barrier`` under the part of the check that handles it."""
 
 
-@_add_barrier.register(Circle)
-def _(barrier: Circle, parts: _Parts) -> None:
+def _keep_out(parts: _Parts, barrier: Barrier, reach: float, circle: bool, polygon: bool) -> None:
+    """File a keep-out with the disc about its centre, of radius ``reach``, that holds it."""
     parts.keep_out.append(barrier)
     parts.centres.append(barrier.center)
-    parts.reach.append(barrier.radius)
-    parts.is_circle.append(True)
-    parts.is_polygon.append(False)
+    parts.reach.append(reach)
+    parts.is_circle.append(circle)
+    parts.is_polygon.append(polygon)
+
+
+@_add_barrier.register(Circle)
+def _(barrier: Circle, parts: _Parts) -> None:
+    _keep_out(parts, barrier, barrier.radius, True, False)
 
 
 @_add_barrier.register(QuadraticKeepOut)
 def _(barrier: QuadraticKeepOut, parts: _Parts) -> None:
-    parts.keep_out.append(barrier)
-    parts.centres.append(barrier.center)
-    parts.reach.append(barrier.bounding_radius)
-    parts.is_circle.append(False)
-    parts.is_polygon.append(False)
+    _keep_out(parts, barrier, barrier.bounding_radius, False, False)
 
 
 @_add_barrier.register(KeepInEllipse)
@@ -224,11 +225,7 @@ def _(barrier: KeepInEllipse, parts: _Parts) -> None:
 
 @_add_barrier.register(ConvexPolygon)
 def _(barrier: ConvexPolygon, parts: _Parts) -> None:
-    parts.keep_out.append(barrier)
-    parts.centres.append(barrier.center)
-    parts.reach.append(barrier.bounding_radius)
-    parts.is_circle.append(False)
-    parts.is_polygon.append(True)
+    _keep_out(parts, barrier, barrier.bounding_radius, False, True)
 
 
 @_add_barrier.register(KeepInPolygon)
