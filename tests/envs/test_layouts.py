@@ -430,12 +430,23 @@ def test_a_given_scene_still_overrides_the_layout():
     assert len(env.scene.static) == len(load_layout("car_park").static)
 
 
-def test_the_shielded_car_reaches_the_car_park_goal_with_the_nominal_policy():
-    env = gym.make(SHIELDED_ENV_ID, config={"scene_file": "car_park"})
+@pytest.mark.parametrize(
+    ("env_id", "layout", "steps"),
+    [
+        (SHIELDED_ENV_ID, "car_park", 500),
+        # 148 m across the block at the nominal's 2 m/s cruise: longer than the random scenes'
+        # 500 steps, so the episode is given 2,400 (120 s)
+        (QUADROTOR_SHIELDED_ENV_ID, "urban_block", 2400),
+    ],
+)
+def test_the_shield_reaches_each_shipped_layouts_goal_with_the_nominal_policy(
+    env_id, layout, steps
+):
+    env = gym.make(env_id, config={"scene_file": layout}, max_episode_steps=steps)
     env.reset(seed=0)
     plant = env.unwrapped
     costs, info = 0.0, {}
-    for _ in range(500):
+    for _ in range(steps):
         _, _, terminated, truncated, info = env.step(goal_seeking_action(plant.model, plant))
         costs += info["cost"]
         if terminated or truncated:
@@ -444,38 +455,19 @@ def test_the_shielded_car_reaches_the_car_park_goal_with_the_nominal_policy():
     assert costs == 0.0 and info["uncertified_steps"] == 0
 
 
-@pytest.mark.parametrize("env_id", [ENV_ID, SHIELDED_ENV_ID])
-def test_the_car_park_ids_pass_the_checkers(env_id):
+@pytest.mark.parametrize(
+    ("env_id", "layout"),
+    [
+        (ENV_ID, "car_park"),
+        (SHIELDED_ENV_ID, "car_park"),
+        (QUADROTOR_ENV_ID, "urban_block"),
+        (QUADROTOR_SHIELDED_ENV_ID, "urban_block"),
+    ],
+)
+def test_the_shipped_layouts_ids_pass_the_checkers(env_id, layout):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        check_env(gym.make(env_id, config={"scene_file": "car_park"}), skip_render_check=True)
-        sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
-        sb3.check_env(gym.make(env_id, config={"scene_file": "car_park"}), warn=False)
-
-
-def test_the_shielded_quadrotor_reaches_the_urban_block_goal_with_the_nominal_policy():
-    # 148 m across the block at the nominal's 2 m/s cruise: longer than the random scenes'
-    # 500 steps, so the episode is given 2,400 (120 s)
-    env = gym.make(
-        QUADROTOR_SHIELDED_ENV_ID, config={"scene_file": "urban_block"}, max_episode_steps=2400
-    )
-    env.reset(seed=0)
-    plant = env.unwrapped
-    costs, info = 0.0, {}
-    for _ in range(2400):
-        _, _, terminated, truncated, info = env.step(goal_seeking_action(plant.model, plant))
-        costs += info["cost"]
-        if terminated or truncated:
-            break
-    assert info["is_success"]
-    assert costs == 0.0 and info["uncertified_steps"] == 0
-
-
-@pytest.mark.parametrize("env_id", [QUADROTOR_ENV_ID, QUADROTOR_SHIELDED_ENV_ID])
-def test_the_urban_block_ids_pass_the_checkers(env_id):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        config = {"scene_file": "urban_block"}
+        config = {"scene_file": layout}
         check_env(gym.make(env_id, config=config), skip_render_check=True)
         sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
         sb3.check_env(gym.make(env_id, config=config), warn=False)
