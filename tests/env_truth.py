@@ -6,12 +6,19 @@ Nothing here calls the code it checks except where a docstring says so.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from oracles import ellipse_boundary
 from scipy.optimize import minimize_scalar
 
 from fmpc_shield.barriers import Capsule, Circle, Ellipse, rotation
 from fmpc_shield.envs import distance_to_ellipse
+from fmpc_shield.models.ackermann import Ackermann
+from fmpc_shield.models.quadrotor import Quadrotor
+
+CAR = Ackermann()
+QUADROTOR = Quadrotor()
 
 
 def outline(barrier, n=400):
@@ -140,3 +147,36 @@ class CertifiesEverything:
 
     def step_deviation(self, dt):
         return 0.0
+
+
+def car_dense_path(x, u, dt, n=10_000):
+    """``(times, positions)`` of the default car holding ``u`` from ``x``: ``n`` exact steps of
+    ``dt / n`` (``Ackermann.step``, whose one step is the exact arc), and the start."""
+    return _car_dense(np.asarray(x, float).tobytes(), np.asarray(u, float).tobytes(), dt, n)
+
+
+@functools.lru_cache(maxsize=8)
+def _car_dense(x_bytes, u_bytes, dt, n):
+    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
+    points = [x[:2].copy()]
+    for _ in range(n):
+        x = CAR.step(x, u, dt / n)
+        points.append(x[:2].copy())
+    return np.linspace(0.0, dt, n + 1), np.array(points)
+
+
+def quadrotor_dense_path(x, u, dt, n=1000):
+    """``(times, states)`` of the default quadrotor holding the flat input of ``u`` at ``x``
+    (its jerk, ``flat_input``) over ``dt``, in ``n`` steps of ``dt / n``, and the start."""
+    return _quadrotor_dense(np.asarray(x, float).tobytes(), np.asarray(u, float).tobytes(), dt, n)
+
+
+@functools.lru_cache(maxsize=8)
+def _quadrotor_dense(x_bytes, u_bytes, dt, n):
+    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
+    j = QUADROTOR.flat_input(x, u)
+    states = [x]
+    for _ in range(n):
+        x = QUADROTOR.step(x, QUADROTOR.physical_input(QUADROTOR.to_flat(x), j), dt / n)
+        states.append(x)
+    return np.linspace(0.0, dt, n + 1), np.array(states)

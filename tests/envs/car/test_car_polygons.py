@@ -13,10 +13,9 @@ guard take them.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
+from env_truth import car_dense_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -85,21 +84,6 @@ def signed_distance(V, p):
     """The keep-out polygon's signed distance: positive outside, minus the depth inside."""
     d = boundary_distance(V, p)
     return np.where(inside(V, p), -d, d)
-
-
-def dense_path(x, u, dt):
-    """Positions after each of ``N_DENSE`` exact steps of ``dt / N_DENSE`` (and the start)."""
-    return _dense(x.tobytes(), u.tobytes(), dt)
-
-
-@functools.lru_cache(maxsize=8)
-def _dense(x_bytes, u_bytes, dt):
-    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
-    points = [x[:2].copy()]
-    for _ in range(N_DENSE):
-        x = MODEL.step(x, u, dt / N_DENSE)
-        points.append(x[:2].copy())
-    return np.array(points)
 
 
 def random_step(rng, near):
@@ -192,7 +176,7 @@ def test_arc_clearance_of_a_polygon_is_exact_against_the_dense_path(seed):
     V = random_polygon(rng)
     x, u, dt = random_step(rng, np.zeros(2))
     arc = StepArc.of(MODEL, x, u, dt)
-    p = dense_path(x, u, dt)
+    _, p = car_dense_path(x, u, dt, N_DENSE)
     spacing = float(np.max(np.hypot(*np.diff(p, axis=0).T)))
     dense = signed_distance(V, p)
     got = arc_polygon_clearance(arc.row, *_rows(ConvexPolygon(V)))
@@ -217,7 +201,7 @@ def test_path_check_flags_exactly_the_steps_that_enter_a_static_polygon(seed):
     V = random_polygon(rng, scale=2.0)
     arena = KeepInPolygon.box((0.0, 0.0), (400.0, 400.0))
     x, u, dt = random_step(rng, np.zeros(2))
-    p = dense_path(x, u, dt)
+    _, p = car_dense_path(x, u, dt, N_DENSE)
     spacing = float(np.max(np.hypot(*np.diff(p, axis=0).T)))
     worst = float(signed_distance(V, p).min())
     flagged = PathBarriers((arena, ConvexPolygon(V)), ()).violated(StepArc.of(MODEL, x, u, dt), 0.0)
@@ -247,7 +231,7 @@ def test_path_check_of_a_moving_polygon_against_the_dense_relative_path():
         x = np.array([rng.uniform(22.0, 28.0), rng.uniform(-4.0, 4.0), rng.normal(0.0, 0.3), 8.0])
         u = np.array([8.0, rng.uniform(-0.1, 0.1)])
         t0, dt = float(rng.uniform(0.0, 12.0)), 1.0
-        p = dense_path(x, u, dt)
+        _, p = car_dense_path(x, u, dt, N_DENSE)
         times = t0 + np.linspace(0.0, dt, N_DENSE + 1)
         shift = mover.center_at(times[:, None]) - mover.start
         worst = float(signed_distance(box.vertices, p - shift).min())

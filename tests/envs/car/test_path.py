@@ -10,10 +10,9 @@ barrier, flag only paths that enter one, and judge static discs exactly.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
+from env_truth import car_dense_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -36,21 +35,6 @@ N_DENSE = 10_000
 FAST = settings(max_examples=25, deadline=None)
 
 
-def dense_path(x, u, dt):
-    """``(times, positions)`` of ``N_DENSE`` exact steps of ``dt / N_DENSE``."""
-    return _dense(x.tobytes(), u.tobytes(), dt)
-
-
-@functools.lru_cache(maxsize=4)
-def _dense(x_bytes, u_bytes, dt):
-    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
-    points = [x[:2].copy()]
-    for _ in range(N_DENSE):
-        x = MODEL.step(x, u, dt / N_DENSE)
-        points.append(x[:2].copy())
-    return np.linspace(0.0, dt, N_DENSE + 1), np.array(points)
-
-
 def signed_distance(barrier, p):
     """Signed distance (m) from points ``p (n, 2)`` to the boundary, positive on the safe side."""
     if isinstance(barrier, Circle):
@@ -62,7 +46,7 @@ def signed_distance(barrier, p):
 def truth(x, u, dt, t0, static=(), moving=()):
     """Least signed distance over the dense path, and the dense spacing (m) of that path
     relative to each barrier (the car's, plus the barrier's own motion)."""
-    times, p = dense_path(x, u, dt)
+    times, p = car_dense_path(x, u, dt, N_DENSE)
     worst, spacing = np.inf, np.max(np.linalg.norm(np.diff(p, axis=0), axis=1))
     for b in static:
         worst = min(worst, float(signed_distance(b, p).min()))
@@ -94,7 +78,7 @@ periods = st.floats(0.01, 0.6)
 
 def _point_at(x, u, dt, fraction):
     """The dense path's point at ``fraction`` of the step, and its time."""
-    times, p = dense_path(x, u, dt)
+    times, p = car_dense_path(x, u, dt, N_DENSE)
     k = round(fraction * N_DENSE)
     return p[k], times[k]
 
@@ -106,7 +90,7 @@ def _point_at(x, u, dt, fraction):
 @given(x=states, u=inputs, dt=periods)
 def test_the_arc_is_the_path_the_car_drives(x, u, dt):
     arc = StepArc.of(MODEL, x, u, dt)
-    times, p = dense_path(x, u, dt)
+    times, p = car_dense_path(x, u, dt, N_DENSE)
     k = np.arange(0, N_DENSE + 1, 500)
     np.testing.assert_allclose(arc.points(arc.arc_length(times[k])), p[k], rtol=0, atol=1e-9)
     assert arc.length == pytest.approx(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))

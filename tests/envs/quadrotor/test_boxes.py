@@ -11,7 +11,6 @@ the layout file's numbers read by hand.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import itertools
 import json
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from env_truth import quadrotor_dense_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear
@@ -95,26 +95,11 @@ def box_box_distance(a: Box, b: Box) -> float:
     return float(np.linalg.norm(A @ sol.x - (b.center - a.center)))
 
 
-@functools.lru_cache(maxsize=8)
-def _dense(x_bytes: bytes, u_bytes: bytes, dt: float):
-    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
-    j = MODEL.flat_input(x, u)
-    states = [x]
-    for _ in range(N_DENSE):
-        x = MODEL.step(x, MODEL.physical_input(MODEL.to_flat(x), j), dt / N_DENSE)
-        states.append(x)
-    return np.linspace(0.0, dt, N_DENSE + 1), np.array(states)
-
-
-def dense_path(x, u, dt):
-    return _dense(np.asarray(x, float).tobytes(), np.asarray(u, float).tobytes(), dt)
-
-
 def check_against_truth(x, u, dt, t0, static=(), moving=()):
     """The path check's verdict against the dense path (the rules of ``path.py``)."""
     path = FlightPath.of(MODEL, x, u, dt)
     flagged = QuadrotorPathBarriers(static, moving).violated(path, t0)
-    times, states = dense_path(x, u, dt)
+    times, states = quadrotor_dense_path(x, u, dt, N_DENSE)
     p = states[:, :3]
     worst = min((float(point_box_distance(b, p).min()) for b in static), default=np.inf)
     spacing = float(np.max(np.linalg.norm(np.diff(p, axis=0), axis=1)))
@@ -165,7 +150,7 @@ features = st.tuples(*(st.sampled_from([-1, 0, 1]),) * 3).filter(lambda c: any(c
 @given(x=states, u=inputs, dt=periods, fraction=st.floats(0.0, 1.0), angles=angles,
        size=sides, corner=features, offset=offsets)  # fmt: skip
 def test_boxes_are_flagged_within_the_bound(x, u, dt, fraction, angles, size, corner, offset):
-    _, dense = dense_path(x, u, dt)
+    _, dense = quadrotor_dense_path(x, u, dt, N_DENSE)
     point = dense[round(fraction * N_DENSE), :3]
     box = _box_touching(point, rotation_zyx(*angles), size, corner, offset)
     check_against_truth(x, u, dt, 0.0, static=(box,))
@@ -177,7 +162,7 @@ def test_boxes_are_flagged_within_the_bound(x, u, dt, fraction, angles, size, co
 def test_moving_boxes_by_their_relative_motion(x, u, dt, fraction, offset, t0, yaw):
     """A box shuttling at up to 2 m/s, placed so that at the path point's time its face is
     ``offset`` from it."""
-    times, dense = dense_path(x, u, dt)
+    times, dense = quadrotor_dense_path(x, u, dt, N_DENSE)
     k = round(fraction * N_DENSE)
     point, t = dense[k, :3], times[k]
     R = rotation_zyx(yaw)

@@ -13,10 +13,9 @@ the tube of a clipped step) of one.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
+from env_truth import quadrotor_dense_path
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -36,23 +35,6 @@ from fmpc_shield.models.quadrotor import Quadrotor
 MODEL = Quadrotor()
 N_DENSE = 1000
 FAST = settings(max_examples=25, deadline=None)
-
-
-@functools.lru_cache(maxsize=8)
-def _dense(x_bytes: bytes, u_bytes: bytes, dt: float):
-    x, u = np.frombuffer(x_bytes), np.frombuffer(u_bytes)
-    j = MODEL.flat_input(x, u)
-    states = [x]
-    for _ in range(N_DENSE):
-        z = MODEL.to_flat(x)
-        x = MODEL.step(x, MODEL.physical_input(z, j), dt / N_DENSE)
-        states.append(x)
-    return np.linspace(0.0, dt, N_DENSE + 1), np.array(states)
-
-
-def dense_path(x, u, dt):
-    """``(times, states)`` of the dense simulation."""
-    return _dense(np.asarray(x, float).tobytes(), np.asarray(u, float).tobytes(), dt)
 
 
 def ellipsoid_signed_distance(b, p):
@@ -86,7 +68,7 @@ def signed_distance(b, p):
 def truth(x, u, dt, t0, static=(), moving=()):
     """Least signed distance over the dense path, and the dense spacing (m) of that path
     relative to each barrier (the quadrotor's, plus the barrier's own motion)."""
-    times, states = dense_path(x, u, dt)
+    times, states = quadrotor_dense_path(x, u, dt, N_DENSE)
     p = states[:, :3]
     worst, spacing = np.inf, np.max(np.linalg.norm(np.diff(p, axis=0), axis=1))
     for b in static:
@@ -128,7 +110,7 @@ periods = st.sampled_from([0.02, 0.05, 0.1])
 
 def _point_at(x, u, dt, fraction):
     """The dense path's point at ``fraction`` of the step, and its time."""
-    times, states = dense_path(x, u, dt)
+    times, states = quadrotor_dense_path(x, u, dt, N_DENSE)
     k = round(fraction * N_DENSE)
     return states[k, :3], times[k]
 
@@ -136,7 +118,7 @@ def _point_at(x, u, dt, fraction):
 def _side(x, u, dt, fraction, n, tangent):
     """``n``, or with ``tangent`` its part across the path's velocity at ``fraction`` (a
     surface with this normal there touches the path: the borderline cases)."""
-    _, states = dense_path(x, u, dt)
+    _, states = quadrotor_dense_path(x, u, dt, N_DENSE)
     v = states[round(fraction * N_DENSE), 3:6]
     speed = np.linalg.norm(v)
     if not tangent or speed < 1e-6:
@@ -161,7 +143,7 @@ directions = st.tuples(st.floats(-np.pi, np.pi), st.floats(-1.5, 1.5)).map(lambd
 def test_the_pieces_are_the_path_the_plant_flies(x, u, dt):
     path = FlightPath.of(MODEL, x, u, dt)
     pc = path.pieces
-    times, states = dense_path(x, u, dt)
+    times, states = quadrotor_dense_path(x, u, dt, N_DENSE)
     k = np.clip(np.searchsorted(pc.start, times, side="right") - 1, 0, len(pc.start) - 1)
     s = (times - pc.start[k])[:, None]
     poly = pc.p[k] + s * (pc.v[k] + s * (0.5 * pc.a[k] + s * pc.jerk[k] / 6.0))
