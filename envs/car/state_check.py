@@ -60,6 +60,22 @@ def _table(flat: list[float], width: int) -> Array:
 
 
 @kernel
+def _reaches_least(low: Array, high: Array) -> NDArray[np.bool_]:
+    """``low <= high.min()`` in a loop (a NaN in ``high`` makes every entry False, as numpy's
+    min does; no array expression, whose compile costs about half a second)."""
+    least = math.inf
+    for v in high:
+        if v != v:
+            least = v
+            break
+        least = min(least, v)
+    out = np.empty(low.size, dtype=np.bool_)
+    for j in range(low.size):
+        out[j] = low[j] <= least
+    return out
+
+
+@kernel
 def _polygon_could_be_least(px: float, py: float, rows: Array) -> NDArray[np.bool_]:
     """Which of the convex polygons ``rows (k, 5)`` (``mx, my, r, v0x, v0y``: the disc
     ``(m, r)`` holding the polygon, one vertex ``v_0``) could have the least ``h`` at ``p``: its
@@ -72,7 +88,7 @@ def _polygon_could_be_least(px: float, py: float, rows: Array) -> NDArray[np.boo
         r = rows[j, 2] * (1.0 + 1e-12)
         low[j] = math.hypot(px - rows[j, 0], py - rows[j, 1]) - r - _POLYGON_SLACK
         high[j] = math.hypot(px - rows[j, 3], py - rows[j, 4]) + _POLYGON_SLACK
-    return low <= high.min()
+    return _reaches_least(low, high)
 
 
 @kernel
@@ -90,4 +106,4 @@ def _could_be_least(px: float, py: float, rows: Array) -> NDArray[np.bool_]:
         size = abs(terms[0]) + abs(terms[1]) + abs(terms[2]) + abs(terms[3]) + 1.0
         err = _H_TOLERANCE * rows[j, 6] * size
         low[j], high[j] = h - err, h + err
-    return low <= high.min()
+    return _reaches_least(low, high)

@@ -276,7 +276,16 @@ def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: A
             for i in range(d):
                 e = min(max(centre[m, i], lo[b, i]), hi[b, i]) - centre[m, i]
                 dist2 += e * e
-            a_max, a_min = semi[m].max(), semi[m].min()
+            a_max, a_min, nan = -math.inf, math.inf, False  # semi[m].max(), .min() in a loop
+            for i in range(semi.shape[1]):
+                v = semi[m, i]
+                nan = nan or v != v
+                if v > a_max:
+                    a_max = v
+                if v < a_min:
+                    a_min = v
+            if nan:
+                a_max = a_min = math.nan
             bound = math.sqrt(dist2) - a_max  # the circumscribed ball
             for q in range(d):  # the slabs along the principal axes
                 for sign in (-1.0, 1.0):

@@ -61,7 +61,8 @@ def _rollout(x0: Array, U: Array, dt: float, a_s: float, b_s: float) -> Array:
     """``Ackermann.step`` held ``dt`` for each row of ``U``, from ``x0``: ``(k + 1, 4)``."""
     k = U.shape[0]
     X = np.empty((k + 1, 4))
-    X[0] = x0
+    for i in range(4):  # element loops: a row assignment compiles numba's broadcasting
+        X[0, i] = x0[i]
     decay = math.exp(a_s * dt)
     expm = math.expm1(a_s * dt) / a_s
     for i in range(k):
@@ -135,8 +136,16 @@ def _options(
                     qx, qy = arc_point(px, py, th, kh, L)
                     v = pose_ring(qx, qy, th + kh * L, kt, margin, *scene, v)
                 out[i, 2 + 4 * h + c] = v
-        if first and out[i].max() >= 0.0:
-            return out, i + 1
+        if first:  # stop at a certified option: out[i].max() >= 0 (a NaN max is not)
+            certified = False
+            for o in range(out.shape[1]):
+                v = out[i, o]
+                if v != v:
+                    certified = False
+                    break
+                certified = certified or v >= 0.0
+            if certified:
+                return out, i + 1
     return out, M
 
 

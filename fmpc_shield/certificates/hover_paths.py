@@ -104,9 +104,17 @@ def _rollout(
     """``Quadrotor.step`` (its kernel ``fly``) held ``dt`` for each row of ``U``: ``(k + 1, 9)``."""
     k = U.shape[0]
     X = np.empty((k + 1, 9))
-    X[0] = x0
+    xi, ui = np.empty((1, 9)), np.empty((1, 3))  # element loops: no row assignment to compile
+    for a in range(9):
+        X[0, a] = x0[a]
     for i in range(k):
-        X[i + 1] = fly(X[i : i + 1].copy(), U[i : i + 1].copy(), dt, n_sub, g, w_max, tau_max)[0]
+        for a in range(9):
+            xi[0, a] = X[i, a]
+        for a in range(3):
+            ui[0, a] = U[i, a]
+        nxt = fly(xi, ui, dt, n_sub, g, w_max, tau_max)
+        for a in range(9):
+            X[i + 1, a] = nxt[0, a]
     return X
 
 
@@ -131,8 +139,12 @@ def _boxes(
     ok = np.zeros(k, dtype=np.bool_)
     if k == 0:
         return lo, hi, ok
-    Z = to_flat_batch(np.ascontiguousarray(X[:k]), g)
-    J = psi_batch(np.ascontiguousarray(X[:k]), U)
+    Xk = np.empty((k, X.shape[1]))  # the held steps' starts, copied by element loops
+    for i in range(k):
+        for a in range(X.shape[1]):
+            Xk[i, a] = X[i, a]
+    Z = to_flat_batch(Xk, g)
+    J = psi_batch(Xk, U)
     for i in range(k):
         z, j = Z[i], J[i]
         jj = j[0] * j[0] + j[1] * j[1] + j[2] * j[2]

@@ -103,10 +103,12 @@ def fly(x: Array, u: Array, dt: float, n_sub: int, g: float, w_max: float, tau_m
         maybe = not math.sqrt(jj) <= min(c_low * w_max, tau_max)
         clipped = False
         for _ in range(n_sub if maybe else 0):
-            saved[:] = z
+            for i in range(z.size):  # element loops: no slice assignment to compile
+                saved[i] = z[i]
             cut, switched = _rk4(z, j, h, g, w_max, tau_max, k, stage)
             if switched:
-                z[:] = saved
+                for i in range(z.size):
+                    z[i] = saved[i]
                 for _ in range(_REFINE):
                     cut = _rk4(z, j, h / _REFINE, g, w_max, tau_max, k, stage)[0] or cut
             clipped = clipped or cut
@@ -116,5 +118,6 @@ def fly(x: Array, u: Array, dt: float, n_sub: int, g: float, w_max: float, tau_m
                 z[i] = p + dt * (v + dt * (0.5 * a + dt * j[i] / 6.0))
                 z[3 + i] = v + dt * (a + 0.5 * dt * j[i])
                 z[6 + i] = a + dt * j[i]
-        zs[b] = z
+        for i in range(9):
+            zs[b, i] = z[i]
     return from_flat_batch(zs, g)

@@ -60,7 +60,8 @@ def to_flat_batch(x: Array, g: float) -> Array:
     out = np.empty_like(x)
     for b in range(x.shape[0]):
         _, _, _, _, _, b30, b31, b32 = angle_frame(x[b, 6], x[b, 7])
-        out[b, 0:6] = x[b, 0:6]
+        for i in range(6):  # element loops: a slice assignment compiles numba's broadcasting
+            out[b, i] = x[b, i]
         out[b, 6], out[b, 7], out[b, 8] = x[b, 8] * b30, x[b, 8] * b31, x[b, 8] * b32 - g
     return out
 
@@ -70,7 +71,8 @@ def from_flat_batch(z: Array, g: float) -> Array:
     out = np.empty_like(z)
     for b in range(z.shape[0]):
         w0, w1, w2 = z[b, 6], z[b, 7], z[b, 8] + g
-        out[b, 0:6] = z[b, 0:6]
+        for i in range(6):
+            out[b, i] = z[b, i]
         out[b, 6] = math.atan2(-w1, w2)
         out[b, 7] = math.atan2(w0, math.sqrt(w1 * w1 + w2 * w2))
         out[b, 8] = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)

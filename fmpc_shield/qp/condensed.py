@@ -146,10 +146,12 @@ def _write(
                         am += A[i, a] * M_stack[a, q * m + c]
                     acc += am * T[c, j]
                 rev[N - 1 - q, j] = acc
-        flat = rev.ravel()
         for k in range(starts[i], N):
-            # sum_{p<=k} a_i^T M_{k-p} T w_p: the Toeplitz band, zero where p > k
-            rows[row, : (k + 1) * m] = flat[(N - 1 - k) * m :]
+            # sum_{p<=k} a_i^T M_{k-p} T w_p: the Toeplitz band, zero where p > k (element
+            # loops: a slice assignment compiles numba's broadcasting and its error messages)
+            for p in range(k + 1):
+                for j in range(m):
+                    rows[row, p * m + j] = rev[N - 1 - k + p, j]
             rows[row, Nm] = 1.0
             aez = 0.0
             for a in range(n):
@@ -205,7 +207,8 @@ def _plan(x: Array, T: Array, z0: Array, Fd: Array, Gd: Array) -> tuple[Array, A
     N = (x.size - 1) // m
     v = np.zeros((N, m))
     z = np.zeros((N + 1, n))
-    z[0] = z0
+    for i in range(n):  # element loops: a row assignment compiles numba's broadcasting
+        z[0, i] = z0[i]
     for k in range(N):
         for i in range(m):
             for j in range(m):

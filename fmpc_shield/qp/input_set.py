@@ -116,22 +116,32 @@ def _inverse(M: Array) -> tuple[Array, float]:
 
 
 @kernel
+def _row_dot(A: Array, i: int, B: Array, j: int) -> float:
+    """``A[i] . B[j]``, summed in index order (as numba's ``(A[i] * B[j]).sum()``)."""
+    acc = 0.0
+    for t in range(A.shape[1]):
+        acc += A[i, t] * B[j, t]
+    return acc
+
+
+@kernel
 def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     """``Parallelepiped.from_polytope``'s test and its ``(M, T, lo, hi, vertices,
-    orthonormal)``, or None."""
+    orthonormal)``, or None. Element loops throughout: a row slice's assignment or product
+    would compile numba's broadcasting and its error messages (about 2 s of a cold start)."""
     p, m = H.shape
     if p != 2 * m or m < 1:
         return None
     norms = np.empty(p)
     for i in range(p):
-        norms[i] = math.sqrt((H[i] * H[i]).sum())
+        norms[i] = math.sqrt(_row_dot(H, i, H, i))
         if not norms[i] > 0.0:
             return None
     partner = np.empty(p, dtype=np.int64)
     for i in range(p):
         best, j_best = math.inf, -1
         for j in range(p):
-            cos = (H[i] * H[j]).sum() / (norms[i] * norms[j])
+            cos = _row_dot(H, i, H, j) / (norms[i] * norms[j])
             if cos < best:
                 best, j_best = cos, j
         if j_best == i or best > -1.0 + tol:
@@ -155,7 +165,8 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     scale = 1.0
     for k in range(m):
         i, j = reps[k], partner[reps[k]]
-        M[k] = H[i]
+        for t in range(m):
+            M[k, t] = H[i, t]
         hi[k] = g[i]
         lo[k] = -g[j] * norms[i] / norms[j]
         if lo[k] > hi[k]:
@@ -168,10 +179,12 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     orthonormal = True
     for i in range(m):
         for j in range(m):
-            mm = (M[i] * M[j]).sum()
+            mm = _row_dot(M, i, M, j)
             orthonormal = orthonormal and abs(mm - (1.0 if i == j else 0.0)) <= 1e-12
     if orthonormal:
-        T = np.ascontiguousarray(M.T)
+        for i in range(m):
+            for j in range(m):
+                T[i, j] = M[j, i]  # M^-1 = M^T
     return M, T, lo, hi, _corners(T, lo, hi), orthonormal
 
 

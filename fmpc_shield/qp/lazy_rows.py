@@ -46,11 +46,10 @@ GUESS_TOL = 1e-2
 
 
 @kernel
-def _band(a: Array, P: Array, T: Array) -> Array:
-    """``a^T P_q T`` for ``q = 0..N-1`` (``P (N, n, m)``), lag ``q`` at block ``N - 1 - q``:
-    the row of step ``k`` is the slice from block ``N - 1 - k`` on."""
+def _band(a: Array, P: Array, T: Array, rev: Array) -> None:
+    """``rev = a^T P_q T`` for ``q = 0..N-1`` (``P (N, n, m)``), lag ``q`` at block
+    ``N - 1 - q``: the row of step ``k`` is the slice from block ``N - 1 - k`` on."""
     N, n, m = P.shape
-    rev = np.empty(N * m)
     for q in range(N):
         for c in range(m):
             acc = 0.0
@@ -60,7 +59,6 @@ def _band(a: Array, P: Array, T: Array) -> Array:
                     ap += a[j] * P[q, j, e]
                 acc += ap * T[e, c]
             rev[(N - 1 - q) * m + c] = acc
-    return rev
 
 
 @kernel
@@ -86,10 +84,11 @@ def _take(
             if not ((every or marked[k, j]) and imposed[k, j] and not current[k, j]):
                 continue
             if not done[j]:
-                bands[j] = _band(A[j], P, T)
+                _band(A[j], P, T, bands[j])
                 done[j] = True
             current[k, j] = True
-            rows[r, : (k + 1) * m] = bands[j, (N - 1 - k) * m :]
+            for t in range((k + 1) * m):  # element loops: no slice assignment to compile
+                rows[r, t] = bands[j, (N - 1 - k) * m + t]
             rows[r, N * m] = xi
             upper[r] = rhs[k, j]
             r += 1

@@ -198,12 +198,28 @@ def _worst_case(
 @kernel
 def _order_rows(first: NDArray[np.int64], horizon: int, levels: int) -> tuple:
     """The rows that can bind (``first < N``), each from its first binding step rounded down
-    to one of ``levels`` levels, ordered by that start (stable): ``(rows, starts)``."""
+    to one of ``levels`` levels, ordered by that start (stable): ``(rows, starts)``.
+
+    A counting sort on the starts (``0 <= start < N``): a stable sort's order is unique, so
+    it is the order of a stable ``argsort``, without compiling numba's mergesort."""
     level = -(-horizon // levels)
-    keep = np.flatnonzero(first < horizon)
-    start = (first[keep] // level) * level
-    order = np.argsort(start, kind="mergesort")
-    return keep[order], start[order]
+    slot = np.zeros(horizon + 1, dtype=np.int64)  # slot[s]: where start s's rows begin
+    n = 0
+    for i in range(first.size):
+        if first[i] < horizon:
+            slot[(first[i] // level) * level + 1] += 1
+            n += 1
+    for s in range(horizon):
+        slot[s + 1] += slot[s]
+    rows = np.empty(n, dtype=np.int64)
+    starts = np.empty(n, dtype=np.int64)
+    for i in range(first.size):
+        if first[i] < horizon:
+            s = (first[i] // level) * level
+            rows[slot[s]] = i
+            starts[slot[s]] = s
+            slot[s] += 1
+    return rows, starts
 
 
 @dataclass(frozen=True, eq=False)

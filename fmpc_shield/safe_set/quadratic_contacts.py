@@ -169,6 +169,15 @@ def _rmatvec(M: Array, x: Array, out: Array) -> None:
 
 
 @kernel
+def _norm(x: Array) -> float:
+    """``|x|``, the squares summed in index order (as numba's ``(x * x).sum()``)."""
+    acc = 0.0
+    for i in range(x.size):
+        acc += x[i] * x[i]
+    return math.sqrt(acc)
+
+
+@kernel
 def _congruence(Li: Array, E: Array, tmp: Array, out: Array) -> None:
     """``out = Li E Li^T``, symmetrised (``tmp``: scratch of the same shape)."""
     n = Li.shape[0]
@@ -265,7 +274,9 @@ def quadratic_contacts(
         _jacobi_eigh(Mj, U[j], sig[j])
         _rmatvec(L, e[j], le)  # L^T e, then g = U^T L^T e
         _rmatvec(U[j], le, g[j])
-    sq0 = np.sqrt(q0)
+    sq0 = np.empty(k)
+    for j in range(k):
+        sq0[j] = math.sqrt(q0[j])
     w = np.empty((k, dp))
     lo = np.empty(k)
     hi = np.empty(k)
@@ -318,7 +329,9 @@ def quadratic_contacts(
             qq[j] = acc
 
     z_star = np.empty((k, n))
-    lam = mu / scale
+    lam = np.empty(k)
+    for j in range(k):
+        lam[j] = mu[j] / scale[j]
     A = np.zeros((k, n))
     b = np.empty(k)
     fallback = np.zeros(k, dtype=np.bool_)
@@ -335,7 +348,7 @@ def quadratic_contacts(
         for i in range(dp):
             dpos[i] -= e[j, i]  # p* - d_p
         _matvec(S, dpos, a)  # half the position part of 2 Q (z* - d)
-        norm = math.sqrt((a * a).sum())
+        norm = _norm(a)
         ok = abs(qq[j] - 1.0) <= 1e3 * QUAD_TOL and norm > 0.0
         inv = 1.0 / norm if ok else 1.0
         b_j, a_d = 0.0, 0.0
@@ -348,7 +361,8 @@ def quadratic_contacts(
             for i in range(dp):
                 z_star[j, i] = dpos[i] + d[i]
                 A[j, i] = a[i] * inv
-            z_star[j, dp:] = d[dp:]
+            for i in range(dp, n):
+                z_star[j, i] = d[i]
             if coupled:
                 _matvec(K, dpos, kd)
                 for i in range(n - dp):
@@ -357,7 +371,7 @@ def quadratic_contacts(
             continue
         # the barrier's tangent at p_b = c + e / sqrt(q0) (module docstring)
         _matvec(E[j], e[j], a)  # the outward normal E e
-        norm = math.sqrt((a * a).sum())
+        norm = _norm(a)
         b_j = 0.0
         for i in range(dp):
             p_b = centers[j, i] + e[j, i] / sq0[j]
@@ -365,7 +379,8 @@ def quadratic_contacts(
             b_j += A[j, i] * p_b
             z_star[j, i] = p_b
         b[j] = b_j
-        z_star[j, dp:] = d[dp:]
+        for i in range(dp, n):
+            z_star[j, i] = d[i]
         lam[j] = 0.0 if on_boundary else np.nan
         fallback[j] = not on_boundary
     return z_star, lam, A, b, fallback, -1, 0.0
