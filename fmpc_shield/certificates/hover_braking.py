@@ -38,8 +38,11 @@ certifies the filter's plan as the plant flies it (``fmpc_shield.certificates.co
 ``rollout`` is ``Quadrotor.step`` bit for bit, ``step_clearance`` checks each held step by a box
 that provably holds its continuous path (``fmpc_shield.certificates.hover_paths``: the cubic of
 the step's reference jerk, widened by ``|j| dt^3 / 6`` where the inner loop may clip), against
-what each barrier in time occupies during the step; ``switch_clearance`` is ``clearance`` (braking
-is flown for ever, against the barriers' envelopes, so the start time does not matter);
+what each barrier in time occupies during the step, and refuses a step that ends outside the
+flight envelope (``Quadrotor.in_flight_envelope``: a prefix of held inputs need not stay in the
+acceleration box, and a tilt past ``tilt_max`` is a violation; PPO found one in training);
+``switch_clearance`` is ``clearance`` (braking is flown for ever, against the barriers'
+envelopes, so the start time does not matter);
 ``expand`` has no finite part. ``step_deviation`` keeps its bound: the committed steps need none
 of it, but a gatekeeper checks the margin against it in both modes (1.95 mm at 0.05 s) and a
 one-step gate (a policy wrapping this one) still relies on it.

@@ -59,7 +59,7 @@ from fmpc_shield.certificates.box_clearance import (
 )
 from fmpc_shield.models.quadrotor import Quadrotor
 from fmpc_shield.models.quadrotor_inner_loop import fly
-from fmpc_shield.models.quadrotor_maps import psi_batch, to_flat_batch
+from fmpc_shield.models.quadrotor_maps import in_envelope, psi_batch, to_flat_batch
 
 __all__ = [
     "HoverScene",
@@ -130,10 +130,12 @@ def hold_rollout(model: Quadrotor, x: Array, inputs: Array, dt: float) -> Array:
 
 @kernel
 def _boxes(
-    X: Array, U: Array, h: float, g: float, w_max: float, tau_max: float
-) -> tuple[Array, Array, NDArray[np.bool_]]:
+    X: Array, U: Array, h: float, g: float, w_max: float, tau_max: float, c_lo: float,
+    c_hi: float, cos_tilt_min: float,
+) -> tuple[Array, Array, NDArray[np.bool_]]:  # fmt: skip
     """The box ``(lo, hi)`` of each held step's continuous position path, ``(k, 3)`` each, and
-    whether the step is certifiable (finite, thrust frame defined: ``c(0) > |j| h``)."""
+    whether the step is certifiable (finite, thrust frame defined: ``c(0) > |j| h``, and its
+    end state in the flight envelope, ``in_envelope`` with ``Quadrotor.envelope_bounds``)."""
     k = U.shape[0]
     lo, hi = np.empty((k, 3)), np.empty((k, 3))
     ok = np.zeros(k, dtype=np.bool_)
@@ -165,7 +167,7 @@ def _boxes(
             pad = delta + ROUND_TOL * (1.0 + abs(p) + abs(end))
             lo[i, a], hi[i, a] = low - pad, high + pad
             good = good and math.isfinite(low) and math.isfinite(high)
-        ok[i] = good
+        ok[i] = good and in_envelope(X[i + 1], c_lo, c_hi, cos_tilt_min)
     return lo, hi, ok
 
 
@@ -196,11 +198,13 @@ def step_boxes(
 ) -> tuple[Array, Array, NDArray[np.bool_]]:
     """``(lo, hi, ok)``: the box ``(k, 3)`` holding the continuous position path of each held
     step ``states[i] -> states[i + 1]`` under ``inputs[i]`` (module docstring), and whether the
-    step is certifiable (finite, and its thrust cannot reach 0 within the step)."""
+    step is certifiable (finite, its thrust cannot reach 0 within the step, and it ends in the
+    flight envelope: a held input, unlike the filter's plan, is not kept inside it by the
+    acceleration box, and the env counts a state outside it as a violation)."""
     X = np.ascontiguousarray(states, dtype=float).reshape(-1, 9)
     U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 3)
     return _boxes(X[: len(U) + 1], U, float(dt), model.gravity, model.body_rate_max,
-                  model.thrust_rate_max)  # fmt: skip
+                  model.thrust_rate_max, *model.envelope_bounds)  # fmt: skip
 
 
 def _timed_groups(timed: Sequence[TimedBarrier]) -> tuple[tuple[Array, ...], ...]:

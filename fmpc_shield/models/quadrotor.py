@@ -47,6 +47,7 @@ from fmpc_shield.models.quadrotor_inner_loop import fly
 from fmpc_shield.models.quadrotor_limits import FlightLimits
 from fmpc_shield.models.quadrotor_maps import (
     from_flat_batch,
+    in_envelope,
     psi_batch,
     psi_inv_batch,
     thrust_frame,
@@ -232,12 +233,16 @@ class Quadrotor(FlatSystem):
         axis from vertical, ``acos(cos(alpha) cos(beta))``) at most ``tilt_max``, both up to
         ``ENVELOPE_TOL`` relative, and ``cos(beta) > 0``. Every state the certificate certifies
         is inside, and every state ``step`` returns has ``cos(beta) > 0`` (``from_flat``)."""
+        return bool(in_envelope(np.ascontiguousarray(x, dtype=float), *self.envelope_bounds))
+
+    @property
+    def envelope_bounds(self) -> tuple[float, float, float]:
+        """``(c_lo, c_hi, cos_tilt_min)`` of ``in_flight_envelope``, its tolerance included:
+        ``c_min (1 - ENVELOPE_TOL)``, ``c_max (1 + ENVELOPE_TOL)``, ``cos(tilt_max (1 +
+        ENVELOPE_TOL))`` (what the committed steps' kernel tests too)."""
         c_lo, c_hi = self.thrust_range
-        c, cos_beta = float(x[8]), math.cos(float(x[7]))
-        cos_tilt = math.cos(float(x[6])) * cos_beta
-        thrust_ok = c_lo * (1.0 - ENVELOPE_TOL) <= c <= c_hi * (1.0 + ENVELOPE_TOL)
-        tilt_ok = cos_tilt >= math.cos(self.tilt_max * (1.0 + ENVELOPE_TOL))
-        return thrust_ok and tilt_ok and cos_beta > 0.0
+        return (c_lo * (1.0 - ENVELOPE_TOL), c_hi * (1.0 + ENVELOPE_TOL),
+                math.cos(self.tilt_max * (1.0 + ENVELOPE_TOL)))  # fmt: skip
 
     def state_range_violation(self, x: Array) -> str | None:
         """None inside the flight envelope (``in_flight_envelope``), else why not. The

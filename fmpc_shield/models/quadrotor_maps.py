@@ -23,6 +23,7 @@ from fmpc_shield._jit import kernel
 __all__ = [
     "angle_frame",
     "from_flat_batch",
+    "in_envelope",
     "psi_batch",
     "psi_inv_batch",
     "thrust_frame",
@@ -46,6 +47,15 @@ def thrust_frame(a0: float, a1: float, a2: float, g: float) -> tuple[float, ...]
     b30, b31, b32 = a0 / c, a1 / c, w2 / c
     n = lateral / c
     return c, n, -b30 * b31 / n, -b30 * b32 / n, b32 / n, -b31 / n, b30, b31, b32
+
+
+@kernel
+def in_envelope(x: Array, c_lo: float, c_hi: float, cos_tilt_min: float) -> bool:
+    """The flight envelope's test of a state ``x`` (``Quadrotor.in_flight_envelope``, which
+    passes its bounds with their tolerance): ``c_lo <= c <= c_hi``, ``cos(alpha) cos(beta) >=
+    cos_tilt_min`` and ``cos(beta) > 0``."""
+    cos_beta = math.cos(x[7])
+    return (c_lo <= x[8] <= c_hi) and math.cos(x[6]) * cos_beta >= cos_tilt_min and cos_beta > 0.0
 
 
 @kernel

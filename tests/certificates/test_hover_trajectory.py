@@ -82,7 +82,7 @@ def test_each_steps_box_holds_its_continuous_path(seed):
         x, u = random_state(rng), random_input(rng)
         X = BACKUP.rollout(x, u[None], DT)
         lo, hi, ok = step_boxes(MODEL, X, u[None], DT)
-        assert ok[0]
+        assert ok[0] == envelope_truth(X[1])  # refused only where it leaves the envelope
         path = dense_path(x, u)
         assert np.all(path >= lo[0]) and np.all(path <= hi[0])
         # the cubic of the reference jerk: the path where nothing clips
@@ -222,4 +222,48 @@ def test_the_shielded_quadrotor_flies_committed_trajectories_safely(seed):
             assert all(float(b.h(z)) >= 0.0 for b in scene)
             assert float(moving.at(now + t).h(z)) >= 0.0
         x = out.next_state
+        assert envelope_truth(x)  # the env counts a state outside it as a violation
     assert committed == 80 and planned > 0
+
+
+def envelope_truth(x: np.ndarray) -> bool:
+    """The flight envelope from the flat state: the thrust ``|a + g e3|`` in its range and the
+    thrust vector within ``tilt_max`` of vertical (the model's own test reads the angles)."""
+    w = MODEL.to_flat(x)[6:9] + np.array([0.0, 0.0, G])
+    c_lo, c_hi = MODEL.thrust_range
+    thrust = float(np.linalg.norm(w))
+    slack = 1e-9  # rounding of the flat map
+    return (
+        c_lo - slack <= thrust <= c_hi + slack and w[2] / thrust >= np.cos(MODEL.tilt_max) - slack
+    )
+
+
+def test_a_held_step_that_leaves_the_flight_envelope_is_not_certified():
+    # Replayed from PPO training (run seed 2 of the quadrotor comparison, episode 328): a state
+    # at the edge of the acceleration box and the agent's input; the plant's next state tilts
+    # 45.15 degrees (tilt_max 45), which the env counts as a violation.
+    x = np.array([19.66738, 11.99001, 7.86439, 2.41789, -4.53995, 0.90661, -0.52761, 0.46654,
+                  8.85627])  # fmt: skip
+    u = np.array([-19.45516, -1.39365, 1.07746])
+    nxt = MODEL.step(x, u, DT)
+    assert envelope_truth(x) and not envelope_truth(nxt)
+    states = BACKUP.rollout(x, u[None], DT)
+    assert BACKUP.step_clearance(states, u[None], DT, [], 0.0)[0] == -np.inf
+    assert not step_boxes(MODEL, states, u[None], DT)[2][0]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_every_certified_held_step_ends_in_the_flight_envelope(seed):
+    rng = np.random.default_rng(seed)
+    scene = [Sphere(np.array([40.0, 40.0, 40.0]), 1.0)]  # far: only the envelope can refuse
+    refused = 0
+    for _ in range(60):
+        x, U = random_state(rng), np.array([random_input(rng) for _ in range(6)])
+        states = BACKUP.rollout(x, U, DT)
+        clr = BACKUP.step_clearance(states, U, DT, scene, 0.0)
+        for i in range(len(U)):
+            if clr[i] >= 0.0:
+                assert envelope_truth(states[i + 1]), (i, states[i + 1])
+            elif np.isfinite(states[i + 1]).all() and not envelope_truth(states[i + 1]):
+                refused += 1
+    assert refused > 0  # the random inputs do leave it, and those steps are refused
