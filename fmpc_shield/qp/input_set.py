@@ -88,7 +88,9 @@ def _inverse(M: Array) -> tuple[Array, float]:
     a zero pivot gives ``det = 0`` (and no inverse)."""
     m = M.shape[0]
     a = M.copy()
-    inv = np.eye(m)
+    inv = np.zeros((m, m))  # the identity, without compiling np.eye
+    for i in range(m):
+        inv[i, i] = 1.0
     det = 1.0
     for c in range(m):
         piv = c

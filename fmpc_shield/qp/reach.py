@@ -50,6 +50,28 @@ def _chain_displacement(norms: Array, v_max: float, tau: float) -> Array:
 
 
 @kernel
+def _span_norm(x: Array, lo: int, hi: int) -> float:
+    """``|x[lo:hi]|``, squares summed in index order (as numba's ``(b * b).sum()``; element
+    loops compile far less than the array expression)."""
+    acc = 0.0
+    for i in range(lo, hi):
+        acc += x[i] * x[i]
+    return math.sqrt(acc)
+
+
+@kernel
+def _largest_norm(rows: Array) -> float:
+    """The largest row norm of ``rows`` (0 without rows)."""
+    out = 0.0
+    for i in range(rows.shape[0]):
+        acc = 0.0
+        for c in range(rows.shape[1]):
+            acc += rows[i, c] * rows[i, c]
+        out = max(out, math.sqrt(acc))
+    return out
+
+
+@kernel
 def reach_from_vertices(
     z: Array,
     vertices: Array,
@@ -61,19 +83,18 @@ def reach_from_vertices(
     xi_max: float,
 ) -> float:
     """``prune_distance`` from the input polytope's (non-empty) vertices (see there)."""
-    v_max = 0.0
-    for i in range(vertices.shape[0]):
-        v_max = max(v_max, math.sqrt((vertices[i] * vertices[i]).sum()))
+    v_max = _largest_norm(vertices)
     t_last = (horizon - 1) * dt
     norms = np.empty(order)
     for j in range(order):
-        block = z[j * output_dim : (j + 1) * output_dim]
-        norms[j] = math.sqrt((block * block).sum())
+        norms[j] = _span_norm(z, j * output_dim, (j + 1) * output_dim)
     d_last = _chain_displacement(norms, v_max, t_last)
     # Block norms at t_last are at most their start values plus the displacement bound.
-    step = _chain_displacement(norms + d_last, v_max, dt)
-    d = math.sqrt((d_last * d_last).sum())
-    delta = math.sqrt((step * step).sum())
+    for j in range(order):
+        norms[j] += d_last[j]
+    step = _chain_displacement(norms, v_max, dt)
+    d = _span_norm(d_last, 0, order)
+    delta = _span_norm(step, 0, order)
     return d + (delta + xi_max) / alpha
 
 
@@ -81,12 +102,10 @@ def reach_from_vertices(
 def speed_steps(z: Array, vertices: Array, output_dim: int, dt: float, speed: float):
     """``(delta_0, delta)``: bounds on the first step's and each later step's move of the
     position under a speed bound (``fmpc_shield.qp.pruning.RowPruner.position_reach``)."""
-    j_max = 0.0
-    for i in range(vertices.shape[0]):
-        j_max = max(j_max, math.sqrt((vertices[i] * vertices[i]).sum()))
-    velocity = z[output_dim : 2 * output_dim]
+    j_max = _largest_norm(vertices)
     tail = dt**3 * j_max / 12.0
-    return 0.5 * dt * (math.sqrt((velocity * velocity).sum()) + speed) + tail, dt * speed + tail
+    velocity = _span_norm(z, output_dim, 2 * output_dim)
+    return 0.5 * dt * (velocity + speed) + tail, dt * speed + tail
 
 
 def prune_distance(

@@ -68,7 +68,9 @@ def _stretch(z: Array, beta: float, q: int) -> Array:
     norm2 = 0.0
     for i in range(k):
         norm2 += z[q + i] * z[q + i]
-    Q = np.eye(n)
+    Q = np.zeros((n, n))  # the identity, without compiling np.eye
+    for i in range(n):
+        Q[i, i] = 1.0
     if norm2 == 0.0:
         return Q
     c = (1.0 / beta**2 - 1.0) / norm2  # zhat zhat^T = zdot zdot^T / |zdot|^2
