@@ -278,12 +278,8 @@ def _quadric(lo: Array, hi: Array, centre: Array, E: Array, axes: Array, semi: A
                 dist2 += e * e
             a_max, a_min, nan = -math.inf, math.inf, False  # semi[m].max(), .min() in a loop
             for i in range(semi.shape[1]):
-                v = semi[m, i]
-                nan = nan or v != v
-                if v > a_max:
-                    a_max = v
-                if v < a_min:
-                    a_min = v
+                nan = nan or semi[m, i] != semi[m, i]
+                a_max, a_min = max(a_max, semi[m, i]), min(a_min, semi[m, i])
             if nan:
                 a_max = a_min = math.nan
             bound = math.sqrt(dist2) - a_max  # the circumscribed ball
