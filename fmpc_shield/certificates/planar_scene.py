@@ -173,28 +173,21 @@ def _(barrier: TimedBarrier, parts: PlanarParts, i: int) -> None:
     parts.timed += row
 
 
+def _static_polygon(
+    barrier: ConvexPolygon | KeepInPolygon, parts: PlanarParts, role: float
+) -> None:
+    parts.polygon(barrier.vertices, barrier.normals, barrier.offsets, role, disc=barrier.disc,
+                  edges=barrier.edges)  # fmt: skip
+
+
 @_add_barrier.register(ConvexPolygon)
 def _(barrier: ConvexPolygon, parts: PlanarParts, i: int) -> None:
-    parts.polygon(
-        barrier.vertices,
-        barrier.normals,
-        barrier.offsets,
-        KEEP_OUT,
-        disc=barrier.disc,
-        edges=barrier.edges,
-    )
+    _static_polygon(barrier, parts, KEEP_OUT)
 
 
 @_add_barrier.register(KeepInPolygon)
 def _(barrier: KeepInPolygon, parts: PlanarParts, i: int) -> None:
-    parts.polygon(
-        barrier.vertices,
-        barrier.normals,
-        barrier.offsets,
-        KEEP_IN,
-        disc=barrier.disc,
-        edges=barrier.edges,
-    )
+    _static_polygon(barrier, parts, KEEP_IN)
 
 
 @_add_barrier.register(KeepInEllipse)

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
+from fmpc_shield._vectors import row_dot
 
 if TYPE_CHECKING:
     from fmpc_shield.models.flat import FlatSystem
@@ -118,15 +119,6 @@ def _inverse(M: Array) -> tuple[Array, float]:
 
 
 @kernel
-def _row_dot(A: Array, i: int, B: Array, j: int) -> float:
-    """``A[i] . B[j]``, summed in index order (as numba's ``(A[i] * B[j]).sum()``)."""
-    acc = 0.0
-    for t in range(A.shape[1]):
-        acc += A[i, t] * B[j, t]
-    return acc
-
-
-@kernel
 def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     """``Parallelepiped.from_polytope``'s test and its ``(M, T, lo, hi, vertices,
     orthonormal)``, or None. Element loops throughout: a row slice's assignment or product
@@ -136,14 +128,14 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
         return None
     norms = np.empty(p)
     for i in range(p):
-        norms[i] = math.sqrt(_row_dot(H, i, H, i))
+        norms[i] = math.sqrt(row_dot(H, i, H, i))
         if not norms[i] > 0.0:
             return None
     partner = np.empty(p, dtype=np.int64)
     for i in range(p):
         best, j_best = math.inf, -1
         for j in range(p):
-            cos = _row_dot(H, i, H, j) / (norms[i] * norms[j])
+            cos = row_dot(H, i, H, j) / (norms[i] * norms[j])
             if cos < best:
                 best, j_best = cos, j
         if j_best == i or best > -1.0 + tol:
@@ -181,7 +173,7 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     orthonormal = True
     for i in range(m):
         for j in range(m):
-            mm = _row_dot(M, i, M, j)
+            mm = row_dot(M, i, M, j)
             orthonormal = orthonormal and abs(mm - (1.0 if i == j else 0.0)) <= 1e-12
     if orthonormal:
         for i in range(m):

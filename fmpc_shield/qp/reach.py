@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield._jit import kernel
+from fmpc_shield._vectors import row_dot, span_norm
 from fmpc_shield.qp.input_set import InputSet
 
 if TYPE_CHECKING:
@@ -50,24 +51,11 @@ def _chain_displacement(norms: Array, v_max: float, tau: float) -> Array:
 
 
 @kernel
-def _span_norm(x: Array, lo: int, hi: int) -> float:
-    """``|x[lo:hi]|``, squares summed in index order (as numba's ``(b * b).sum()``; element
-    loops compile far less than the array expression)."""
-    acc = 0.0
-    for i in range(lo, hi):
-        acc += x[i] * x[i]
-    return math.sqrt(acc)
-
-
-@kernel
 def _largest_norm(rows: Array) -> float:
     """The largest row norm of ``rows`` (0 without rows)."""
     out = 0.0
     for i in range(rows.shape[0]):
-        acc = 0.0
-        for c in range(rows.shape[1]):
-            acc += rows[i, c] * rows[i, c]
-        out = max(out, math.sqrt(acc))
+        out = max(out, math.sqrt(row_dot(rows, i, rows, i)))
     return out
 
 
@@ -87,14 +75,14 @@ def reach_from_vertices(
     t_last = (horizon - 1) * dt
     norms = np.empty(order)
     for j in range(order):
-        norms[j] = _span_norm(z, j * output_dim, (j + 1) * output_dim)
+        norms[j] = span_norm(z, j * output_dim, (j + 1) * output_dim)
     d_last = _chain_displacement(norms, v_max, t_last)
     # Block norms at t_last are at most their start values plus the displacement bound.
     for j in range(order):
         norms[j] += d_last[j]
     step = _chain_displacement(norms, v_max, dt)
-    d = _span_norm(d_last, 0, order)
-    delta = _span_norm(step, 0, order)
+    d = span_norm(d_last, 0, order)
+    delta = span_norm(step, 0, order)
     return d + (delta + xi_max) / alpha
 
 
@@ -104,7 +92,7 @@ def speed_steps(z: Array, vertices: Array, output_dim: int, dt: float, speed: fl
     position under a speed bound (``fmpc_shield.qp.pruning.RowPruner.position_reach``)."""
     j_max = _largest_norm(vertices)
     tail = dt**3 * j_max / 12.0
-    velocity = _span_norm(z, output_dim, 2 * output_dim)
+    velocity = span_norm(z, output_dim, 2 * output_dim)
     return 0.5 * dt * (velocity + speed) + tail, dt * speed + tail
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
+from fmpc_shield._vectors import span_norm
 
 __all__ = ["MAX_ITER", "ON_BOUNDARY", "QUAD_TOL", "quadratic_contacts", "quadratic_forms"]
 
@@ -166,15 +167,6 @@ def _rmatvec(M: Array, x: Array, out: Array) -> None:
         for i in range(M.shape[0]):
             acc += M[i, j] * x[i]
         out[j] = acc
-
-
-@kernel
-def _norm(x: Array) -> float:
-    """``|x|``, the squares summed in index order (as numba's ``(x * x).sum()``)."""
-    acc = 0.0
-    for i in range(x.size):
-        acc += x[i] * x[i]
-    return math.sqrt(acc)
 
 
 @kernel
@@ -348,7 +340,7 @@ def quadratic_contacts(
         for i in range(dp):
             dpos[i] -= e[j, i]  # p* - d_p
         _matvec(S, dpos, a)  # half the position part of 2 Q (z* - d)
-        norm = _norm(a)
+        norm = span_norm(a, 0, dp)
         ok = abs(qq[j] - 1.0) <= 1e3 * QUAD_TOL and norm > 0.0
         inv = 1.0 / norm if ok else 1.0
         b_j, a_d = 0.0, 0.0
@@ -371,7 +363,7 @@ def quadratic_contacts(
             continue
         # the barrier's tangent at p_b = c + e / sqrt(q0) (module docstring)
         _matvec(E[j], e[j], a)  # the outward normal E e
-        norm = _norm(a)
+        norm = span_norm(a, 0, dp)
         b_j = 0.0
         for i in range(dp):
             p_b = centers[j, i] + e[j, i] / sq0[j]
