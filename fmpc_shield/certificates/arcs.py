@@ -22,7 +22,11 @@ its points from the barriers, less the margin (``docs/design/safety.md``, "Commi
   the least of its ends, and a piece of arc length ``l`` sweeping at most ``pi / 2`` lies
   within its sagitta ``|kappa| l^2 / 8`` of its chord (1-Lipschitz again): a piece keeps its
   ends' least less its sagitta; pieces are halved until the sagitta is at most half of that.
-  The point values are the dual bounds of ``ellipse_distance`` (safe side).
+  The point values are the dual bounds of ``ellipse_distance`` (safe side). Before any of
+  that, an arena that cannot lower the clearance the other barriers left is skipped, by cheap
+  bounds with no solve (the depth is 1-Lipschitz too: at least the start's less ``L``, the
+  midpoint's less ``L / 2``, the centre's less the radius; ``_depth_floor``): a held step of
+  the committed trajectories almost never solves it.
 
 Nearly straight arcs (sagitta ``|kappa| L^2 / 8 < STRAIGHT``) are taken as their chord, less the
 sagitta (every point of the arc is within it of the chord): the arc's centre would be too far
@@ -180,6 +184,28 @@ def _depth(qx: float, qy: float, ellipses: Array, consts: Array, idx: Array, n: 
 
 
 @kernel
+def _depth_floor(
+    qx: float, qy: float, ellipses: Array, consts: Array, idx: Array, n: int, margin: float
+) -> float:
+    """A cheap lower bound of ``_depth`` (no solve): inside an ellipse ``E`` at ``rho`` of the
+    way out (``q - c`` in ``rho E``), the disc of radius ``(1 - rho) a_min`` about ``q`` lies in
+    ``E`` (it is in ``rho E + (1 - rho) E = E``); ``-inf`` outside any of them."""
+    f = math.inf
+    for i in range(n):
+        j = idx[i]
+        e, k = ellipses[j], consts[j]
+        rx, ry = qx - e[0], qy - e[1]
+        q0 = rx * k[4] - ry * k[5]
+        q1 = rx * k[5] + ry * k[4]
+        rho2 = q0 * q0 * k[0] + q1 * q1 * k[1]
+        if not rho2 < 1.0:
+            return -math.inf
+        # less a rounding guard far above the few eps of these operations
+        f = min(f, (1.0 - math.sqrt(rho2)) * math.sqrt(k[3]) - 1e-12 * math.sqrt(k[2]) - margin)
+    return f
+
+
+@kernel
 def _keep_in_arc(
     px: float, py: float, th: float, kappa: float, L: float, margin: float, ellipses: Array,
     consts: Array, idx: Array, n: int, best: float,
@@ -188,7 +214,21 @@ def _keep_in_arc(
     concave inside a convex set, so along a chord it is at least its ends' least, and a piece
     of arc length ``l`` (swept angle at most ``pi / 2``) lies within ``|kappa| l^2 / 8`` of its
     chord; pieces are halved until that sagitta is at most half the ends' least."""
+    # The depth is 1-Lipschitz: no point of the arc is shallower than the start's less L, the
+    # midpoint's less L / 2, or its centre's less the radius (cheap bounds first, no solve).
+    if _depth_floor(px, py, ellipses, consts, idx, n, margin) - L >= best:
+        return best
+    mx, my = arc_point(px, py, th, kappa, 0.5 * L)
+    if _depth_floor(mx, my, ellipses, consts, idx, n, margin) - 0.5 * L >= best:
+        return best
+    if kappa != 0.0:
+        R = 1.0 / abs(kappa)
+        ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+        if _depth_floor(ox, oy, ellipses, consts, idx, n, margin) - R >= best:
+            return best
     da = _depth(px, py, ellipses, consts, idx, n, margin)
+    if da - L >= best:
+        return best
     ex, ey = arc_point(px, py, th, kappa, L)
     db = _depth(ex, ey, ellipses, consts, idx, n, margin)
     if da < 0.0 or db < 0.0:
@@ -276,12 +316,26 @@ def arc_clearance(
 ) -> float:  # fmt: skip
     """The clearance (m) of the arc flown during ``[t0, t1]`` (s from now) from every barrier,
     less ``margin`` (module docstring); ``inf`` with none. Stops early once negative."""
+    # A barrier whose distance from the start, less L, leaves best as it is, is not solved:
+    # every point of the arc is within L of the start. The disc nearest the start goes first.
     best = math.inf
-    for j in range(circles.shape[0]):
+    nc = circles.shape[0]
+    first, low = 0, math.inf
+    for j in range(nc):
         c = circles[j]
+        d = math.hypot(c[0] - px, c[1] - py) - c[2]
+        if d < low:
+            first, low = j, d
+    for i in range(nc):
+        j = (first + i) % nc
+        c = circles[j]
+        if i and math.hypot(c[0] - px, c[1] - py) - L - c[2] - margin >= best:
+            continue
         best = min(best, point_arc(c[0], c[1], px, py, th, kappa, L) - c[2] - margin)
     for j in range(capsules.shape[0]):
         c = capsules[j]
+        if _point_segment(px, py, c[0], c[1], c[2], c[3]) - L - c[4] - margin >= best:
+            continue
         d = segment_arc(c[0], c[1], c[2], c[3], px, py, th, kappa, L)
         best = min(best, d - c[4] - margin)
     for j in range(timed.shape[0]):
@@ -290,6 +344,8 @@ def arc_clearance(
         sx, sy = c[2] - c[0], c[3] - c[1]
         ax, ay = c[0] + f_lo * sx, c[1] + f_lo * sy
         bx, by = c[0] + f_hi * sx, c[1] + f_hi * sy
+        if _point_segment(px, py, ax, ay, bx, by) - L - c[4] - margin >= best:
+            continue
         best = min(best, segment_arc(ax, ay, bx, by, px, py, th, kappa, L) - c[4] - margin)
     if best < 0.0 or ellipses.shape[0] == 0:
         return best

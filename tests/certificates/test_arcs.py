@@ -130,3 +130,62 @@ def test_keep_in_depth_along_long_arcs_is_a_lower_bound_and_resolves(
         assert v <= depth - 0.2 + 1e-6
     if depth - 0.2 > 0.01 + slack:
         assert v >= 0 and v >= (depth - 0.2 - slack) / 2 - 1e-3
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    st.floats(-10, 10), st.floats(-10, 10), st.floats(-4, 4), curvature, st.floats(0.05, 45),
+    coord, coord, st.floats(0.3, 4), st.floats(15, 40), st.floats(10, 30), st.floats(-1.5, 1.5),
+)  # fmt: skip
+def test_the_arena_beside_a_disc_keeps_the_lower_bound_and_the_disc_exact(
+    px, py, th, kappa, L, cx, cy, r, a, b, ang
+):
+    """The arena's depth is skipped where a bound shows it cannot lower a nearer disc's
+    clearance: the scene's value stays a lower bound of the sampled one, never below either
+    barrier's own, and is the disc's exactly when the arena is sampled deeper than that."""
+    arena = KeepInEllipse((0.0, 0.0), (a, b), ang)
+    row = np.array([[*arena.center, *arena.E.ravel(), 1.0]])
+    consts, _ = ellipse_consts(row)
+    disc = np.array([[cx, cy, r]])
+    none = np.empty((0, 8))
+    args = (px, py, th, kappa, L, 0, 1, 0.2)
+    v = arc_clearance(*args, disc, EMPTY[1], row, consts, none)
+    v_disc = arc_clearance(*args, disc, EMPTY[1], row[:0], consts[:0], none)
+    v_arena = arc_clearance(*args, *EMPTY, row, consts, none)
+    assert v >= min(v_disc, v_arena)
+    assert v <= v_disc
+    P = arc_points(px, py, th, kappa, L, 1501)
+    if (arena.h(np.column_stack([P, np.zeros((len(P), 2))])) < 0).any():
+        assert v < 0  # the arc leaves the arena
+        return
+    depth = float(np.min(np.hypot(*(P[:, None, :] - boundary(arena)[None]).transpose(2, 0, 1))))
+    slack = L / 1500 + np.pi * max(a, b) * 2 / 2000
+    assert v <= min(v_disc, depth - 0.2 + 1e-6)
+    if (depth - 0.2 - slack) / 2 - 1e-3 > v_disc:  # what the arena's bisection resolves
+        assert v == v_disc
+
+
+disc_row = st.tuples(coord, coord, st.floats(0.1, 3))
+capsule_row = st.tuples(coord, coord, coord, coord, st.floats(0.1, 2))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    coord, coord, st.floats(-4, 4), curvature, st.floats(0.01, 30),
+    st.lists(disc_row, min_size=1, max_size=6), st.lists(capsule_row, max_size=3),
+)  # fmt: skip
+def test_a_scene_of_discs_and_capsules_is_the_least_of_its_barriers(
+    px, py, th, kappa, L, discs, capsules
+):
+    """Barriers skipped by their distance from the start (the bound that they cannot lower
+    the least) leave the scene's clearance the least of each barrier's own, to rounding."""
+    circles, caps = np.array(discs, dtype=float), np.array(capsules, dtype=float).reshape(-1, 5)
+    none_e, none_c, none_t = np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8))
+    args = (px, py, th, kappa, L, 0, 1, 0.2)
+    v = arc_clearance(*args, circles, caps, none_e, none_c, none_t)
+    each = [arc_clearance(*args, circles[i : i + 1], caps[:0], none_e, none_c, none_t)
+            for i in range(len(circles))]  # fmt: skip
+    each += [arc_clearance(*args, circles[:0], caps[i : i + 1], none_e, none_c, none_t)
+             for i in range(len(caps))]  # fmt: skip
+    least = min(each)
+    assert least <= v <= least + 1e-9
