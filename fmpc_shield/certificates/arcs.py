@@ -318,19 +318,33 @@ def arc_clearance(
     less ``margin`` (module docstring); ``inf`` with none. Stops early once negative."""
     # A barrier whose distance from the start, less L, leaves best as it is, is not solved:
     # every point of the arc is within L of the start. The disc nearest the start goes first.
+    # (sqrt of the squares, not hypot: a bound need not be correctly rounded, and is 5x cheaper)
     best = math.inf
     nc = circles.shape[0]
     first, low = 0, math.inf
     for j in range(nc):
-        c = circles[j]
-        d = math.hypot(c[0] - px, c[1] - py) - c[2]
+        dx, dy = circles[j, 0] - px, circles[j, 1] - py
+        d = math.sqrt(dx * dx + dy * dy) - circles[j, 2]
         if d < low:
             first, low = j, d
+    # A curved arc lies on its circle (O, R): no nearer to a disc than that circle (with
+    # point_arc's rounding guard; O is computed when first needed).
+    curved = abs(kappa) * L * L / 8.0 >= STRAIGHT
+    ox = oy = R = 0.0
     for i in range(nc):
         j = (first + i) % nc
         c = circles[j]
-        if i and math.hypot(c[0] - px, c[1] - py) - L - c[2] - margin >= best:
-            continue
+        if i:
+            dx, dy = c[0] - px, c[1] - py
+            if math.sqrt(dx * dx + dy * dy) - L - c[2] - margin >= best:
+                continue
+            if curved:
+                if R == 0.0:
+                    R = 1.0 / abs(kappa)
+                    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+                dx, dy = c[0] - ox, c[1] - oy
+                if abs(math.sqrt(dx * dx + dy * dy) - R) - 1e-15 * R - c[2] - margin >= best:
+                    continue
         best = min(best, point_arc(c[0], c[1], px, py, th, kappa, L) - c[2] - margin)
     for j in range(capsules.shape[0]):
         c = capsules[j]

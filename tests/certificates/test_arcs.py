@@ -189,3 +189,27 @@ def test_a_scene_of_discs_and_capsules_is_the_least_of_its_barriers(
              for i in range(len(caps))]  # fmt: skip
     least = min(each)
     assert least <= v <= least + 1e-9
+
+
+near_disc = st.tuples(st.floats(0, 1), st.floats(0, 4), st.floats(-np.pi, np.pi), st.floats(0.1, 2))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    coord, coord, st.floats(-4, 4), st.floats(-0.5, 0.5), st.floats(0.5, 45),
+    st.lists(near_disc, min_size=2, max_size=6),
+)  # fmt: skip
+def test_discs_beside_the_arc_are_the_least_of_their_own(px, py, th, kappa, L, discs):
+    """The same with every disc placed near a point of the arc (where the skipping bounds,
+    from the start and from the arc's circle, are tight)."""
+    P = arc_points(px, py, th, kappa, L, 201)
+    rows = []
+    for frac, off, ang, r in discs:
+        q = P[round(frac * 200)]
+        rows.append([q[0] + (off + r) * np.cos(ang), q[1] + (off + r) * np.sin(ang), r])
+    circles = np.array(rows)
+    none = (np.empty((0, 5)), np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8)))
+    args = (px, py, th, kappa, L, 0, 1, 0.2)
+    v = arc_clearance(*args, circles, *none)
+    least = min(arc_clearance(*args, circles[i : i + 1], *none) for i in range(len(circles)))
+    assert least <= v <= least + 1e-9
