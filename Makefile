@@ -4,6 +4,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out
+# pytest-xdist workers for make test (auto: one per core; 0 runs in this process)
+WORKERS ?= auto
 
 .PHONY: demo test test-fast bench lint lint-imports format docs clean
 
@@ -20,11 +22,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python scripts/reproduce_paper.py --out $(OUT)/paper
 
+# A test file per worker: a module's fixtures are built once (--dist loadfile).
 test: $(STAMP) lint-imports
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(WORKERS) --dist loadfile
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -n $(WORKERS) --dist loadfile -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench.py --out $(OUT)/bench
