@@ -435,3 +435,26 @@ def test_validation_and_special_values():
     assert BACKUP.clearance(wild, [ARENA])[0] == -math.inf  # outside |a_i| <= A
     assert BACKUP.best_option(x, [ARENA]) == 0
     np.testing.assert_array_equal(BACKUP.command(x, 0), 0.0)  # at hover, it holds hover
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0, 10)), st.floats(0.01, 30),
+    st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0, 10)),
+    st.tuples(st.floats(0, 5), st.floats(0, 5), st.floats(0, 5)),
+)  # fmt: skip
+def test_a_ball_compiles_as_its_eigen_decomposition_and_clears_exactly(c, r, lo, size):
+    """Spheres and circles skip ``eigh`` when compiled: their axes and semi-axes are what
+    ``np.linalg.eigh`` of ``E`` gives, bit for bit, and a box's clearance from a ball is the
+    exact ``dist(c, box) - r`` (a circle's over the box's first two coordinates)."""
+    lo = np.array(lo)
+    hi = lo + np.array(size)
+    for ball, d in ((Sphere(c, r), 3), (Circle(c[:2], r), 2)):
+        (group,) = compile_scene([ball], 9).groups
+        _, _, axes, semi = group.data
+        w, V = np.linalg.eigh(ball.E)
+        assert np.array_equal(axes[0], V) and np.array_equal(semi[0], 1.0 / np.sqrt(w))
+        nearest = np.clip(ball.center, lo[:d], hi[:d])
+        exact = float(np.linalg.norm(ball.center - nearest)) - r
+        got = float(box_clearance(lo[None], hi[None], compile_scene([ball], 9))[0])
+        assert got <= exact + 1e-9 and got >= exact - 1e-9 * max(1.0, abs(exact))
