@@ -70,6 +70,20 @@ def arc_point(px: float, py: float, th: float, kappa: float, s: float) -> tuple[
 
 
 @kernel
+def _centre(px: float, py: float, th: float, kappa: float) -> tuple[float, float]:
+    """The centre ``p + n / kappa`` (``n = (-sin th, cos th)``) of a curved arc (``kappa != 0``)."""
+    return px - math.sin(th) / kappa, py + math.cos(th) / kappa
+
+
+@kernel
+def _far(ax: float, ay: float, bx: float, by: float) -> float:
+    """``|a - b|`` as the skipping bounds take it: sqrt of the squares, five times cheaper than
+    ``hypot`` (a bound need not be correctly rounded)."""
+    dx, dy = ax - bx, ay - by
+    return math.sqrt(dx * dx + dy * dy)
+
+
+@kernel
 def _point_segment(qx: float, qy: float, ax: float, ay: float, bx: float, by: float) -> float:
     sx, sy = bx - ax, by - ay
     len2 = sx * sx + sy * sy
@@ -96,7 +110,7 @@ def point_arc(
     if sag < STRAIGHT:
         return _point_segment(qx, qy, px, py, ex, ey) - sag
     R = 1.0 / abs(kappa)
-    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+    ox, oy = _centre(px, py, th, kappa)
     sweep = abs(kappa) * L
     ring = abs(math.hypot(qx - ox, qy - oy) - R) - 4e-16 * R  # rounding of |q - O| - R
     if sweep >= _TWO_PI:
@@ -139,7 +153,7 @@ def segment_arc(
         return _segments(ax, ay, bx, by, px, py, ex, ey) - sag
     R = 1.0 / abs(kappa)
     sgn = 1.0 if kappa > 0.0 else -1.0
-    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+    ox, oy = _centre(px, py, th, kappa)
     sweep = abs(kappa) * L
     phi0 = math.atan2(py - oy, px - ox)
     full = sweep >= _TWO_PI
@@ -207,10 +221,11 @@ def _depth_floor(
 
 @kernel
 def _keep_in_arc(
-    px: float, py: float, th: float, kappa: float, L: float, margin: float, ellipses: Array,
-    consts: Array, idx: Array, n: int, best: float,
+    px: float, py: float, th: float, kappa: float, L: float, mx: float, my: float,
+    margin: float, ellipses: Array, consts: Array, idx: Array, n: int, best: float,
 ) -> float:  # fmt: skip
-    """The least of ``best`` and the keep-in ellipses' depth bound along the arc: the depth is
+    """The least of ``best`` and the keep-in ellipses' depth bound along the arc (``m`` its
+    midpoint): the depth is
     concave inside a convex set, so along a chord it is at least its ends' least, and a piece
     of arc length ``l`` (swept angle at most ``pi / 2``) lies within ``|kappa| l^2 / 8`` of its
     chord; pieces are halved until that sagitta is at most half the ends' least."""
@@ -218,12 +233,11 @@ def _keep_in_arc(
     # midpoint's less L / 2, or its centre's less the radius (cheap bounds first, no solve).
     if _depth_floor(px, py, ellipses, consts, idx, n, margin) - L >= best:
         return best
-    mx, my = arc_point(px, py, th, kappa, 0.5 * L)
     if _depth_floor(mx, my, ellipses, consts, idx, n, margin) - 0.5 * L >= best:
         return best
     if kappa != 0.0:
         R = 1.0 / abs(kappa)
-        ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
+        ox, oy = _centre(px, py, th, kappa)
         if _depth_floor(ox, oy, ellipses, consts, idx, n, margin) - R >= best:
             return best
     da = _depth(px, py, ellipses, consts, idx, n, margin)
@@ -282,7 +296,8 @@ def _ellipses_arc(
             out_idx[na] = j
             na += 1
     if ni:
-        best = _keep_in_arc(px, py, th, kappa, L, margin, ellipses, consts, in_idx, ni, best)
+        best = _keep_in_arc(px, py, th, kappa, L, mx, my, margin, ellipses, consts, in_idx, ni,
+                            best)  # fmt: skip
         if best < 0.0:
             return best
     if na == 0:
@@ -318,13 +333,11 @@ def arc_clearance(
     less ``margin`` (module docstring); ``inf`` with none. Stops early once negative."""
     # A barrier whose distance from the start, less L, leaves best as it is, is not solved:
     # every point of the arc is within L of the start. The disc nearest the start goes first.
-    # (sqrt of the squares, not hypot: a bound need not be correctly rounded, and is 5x cheaper)
     best = math.inf
     nc = circles.shape[0]
     first, low = 0, math.inf
     for j in range(nc):
-        dx, dy = circles[j, 0] - px, circles[j, 1] - py
-        d = math.sqrt(dx * dx + dy * dy) - circles[j, 2]
+        d = _far(circles[j, 0], circles[j, 1], px, py) - circles[j, 2]
         if d < low:
             first, low = j, d
     # A curved arc lies on its circle (O, R): no nearer to a disc than that circle (with
@@ -335,15 +348,13 @@ def arc_clearance(
         j = (first + i) % nc
         c = circles[j]
         if i:
-            dx, dy = c[0] - px, c[1] - py
-            if math.sqrt(dx * dx + dy * dy) - L - c[2] - margin >= best:
+            if _far(c[0], c[1], px, py) - L - c[2] - margin >= best:
                 continue
             if curved:
                 if R == 0.0:
                     R = 1.0 / abs(kappa)
-                    ox, oy = px - math.sin(th) / kappa, py + math.cos(th) / kappa
-                dx, dy = c[0] - ox, c[1] - oy
-                if abs(math.sqrt(dx * dx + dy * dy) - R) - 1e-15 * R - c[2] - margin >= best:
+                    ox, oy = _centre(px, py, th, kappa)
+                if abs(_far(c[0], c[1], ox, oy) - R) - 1e-15 * R - c[2] - margin >= best:
                     continue
         best = min(best, point_arc(c[0], c[1], px, py, th, kappa, L) - c[2] - margin)
     for j in range(capsules.shape[0]):

@@ -96,10 +96,22 @@ def test_ellipse_clearance_is_a_lower_bound_and_resolves(px, py, th, kappa, L, c
         assert v >= 0 and v >= (sampled - margin - slack) / 2 - 1e-3  # the bisection resolves
 
 
-def test_the_arena_depth_along_an_arc():
-    arena = KeepInEllipse((0.0, 0.0), (30.0, 20.0))
+def arena_rows(a, b, ang=0.0):
+    """A keep-in arena about the origin and its kernel rows ``(arena, row, consts)``."""
+    arena = KeepInEllipse((0.0, 0.0), (a, b), ang)
     row = np.array([[*arena.center, *arena.E.ravel(), 1.0]])
-    consts, _ = ellipse_consts(row)
+    return arena, row, ellipse_consts(row)[0]
+
+
+def sampled_depth(arena, P):
+    """The sampled arc ``P``'s least depth in ``arena``, or None where a sample leaves it."""
+    if (arena.h(np.column_stack([P, np.zeros((len(P), 2))])) < 0).any():
+        return None
+    return float(np.min(np.hypot(*(P[:, None, :] - boundary(arena)[None]).transpose(2, 0, 1))))
+
+
+def test_the_arena_depth_along_an_arc():
+    arena, row, consts = arena_rows(30.0, 20.0)
     inside = arc_clearance(0, 0, 0.0, 0.1, 20.0, 0, 1, 0.2, *EMPTY, row, consts, np.empty((0, 8)))
     leaving = arc_clearance(0, 0, 0.0, 0.0, 40.0, 0, 1, 0.2, *EMPTY, row, consts, np.empty((0, 8)))
     P = arc_points(0, 0, 0.0, 0.1, 20.0)
@@ -116,15 +128,12 @@ def test_the_arena_depth_along_an_arc():
 def test_keep_in_depth_along_long_arcs_is_a_lower_bound_and_resolves(
     px, py, th, kappa, L, a, b, ang
 ):
-    arena = KeepInEllipse((0.0, 0.0), (a, b), ang)
-    row = np.array([[*arena.center, *arena.E.ravel(), 1.0]])
-    consts, _ = ellipse_consts(row)
+    arena, row, consts = arena_rows(a, b, ang)
     v = arc_clearance(px, py, th, kappa, L, 0, 1, 0.2, *EMPTY, row, consts, np.empty((0, 8)))
-    P = arc_points(px, py, th, kappa, L, 1501)
-    if (arena.h(np.column_stack([P, np.zeros((len(P), 2))])) < 0).any():
+    depth = sampled_depth(arena, arc_points(px, py, th, kappa, L, 1501))
+    if depth is None:
         assert v < 0  # the arc leaves the arena
         return
-    depth = float(np.min(np.hypot(*(P[:, None, :] - boundary(arena)[None]).transpose(2, 0, 1))))
     slack = L / 1500 + np.pi * max(a, b) * 2 / 2000
     if v >= 0:
         assert v <= depth - 0.2 + 1e-6
@@ -143,9 +152,7 @@ def test_the_arena_beside_a_disc_keeps_the_lower_bound_and_the_disc_exact(
     """The arena's depth is skipped where a bound shows it cannot lower a nearer disc's
     clearance: the scene's value stays a lower bound of the sampled one, never below either
     barrier's own, and is the disc's exactly when the arena is sampled deeper than that."""
-    arena = KeepInEllipse((0.0, 0.0), (a, b), ang)
-    row = np.array([[*arena.center, *arena.E.ravel(), 1.0]])
-    consts, _ = ellipse_consts(row)
+    arena, row, consts = arena_rows(a, b, ang)
     disc = np.array([[cx, cy, r]])
     none = np.empty((0, 8))
     args = (px, py, th, kappa, L, 0, 1, 0.2)
@@ -154,15 +161,24 @@ def test_the_arena_beside_a_disc_keeps_the_lower_bound_and_the_disc_exact(
     v_arena = arc_clearance(*args, *EMPTY, row, consts, none)
     assert v >= min(v_disc, v_arena)
     assert v <= v_disc
-    P = arc_points(px, py, th, kappa, L, 1501)
-    if (arena.h(np.column_stack([P, np.zeros((len(P), 2))])) < 0).any():
+    depth = sampled_depth(arena, arc_points(px, py, th, kappa, L, 1501))
+    if depth is None:
         assert v < 0  # the arc leaves the arena
         return
-    depth = float(np.min(np.hypot(*(P[:, None, :] - boundary(arena)[None]).transpose(2, 0, 1))))
     slack = L / 1500 + np.pi * max(a, b) * 2 / 2000
     assert v <= min(v_disc, depth - 0.2 + 1e-6)
     if (depth - 0.2 - slack) / 2 - 1e-3 > v_disc:  # what the arena's bisection resolves
         assert v == v_disc
+
+
+def least_alone(args, circles, capsules):
+    """The least of each disc's and capsule's own ``arc_clearance``."""
+    none = (np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8)))
+    each = [arc_clearance(*args, circles[i : i + 1], capsules[:0], *none)
+            for i in range(len(circles))]  # fmt: skip
+    each += [arc_clearance(*args, circles[:0], capsules[i : i + 1], *none)
+             for i in range(len(capsules))]  # fmt: skip
+    return min(each)
 
 
 disc_row = st.tuples(coord, coord, st.floats(0.1, 3))
@@ -183,11 +199,7 @@ def test_a_scene_of_discs_and_capsules_is_the_least_of_its_barriers(
     none_e, none_c, none_t = np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8))
     args = (px, py, th, kappa, L, 0, 1, 0.2)
     v = arc_clearance(*args, circles, caps, none_e, none_c, none_t)
-    each = [arc_clearance(*args, circles[i : i + 1], caps[:0], none_e, none_c, none_t)
-            for i in range(len(circles))]  # fmt: skip
-    each += [arc_clearance(*args, circles[:0], caps[i : i + 1], none_e, none_c, none_t)
-             for i in range(len(caps))]  # fmt: skip
-    least = min(each)
+    least = least_alone(args, circles, caps)
     assert least <= v <= least + 1e-9
 
 
@@ -207,9 +219,8 @@ def test_discs_beside_the_arc_are_the_least_of_their_own(px, py, th, kappa, L, d
     for frac, off, ang, r in discs:
         q = P[round(frac * 200)]
         rows.append([q[0] + (off + r) * np.cos(ang), q[1] + (off + r) * np.sin(ang), r])
-    circles = np.array(rows)
-    none = (np.empty((0, 5)), np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8)))
+    circles, caps = np.array(rows), np.empty((0, 5))
     args = (px, py, th, kappa, L, 0, 1, 0.2)
-    v = arc_clearance(*args, circles, *none)
-    least = min(arc_clearance(*args, circles[i : i + 1], *none) for i in range(len(circles)))
+    v = arc_clearance(*args, circles, caps, np.empty((0, 7)), np.empty((0, 6)), np.empty((0, 8)))
+    least = least_alone(args, circles, caps)
     assert least <= v <= least + 1e-9
