@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fmpc_shield import _compile_log, _jit
+from fmpc_shield import _compile_log, _jit, _tiers
 from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.registration import QUADROTOR_SHIELDED_ENV_ID, SHIELDED_ENV_ID
 
@@ -59,23 +59,24 @@ def warmup(platforms: Sequence[str] = tuple(PLATFORMS), steps: int = 3) -> list[
     import gymnasium as gym
 
     out = []
-    for platform in platforms:
-        before, t0 = _jit.kernel_stats(), time.perf_counter()
-        for config in SCENES:
-            env = gym.make(PLATFORMS[platform], config=config)
-            try:
-                env.reset(seed=0)
-                env.action_space.seed(0)
-                for _ in range(steps):
-                    _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-                    if terminated or truncated:
-                        env.reset()
-            finally:
-                env.close()
-        after = _jit.kernel_stats()
-        out.append({"platform": platform, "seconds": time.perf_counter() - t0,
-                    "compiled": after["compiled"] - before["compiled"],
-                    "loaded": after["loaded"] - before["loaded"]})  # fmt: skip
+    with _tiers.compiling():  # a warmup compiles here, never interpreted
+        for platform in platforms:
+            before, t0 = _jit.kernel_stats(), time.perf_counter()
+            for config in SCENES:
+                env = gym.make(PLATFORMS[platform], config=config)
+                try:
+                    env.reset(seed=0)
+                    env.action_space.seed(0)
+                    for _ in range(steps):
+                        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                        if terminated or truncated:
+                            env.reset()
+                finally:
+                    env.close()
+            after = _jit.kernel_stats()
+            out.append({"platform": platform, "seconds": time.perf_counter() - t0,
+                        "compiled": after["compiled"] - before["compiled"],
+                        "loaded": after["loaded"] - before["loaded"]})  # fmt: skip
     _jit.flush_compile_log()
     return out
 

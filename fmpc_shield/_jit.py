@@ -50,11 +50,14 @@ lists them (``cache_folders``: every ``fmpc_shield-*`` folder at the four places
 compiles afresh). Caches written before the key existed (``*.nbi``, ``*.nbc`` directly in
 ``__pycache__``) can be deleted as well.
 
-**The cold start.** A process with an empty cache compiles each kernel the first time it is
-called (numba compiles lazily; no kernel has an eager signature, so importing compiles nothing
-and a platform compiles only the kernels its steps call), and says so in one log line per batch
-of compiles (``fmpc_shield._compile_log``: logger ``fmpc_shield._jit``, INFO, with the count,
-the seconds and the folder). ``python -m fmpc_shield warmup`` compiles ahead of time what each
+**The cold start.** Each kernel's dispatcher is a ``fmpc_shield._tiers.TieredDispatcher``: in
+the default tiered mode a call that misses the cache runs the kernel's Python source while a
+compile server fills the cache (the same bits; a cold process steps at once), and in the
+compile mode (``FMPC_SHIELD_JIT=compile``) the process compiles the kernel at its first call
+(numba compiles lazily; no kernel has an eager signature, so importing compiles nothing and a
+platform compiles only the kernels its steps call) and says so in one log line per batch of
+compiles (``fmpc_shield._compile_log``: logger ``fmpc_shield._jit``, INFO, with the count, the
+seconds and the folder). ``python -m fmpc_shield warmup`` compiles ahead of time what each
 platform's first steps compile (``fmpc_shield.__main__``); ``scripts/cold_start.py`` measures
 the cold and warm first steps and each kernel's compile. One option of ``kernel`` cuts compile
 time where a kernel allows it: ``opt``, LLVM's optimisation level of the kernel's own passes,
@@ -84,12 +87,12 @@ from typing import Any, ClassVar, TypeVar, overload
 import numba
 from numba.core import config as numba_config
 from numba.core.caching import FunctionCache, _CacheLocator
-from numba.core.dispatcher import Dispatcher
 from numba.misc.appdirs import AppDirs
 
 from fmpc_shield import _compile_log
 from fmpc_shield._compile_log import cache_location, kernel_stats
 from fmpc_shield._compile_log import flush as flush_compile_log
+from fmpc_shield._tiers import TieredDispatcher
 from fmpc_shield.errors import InvalidArgumentError
 
 __all__ = [
@@ -330,9 +333,10 @@ def _declare(fn: F, opt: int | None, stacklevel: int) -> F:
     options: dict[str, Any] = {}
     if opt is not None and _LEAN_PIPELINES is not None:
         options["pipeline_class"] = _LEAN_PIPELINES(opt)
-    dispatcher = numba.njit(cache=False, **options)(fn)
-    if not isinstance(dispatcher, Dispatcher):  # NUMBA_DISABLE_JIT: the plain function
-        return dispatcher
+    if numba_config.DISABLE_JIT:  # numba's switch: the plain function
+        return fn
+    targetoptions = {"nopython": True, "boundscheck": None}  # numba.njit's
+    dispatcher = TieredDispatcher(fn, locals={}, targetoptions=targetoptions, **options)
     try:
         dispatcher._cache = _KeyedCache(fn)  # what Dispatcher.enable_caching does
     except RuntimeError:  # numba's "no locator available": no writable folder

@@ -230,7 +230,14 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"- numba's import: {jit['numba_import']['import_s']:.2f}",
     ]
-    for key, label in (("cold_cache", "empty cache (compile)"), ("warm_cache", "warm cache")):
+    labels = (
+        ("cold_cache", "empty cache (tiered: the kernels run as Python while a server compiles)"),
+        ("warm_cache", "warm cache (the one the server filled)"),
+        ("cold_compiling", "empty cache, compiling in the process (FMPC_SHIELD_JIT=compile)"),
+    )
+    for key, label in labels:
+        if key not in jit:  # a report of a bench before the tiered mode
+            continue
         j = jit[key]
         if j is None:
             lines.append(f"- {label}: not measured (`--quick` or `--no-jit`)")
@@ -244,6 +251,8 @@ def markdown(r: dict[str, Any]) -> str:
                 f"; {j['kernels_compiled']:.0f} kernels and {j['internals_compiled']:.0f} of "
                 f"numba's library functions compiled in {j['compile_s']:.2f}"
             )
+        if j.get("server_s") is not None:
+            line += f"; its compile server done {j['server_s']:.2f} after the start"
         lines.append(line)
         if j.get("log"):
             lines.append(f"  (its log: {j['log'][0]})")

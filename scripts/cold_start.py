@@ -1,21 +1,26 @@
 """The cold start: how long a fresh process takes to its first shielded step, with an empty
-numba cache (every kernel compiled) and with a warm one (every kernel loaded).
+numba cache and with a warm one (every kernel loaded).
 
 Each measurement is one fresh interpreter (``measure``) with ``NUMBA_CACHE_DIR`` pointed at a
-folder of the caller's (``fmpc_shield._jit`` honours it: the first of its cache places); the
-child times ``import fmpc_shield``, ``gym.make`` of the platform's shielded id, ``reset``, the
-first and the second step, and records every numba compile with numba's event API
-(``numba.core.event``, the ``"numba:compile"`` event: it fires for a compile and not for a load
-from the cache), so the report says which kernels compiled in which phase and how long each
-took (its own time, the numba library functions it pulled in, and in all with the kernels it
-calls). The parent times the whole process (wall and CPU).
+folder of the caller's (``fmpc_shield._jit`` honours it: the first of its cache places) and
+``FMPC_SHIELD_JIT`` set (``fmpc_shield._tiers``); the child times ``import fmpc_shield``,
+``gym.make`` of the platform's shielded id, ``reset``, the first and the second step, and
+records every numba compile in it with numba's event API (``numba.core.event``, the
+``"numba:compile"`` event: it fires for a compile and not for a load from the cache), so the
+report says which kernels compiled in which phase and how long each took (its own time, the
+numba library functions it pulled in, and in all with the kernels it calls). The parent times
+the whole process (wall and CPU) and, where the process started a compile server, waits for the
+server to finish (``server_s``). Per platform a round measures ``LABELS``: the cold start a
+user gets (tiered: the kernels run as Python while the server compiles them), a process that
+loads the cache the server filled, and the cold start that compiles every kernel in the process
+(numba's way, ``FMPC_SHIELD_JIT=compile``; its compiles make the kernel table).
 
 ::
 
     python scripts/cold_start.py [--platforms car,quadrotor] [--repeats 3] [--out DIR]
 
-prints a table of medians (empty cache, then warm cache per platform, each repeat interleaved)
-and the kernels of the first cold car step, and writes ``cold_start.json`` into ``--out``.
+prints a table of medians (each round's processes interleaved) and the costliest kernel
+compiles per platform, and writes ``cold_start.json`` into ``--out``.
 ``scripts/bench.py`` imports ``measure`` (``sys.path`` starts with ``scripts/``).
 """
 
@@ -42,6 +47,14 @@ PLATFORMS = {
     "car": "fmpc_shield/AckermannBarriersShielded-v0",
     "quadrotor": "fmpc_shield/QuadrotorBarriersShielded-v0",
 }
+#: The processes of a round, per platform (label, ``FMPC_SHIELD_JIT``): the cold start a user
+#: gets (tiered: kernels run as Python while a server compiles them), a process of the cache
+#: it filled, and the cold start of numba's way (every kernel compiled in the process).
+LABELS = (
+    ("empty cache", "tiered"),
+    ("warm cache", "tiered"),
+    ("empty cache, compiling", "compile"),
+)
 #: The phases the child times, in order.
 PHASES = ("import", "make", "reset", "first_step", "second_step")
 
@@ -119,8 +132,14 @@ def _child(platform: str) -> dict[str, Any]:
     if flush is not None:
         flush()
     ours = [r for r in records if r["name"].startswith("fmpc_shield")]
+    try:
+        from fmpc_shield import _tiers
+    except ImportError:  # sources before the tiered mode: every kernel compiles in the process
+        _tiers = None
     return {
         **times,
+        "mode": "compile" if _tiers is None else _tiers.mode(),
+        "server_pid": None if _tiers is None else _tiers.server_pid(),
         "cpu_s": time.process_time() - cpu_start,
         "version": fmpc_shield.__version__,
         "kernels_compiled": len(ours),
@@ -131,16 +150,22 @@ def _child(platform: str) -> dict[str, Any]:
     }
 
 
-def measure(platform: str, cache_dir: str | os.PathLike[str]) -> dict[str, Any]:
+def measure(
+    platform: str, cache_dir: str | os.PathLike[str], mode: str = "tiered"
+) -> dict[str, Any]:
     """One fresh process to the second shielded step of ``platform`` (``"car"`` or
-    ``"quadrotor"``) with ``NUMBA_CACHE_DIR=cache_dir``: the phases' times (s), the process's
-    wall and CPU time, the compiles (each kernel's name, signature, phase and times) and the
-    package's log messages. An empty ``cache_dir`` measures the cold start, a filled one the
-    warm start."""
+    ``"quadrotor"``) with ``NUMBA_CACHE_DIR=cache_dir`` and ``FMPC_SHIELD_JIT=mode``: the
+    phases' times (s), the process's wall and CPU time, the compiles in it (each kernel's name,
+    signature, phase and times) and the package's log messages. An empty ``cache_dir`` measures
+    the cold start, a filled one the warm start. Where the process started a compile server
+    (the tiered mode's, ``fmpc_shield._tiers``), this waits for it to finish what it was asked:
+    ``server_s``, from the process's start to the server's exit (the cache then holds every
+    kernel the process called)."""
     if platform not in PLATFORMS:
         raise ValueError(f"platform must be one of {sorted(PLATFORMS)}, got {platform!r}")
     env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
     env["NUMBA_CACHE_DIR"] = str(cache_dir)
+    env["FMPC_SHIELD_JIT"] = mode
     env.setdefault("OMP_NUM_THREADS", "1")
     before = os.times()
     t0 = time.perf_counter()
@@ -151,10 +176,25 @@ def measure(platform: str, cache_dir: str | os.PathLike[str]) -> dict[str, Any]:
     if proc.returncode != 0:
         raise RuntimeError(f"the {platform} child failed:\n{proc.stderr[-4000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
+    pid = out.get("server_pid")
+    out["server_s"] = None if pid is None else _wait_gone(pid) - t0
     out.update(platform=platform, process_s=wall,
                process_cpu_s=(after.children_user - before.children_user)
                + (after.children_system - before.children_system))  # fmt: skip
     return out
+
+
+def _wait_gone(pid: int, timeout: float = 900.0) -> float:
+    """The ``perf_counter`` at which process ``pid`` (not a child of this one) has exited,
+    polled every 50 ms."""
+    deadline = time.perf_counter() + timeout
+    while time.perf_counter() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return time.perf_counter()
+        time.sleep(0.05)
+    raise RuntimeError(f"the compile server {pid} still runs after {timeout:.0f} s")
 
 
 def kernel_table(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -191,27 +231,33 @@ def _summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
     keys = [f"{p}_s" for p in PHASES]
     keys += ["to_first_step_s", "process_s", "process_cpu_s", "compile_s"]
     keys += ["kernels_compiled", "internals_compiled"]
-    return {key: _median(runs, key) for key in keys} | {"n": len(runs)}
+    served = [r["server_s"] for r in runs if r.get("server_s") is not None]
+    server = statistics.median(served) if len(served) == len(runs) else None
+    return {key: _median(runs, key) for key in keys} | {"server_s": server, "n": len(runs)}
 
 
 def report(results: dict[str, Any], top: int) -> str:
-    """The table of medians and the slowest kernels of the first cold car step, as text."""
-    head = (f"{'':22s}{'import':>8s}{'make':>8s}{'reset':>8s}{'step 1':>8s}{'step 2':>9s}"
-            f"{'to 1st':>8s}{'process':>9s}{'cpu':>7s}{'compiled':>10s}")  # fmt: skip
+    """The table of medians and each platform's costliest kernel compiles, as text."""
+    w = max(map(len, results["summary"]), default=0) + 1
+    head = (f"{'':{w}s}{'import':>8s}{'make':>8s}{'reset':>8s}{'step 1':>8s}{'step 2':>9s}"
+            f"{'to 1st':>8s}{'process':>9s}{'cpu':>7s}{'compiled':>10s}{'server':>8s}")  # fmt: skip
     lines = [f"medians of {results['repeats']} fresh processes (s; step 2 in ms), load average "
              f"{results['load_before'][0]:.2f} before, {results['load_after'][0]:.2f} after",
              head]  # fmt: skip
     for label, s in results["summary"].items():
         lines.append(
-            f"{label:22s}{s['import_s']:8.2f}{s['make_s']:8.2f}{s['reset_s']:8.2f}"
+            f"{label:{w}s}{s['import_s']:8.2f}{s['make_s']:8.2f}{s['reset_s']:8.2f}"
             f"{s['first_step_s']:8.2f}{1e3 * s['second_step_s']:9.2f}{s['to_first_step_s']:8.2f}"
             f"{s['process_s']:9.2f}{s['process_cpu_s']:7.2f}"
             f"{s['kernels_compiled']:5.0f}+{s['internals_compiled']:<4.0f}"
+            + (f"{s['server_s']:8.2f}" if s.get("server_s") is not None else f"{'-':>8s}")
         )
-    lines.append("(compiled: the package's kernels + numba's library functions)")
+    lines.append("(compiled: in the process, the package's kernels + numba's library "
+                 "functions; server: from the start to the compile server's exit)")  # fmt: skip
     for platform, rows in results["kernels"].items():
-        lines += ["", f"{platform}, empty cache: the {top} costliest of {len(rows)} kernel "
-                  "compiles (s: own, numba library functions inside, with callees)"]  # fmt: skip
+        lines += ["", f"{platform}, {LABELS[2][0]}: the {top} costliest of {len(rows)} kernel "
+                  "compiles in the process (s: own, numba library functions inside, with "
+                  "callees)"]  # fmt: skip
         for r in rows[:top]:
             lines.append(f"  {r['self_s']:6.2f} {r['library_s']:6.2f} {r['total_s']:6.2f}  "
                          f"{r['phase']:<11s} {r['kernel']}")  # fmt: skip
@@ -219,19 +265,22 @@ def report(results: dict[str, Any], top: int) -> str:
 
 
 def run(platforms: list[str], repeats: int) -> dict[str, Any]:
-    """``repeats`` rounds, each an empty-cache then a warm-cache process per platform."""
+    """``repeats`` rounds, each per platform a process of each of ``LABELS``."""
     runs: dict[str, list[dict[str, Any]]] = {}
-    total, k = 2 * repeats * len(platforms), 0
+    total, k = len(LABELS) * repeats * len(platforms), 0
     load_before = os.getloadavg()
     for _ in range(repeats):
         for platform in platforms:
             cache = tempfile.mkdtemp(prefix="fmpc_shield-cold-")
             try:
-                for label in ("empty cache", "warm cache"):
+                for label, mode in LABELS:
                     k += 1
                     print(f"[{k}/{total}] {platform}, {label} ...", end=" ", file=sys.stderr,
                           flush=True)  # fmt: skip
-                    out = measure(platform, cache)
+                    if label == LABELS[2][0]:  # numba's way needs an empty cache of its own
+                        shutil.rmtree(cache, ignore_errors=True)
+                        os.makedirs(cache)
+                    out = measure(platform, cache, mode)
                     runs.setdefault(f"{platform}, {label}", []).append(out)
                     print(f"first step {out['first_step_s']:.2f} s, process "
                           f"{out['process_s']:.2f} s", file=sys.stderr)  # fmt: skip
@@ -243,7 +292,7 @@ def run(platforms: list[str], repeats: int) -> dict[str, Any]:
         "load_after": os.getloadavg(),
         "cpu": _cpu_name(),
         "summary": {label: _summary(rs) for label, rs in runs.items()},
-        "kernels": {p: kernel_table(runs[f"{p}, empty cache"]) for p in platforms},
+        "kernels": {p: kernel_table(runs[f"{p}, {LABELS[2][0]}"]) for p in platforms},
         "runs": runs,
     }
 

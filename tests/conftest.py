@@ -3,6 +3,9 @@
 Under CI (``CI`` set, as ``.ci/run`` is run) hypothesis derandomises its examples, so a run
 on a fresh clone is reproducible; locally it explores new examples each run.
 
+``FMPC_SHIELD_JIT=compile`` unless set (``fmpc_shield._tiers``): kernels compile in the
+process, numba's way, in every test process and its children.
+
 ``site``: the documentation site, built once a session for ``test_docs.py`` and
 ``test_docs_build.py`` (read with ``docs_site``).
 """
@@ -18,6 +21,10 @@ from pathlib import Path
 import pytest
 from docs_site import ROOT, _need
 from hypothesis import settings
+
+# The suite compiles its kernels in each process, as numba does (its timing and its compile
+# logs are what the tests read); tests/test_tiers.py runs the tiered mode, the default.
+os.environ.setdefault("FMPC_SHIELD_JIT", "compile")
 
 settings.register_profile("ci", derandomize=True, print_blob=True)
 if os.environ.get("CI"):

@@ -1,0 +1,300 @@
+"""Kernels that run as Python while a compile server fills the cache: a cold start in seconds.
+
+A process whose numba cache is empty used to compile each kernel at its first call, in the
+process, before the call returned: 10 s to the first shielded step on a quiet machine, 17-30 s
+under load. Under the *tiered* mode (the default) a kernel's first call with given argument
+types that misses the cache runs the kernel's own Python source (``py_func``) instead, and asks a
+*compile server* (a second Python process, ``python -m fmpc_shield._tiers``, started at the
+first such call) to compile that signature into the cache. When the server says it is done the
+next call loads the machine code from the cache (milliseconds) and every later call runs it.
+The process thus steps at once, interpreted (a car step 20-80 ms instead of 0.7 ms), while the
+compiling happens beside it; the cache the server fills is the one every later process loads.
+
+**The same bits.** Tiering may change where a kernel runs, never what it returns: a kernel's
+source run as Python gives the compiled kernel's results bit for bit (no kernel uses fast-math,
+numba's LLVM passes keep IEEE order, and every scalar function is the C library's in both).
+``tests/test_tiers.py`` checks it on seeded rollouts of every registered id, and that a tiered
+process's rollouts equal a compiling process's. Floating-point warnings of the interpreted run
+are silenced (the compiled kernels raise none).
+
+**Which calls are served.** A call from Python into a kernel (not a kernel's call of another
+kernel, which runs in its caller's tier) of a kernel of this package's modules with a writable
+cache (``fmpc_shield._jit``); a kernel defined in a function, outside the package or without a
+cache compiles in the process as before, and so does every call once the server has failed. The
+server compiles the signatures in the order asked (a kernel compiles the kernels it calls with
+it), exits after ``IDLE_S`` seconds without a request (a later miss starts a new one) and, when
+the process that started it exits, finishes what it was asked and exits.
+
+**The mode**, read once from ``FMPC_SHIELD_JIT`` at import: ``tiered`` (default) or ``compile``
+(numba's way: compile in the process at the first call; the server itself runs so, and so do
+the tests). A process forked after the server started asks a server of its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+from numba.core.caching import NullCache
+from numba.core.compiler_lock import global_compiler_lock
+from numba.core.dispatcher import OmittedArg
+from numba.core.registry import CPUDispatcher
+
+from fmpc_shield.errors import InvalidArgumentError
+
+__all__ = [
+    "IDLE_S",
+    "MODES",
+    "MODE_VAR",
+    "TieredDispatcher",
+    "compiling",
+    "mode",
+    "serve",
+    "server_pid",
+]
+
+#: The environment variable that chooses the mode, and its values (the first is the default).
+MODE_VAR = "FMPC_SHIELD_JIT"
+MODES = ("tiered", "compile")
+#: Seconds the compile server waits for a request before it exits.
+IDLE_S = 60.0
+_log = logging.getLogger("fmpc_shield._jit")
+
+
+def _read_mode() -> str:
+    value = os.environ.get(MODE_VAR, MODES[0]).strip().lower() or MODES[0]
+    if value not in MODES:
+        raise InvalidArgumentError(f"{MODE_VAR} must be one of {', '.join(MODES)}; got {value!r}")
+    return value
+
+
+class _Depth(threading.local):
+    """How deep this thread is in interpreted kernels (0: in Python outside any), and whether
+    it compiles here whatever the mode (``compiling``)."""
+
+    depth = 0
+    compile_here = False
+
+
+class _Server:
+    """This process's end of one compile server: the request pipe, and a thread that reads the
+    replies into ``done`` (request numbers) until the server exits."""
+
+    def __init__(self) -> None:
+        req_r, req_w = os.pipe()
+        rep_r, rep_w = os.pipe()
+        # The server imports this very package (its folder first), compiling in its process.
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+        env = {**os.environ, MODE_VAR: "compile", "PYTHONPATH": path}
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "fmpc_shield._tiers", str(req_r), str(rep_w)],
+                pass_fds=(req_r, rep_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL, env=env,
+            )  # fmt: skip
+        finally:
+            os.close(req_r)
+            os.close(rep_w)
+        self._send = Connection(req_w, readable=False)
+        self._recv = Connection(rep_r, writable=False)
+        self.done: set[int] = set()
+        self.alive = True
+        threading.Thread(target=self._read, name="fmpc_shield-compile-server", daemon=True).start()
+
+    def ask(self, number: int, module: str, qualname: str, sig: tuple[Any, ...]) -> bool:
+        """Send a request; False if the server is gone."""
+        try:
+            self._send.send((number, module, qualname, sig))
+        except (OSError, ValueError):
+            self.alive = False
+        return self.alive
+
+    def _read(self) -> None:
+        try:
+            while True:
+                number, error = self._recv.recv()
+                if error is not None:
+                    _log.warning("the compile server could not compile a kernel (%s); it is "
+                                 "compiled in this process instead", error)  # fmt: skip
+                self.done.add(number)  # done or failed: the next call compiles or loads it here
+        except (EOFError, OSError):
+            pass
+        self.alive = False
+        code = self.proc.wait()
+        if code != 0:
+            _log.warning("the compile server (pid %d) exited with code %d; kernels compile in "
+                         "this process from now on", self.proc.pid, code)  # fmt: skip
+
+
+class _Tiers:
+    """The process's tiering: its mode, its server and the requests sent to it."""
+
+    def __init__(self) -> None:
+        self.mode = _read_mode()
+        self.local = _Depth()
+        self.lock = threading.Lock()
+        self.server: _Server | None = None
+        self.failed = False  # the server could not start or died: compile here from now on
+        self.requests: dict[tuple[int, tuple[Any, ...]], tuple[int, _Server]] = {}
+
+    def reset_after_fork(self) -> None:
+        self.__init__()  # type: ignore[misc]  # the parent's server and requests are not ours
+
+    def ready(self, dispatcher: TieredDispatcher, sig: tuple[Any, ...]) -> bool:
+        """True if ``dispatcher`` should compile or load ``sig`` now (numba's way); False if it
+        runs as Python while the server compiles it (asked here, once)."""
+        with self.lock:
+            key = (id(dispatcher), sig)
+            asked = self.requests.get(key)
+            if asked is not None:
+                number, server = asked
+                return number in server.done or not server.alive
+            if self.failed:
+                return True
+            if self.server is None or not self.server.alive:
+                code = None if self.server is None else self.server.proc.poll()
+                if code not in (None, 0):
+                    self.failed = True
+                    return True
+                try:
+                    self.server = _Server()
+                except (OSError, ValueError, TypeError, subprocess.SubprocessError) as exc:
+                    # no interpreter to start (embedded), no pass_fds (Windows), no processes
+                    _log.warning("no compile server (%s); kernels compile in this process", exc)
+                    self.failed = True
+                    return True
+                _log.info("kernels run as Python until a compile server (pid %d) has compiled "
+                          "them into the cache (%s=compile compiles them in this process)",
+                          self.server.proc.pid, MODE_VAR)  # fmt: skip
+            number = len(self.requests)
+            fn = dispatcher.py_func
+            if not self.server.ask(number, fn.__module__, fn.__qualname__, sig):
+                return True
+            self.requests[key] = (number, self.server)
+            return False
+
+
+_TIERS = _Tiers()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_TIERS.reset_after_fork)
+
+
+def mode() -> str:
+    """This process's mode (``FMPC_SHIELD_JIT``): ``"tiered"`` or ``"compile"``."""
+    return _TIERS.mode
+
+
+@contextlib.contextmanager
+def compiling() -> Iterator[None]:
+    """In this thread, kernels compile (or load) in the process whatever the mode: what
+    ``python -m fmpc_shield warmup`` runs under."""
+    local = _TIERS.local
+    before, local.compile_here = local.compile_here, True
+    try:
+        yield
+    finally:
+        local.compile_here = before
+
+
+def server_pid() -> int | None:
+    """The pid of this process's compile server, if one was started (running or not)."""
+    server = _TIERS.server
+    return None if server is None else server.proc.pid
+
+
+class TieredDispatcher(CPUDispatcher):
+    """numba's CPU dispatcher, whose calls that miss run as Python while the server compiles
+    (module docstring). numba's C dispatcher calls ``_compile_for_args`` when no compiled
+    overload matches the arguments and calls what it returns; the rest is numba's."""
+
+    def _servable(self) -> bool:
+        fn = self.py_func
+        return (_TIERS.mode == "tiered" and not _TIERS.local.compile_here
+                and not isinstance(self._cache, NullCache)
+                and fn.__module__.startswith("fmpc_shield")
+                and "<locals>" not in fn.__qualname__)  # fmt: skip
+
+    def _compile_for_args(self, *args: Any, **kws: Any) -> Callable[..., Any]:
+        if _TIERS.local.depth:  # called by an interpreted kernel: interpreted as well
+            return self._interpreted
+        if self._servable():
+            sig = tuple(types_of(self, args))
+            if (id(self), sig) not in _TIERS.requests:  # its first call so: the cache first
+                loaded = self._load(sig)
+                if loaded is not None:
+                    return loaded
+            if not _TIERS.ready(self, sig):
+                return self._interpreted
+        return super()._compile_for_args(*args, **kws)
+
+    def _load(self, sig: tuple[Any, ...]) -> Callable[..., Any] | None:
+        """``sig``'s machine code from the cache, or None: the cache half of numba's
+        ``Dispatcher.compile`` (which would compile on a miss)."""
+        with global_compiler_lock:
+            if (existing := self.overloads.get(sig)) is not None:
+                return existing.entry_point
+            cres = self._cache.load_overload(sig, self.targetctx)
+            if cres is None:
+                return None
+            self._cache_hits[sig] += 1
+            self.targetctx.insert_user_function(cres.entry_point, cres.fndesc, [cres.library])
+            self.add_overload(cres)
+            return cres.entry_point
+
+    def _interpreted(self, *args: Any) -> Any:
+        args = tuple(a.value if type(a) is OmittedArg else a for a in args)
+        local = _TIERS.local
+        if local.depth:
+            return self.py_func(*args)
+        local.depth = 1
+        try:
+            with np.errstate(all="ignore"):
+                return self.py_func(*args)
+        finally:
+            local.depth = 0
+
+
+def types_of(dispatcher: CPUDispatcher, args: tuple[Any, ...]) -> list[Any]:
+    """numba's argument types of a call, as its ``_compile_for_args`` computes them."""
+    from numba.core import types
+
+    return [types.Omitted(a.value) if isinstance(a, OmittedArg) else dispatcher.typeof_pyval(a)
+            for a in args]  # fmt: skip
+
+
+def serve(requests: Connection, replies: Connection, idle_s: float = IDLE_S) -> None:
+    """The compile server's loop: compile each requested kernel signature into the cache and
+    reply ``(number, None)``, or ``(number, error)``; return after ``idle_s`` seconds without a
+    request or when the requesting process has closed its end."""
+    import importlib
+
+    while requests.poll(idle_s):
+        try:
+            number, module, qualname, sig = requests.recv()
+        except EOFError:
+            return
+        try:
+            dispatcher = importlib.import_module(module)
+            for part in qualname.split("."):
+                dispatcher = getattr(dispatcher, part)
+            dispatcher.compile(sig)
+            error = None
+        except Exception as exc:  # reported to the process that asked, which compiles it itself
+            error = f"{module}.{qualname}{sig}: {type(exc).__name__}: {exc}"
+        with contextlib.suppress(OSError):  # the asker has exited: finish its requests anyway
+            replies.send((number, error))
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(KeyboardInterrupt):
+        requests = Connection(int(sys.argv[1]), writable=False)
+        serve(requests, Connection(int(sys.argv[2]), readable=False))

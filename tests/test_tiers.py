@@ -1,0 +1,185 @@
+"""The tiered mode (``fmpc_shield._tiers``): a cold process steps at once with its kernels run
+as Python, a compile server fills the cache beside it, and nothing of the results changes.
+
+Independent truth: numba's compiled kernels (the bits of a compiling process's rollouts),
+numba's own dispatcher statistics (``_cache_hits`` / ``_cache_misses``), and the server's
+process (its pid, killed here). Each tiered process is a fresh interpreter with its own empty
+``NUMBA_CACHE_DIR``; the test process itself compiles (``tests/conftest.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Pipe
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import fmpc_shield  # noqa: F401  (registers the ids)
+from fmpc_shield import _tiers
+from fmpc_shield._vectors import span_norm
+
+ROOT = Path(__file__).resolve().parents[1]
+CAR = "fmpc_shield/AckermannBarriersShielded-v0"
+STEPS = 40
+
+#: A seeded shielded car rollout, in ``FMPC_SHIELD_JIT``'s mode; numba's counts after the first
+#: step and at the end, the server's pid, and the actions and states as JSON (exact floats).
+_ROLLOUT = """
+import json, sys
+import gymnasium as gym
+import numpy as np
+import fmpc_shield, fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
+env = gym.make(sys.argv[1])
+env.reset(seed=3)
+env.action_space.seed(3)
+rows, first = [], None
+for i in range(int(sys.argv[2])):
+    action = env.action_space.sample()
+    _, _, terminated, truncated, _ = env.step(action)
+    rows.append([*map(float, action), *map(float, env.unwrapped.state)])
+    first = first or jit.kernel_stats()
+    if terminated or truncated:
+        env.reset()
+print(json.dumps({"first": first, "last": jit.kernel_stats(), "server": tiers.server_pid(),
+                  "mode": tiers.mode(), "rows": rows}))
+"""
+
+
+def _run(code: str, *args: str, cache: Path, mode: str = "tiered") -> dict:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), _tiers.MODE_VAR: mode}
+    proc = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
+                          text=True, timeout=600, cwd=ROOT)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _wait_gone(pid: int, timeout: float = 300.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    pytest.fail(f"the compile server {pid} still runs after {timeout:.0f} s")
+
+
+def _compiled_rollout(env_id: str, steps: int) -> list[list[float]]:
+    """The same rollout in this (compiling) process."""
+    env = gym.make(env_id)
+    env.reset(seed=3)
+    env.action_space.seed(3)
+    rows = []
+    for _ in range(steps):
+        action = env.action_space.sample()
+        _, _, terminated, truncated, _ = env.step(action)
+        rows.append([*map(float, action), *map(float, env.unwrapped.state)])
+        if terminated or truncated:
+            env.reset()
+    env.close()
+    return rows
+
+
+def test_a_cold_tiered_process_steps_interpreted_with_the_compiled_bits(tmp_path: Path) -> None:
+    cold = _run(_ROLLOUT, CAR, str(STEPS), cache=tmp_path)
+    assert cold["mode"] == "tiered" and cold["server"] is not None
+    # its first step ran as Python: nothing compiled in it, nothing in the cache yet
+    assert cold["first"]["compiled"] == 0 and cold["first"]["loaded"] == 0
+    assert cold["last"]["compiled"] == 0  # whatever ran compiled was the server's
+    assert cold["rows"] == _compiled_rollout(CAR, STEPS)  # bit for bit
+    # the server finishes what it was asked after the process exits; the next process loads it
+    _wait_gone(cold["server"])
+    warm = _run(_ROLLOUT, CAR, "1", cache=tmp_path)
+    assert warm["server"] is None and warm["first"]["compiled"] == 0
+    assert warm["first"]["loaded"] > 0
+    assert warm["rows"] == cold["rows"][:1]
+
+
+def test_every_id_interpreted_gives_the_compiled_bits(tmp_path: Path) -> None:
+    script = str(ROOT / "scripts" / "behaviour_fingerprint.py")
+    runs = {}
+    for name, extra in (("compiled", {}), ("interpreted", {"NUMBA_DISABLE_JIT": "1"})):
+        out = tmp_path / f"{name}.npz"
+        subprocess.run([sys.executable, script, "record", "--seeds", "1", "--steps", "25",
+                        "--out", str(out)], env={**os.environ, **extra}, check=True,
+                       capture_output=True, timeout=600)  # fmt: skip
+        runs[name] = out
+    proc = subprocess.run([sys.executable, script, "compare", str(runs["compiled"]),
+                           str(runs["interpreted"]), "--obs-tol", "0"], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0 and "DIFFERS" not in proc.stdout, proc.stdout
+    assert proc.stdout.count("identical") >= 8, proc.stdout
+
+
+def test_a_dead_server_leaves_the_process_compiling(tmp_path: Path) -> None:
+    code = """
+import json, os, signal, time, numpy as np
+import fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
+from fmpc_shield._vectors import span_norm
+x = np.arange(5.0)
+first = span_norm(x, 1, 4)
+pid = tiers.server_pid()
+os.kill(pid, signal.SIGKILL)
+while tiers._TIERS.server.alive:
+    time.sleep(0.01)
+second = span_norm(x, 1, 4)
+print(json.dumps({"pid": pid, "first": first, "second": second, **jit.kernel_stats()}))
+"""
+    out = _run(code, cache=tmp_path)
+    assert out["pid"] is not None
+    assert out["first"] == out["second"] == float(np.sqrt(1.0 + 4.0 + 9.0))
+    assert out["compiled"] == 1  # compiled here once the server was gone
+
+
+def test_serve_compiles_what_it_is_asked_and_names_what_it_cannot() -> None:
+    requests_r, requests_w = Pipe(duplex=False)
+    replies_r, replies_w = Pipe(duplex=False)
+    server = threading.Thread(target=_tiers.serve, args=(requests_r, replies_w, 5.0))
+    server.start()
+    sig = tuple(_tiers.types_of(span_norm, (np.zeros(3), 0, 3)))
+    requests_w.send((0, "fmpc_shield._vectors", "span_norm", sig))
+    requests_w.send((1, "fmpc_shield._vectors", "no_such_kernel", sig))
+    assert replies_r.recv() == (0, None)
+    number, error = replies_r.recv()
+    assert number == 1 and "no_such_kernel" in error and "AttributeError" in error
+    assert tuple(sig) in {tuple(s) for s in span_norm.overloads}
+    requests_w.close()  # the asking process is gone: the server returns
+    server.join(timeout=10)
+    assert not server.is_alive()
+
+
+def test_serve_returns_when_idle() -> None:
+    requests_r, _requests_w = Pipe(duplex=False)
+    _, replies_w = Pipe(duplex=False)
+    t0 = time.monotonic()
+    _tiers.serve(requests_r, replies_w, idle_s=0.2)
+    assert 0.2 <= time.monotonic() - t0 < 5.0
+
+
+def test_an_unknown_mode_is_refused_naming_the_variable() -> None:
+    env = {**os.environ, _tiers.MODE_VAR: "fast"}
+    proc = subprocess.run([sys.executable, "-c", "import fmpc_shield"], env=env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode != 0
+    assert "FMPC_SHIELD_JIT must be one of tiered, compile; got 'fast'" in proc.stderr
+
+
+def test_compiling_compiles_here_whatever_the_mode(tmp_path: Path) -> None:
+    code = """
+import json, numpy as np
+import fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
+from fmpc_shield._vectors import row_dot
+with tiers.compiling():
+    row_dot(np.ones((2, 3)), 0, np.ones((2, 3)), 1)
+print(json.dumps({"server": tiers.server_pid(), **jit.kernel_stats()}))
+"""
+    out = _run(code, cache=tmp_path)
+    assert out["server"] is None and out["compiled"] + out["loaded"] == 1
