@@ -3,12 +3,13 @@
 A process whose numba cache is empty used to compile each kernel at its first call, in the
 process, before the call returned: 10 s to the first shielded step on a quiet machine, 17-30 s
 under load. Under the *tiered* mode (the default) a kernel's first call with given argument
-types that misses the cache runs the kernel's own Python source (``py_func``) instead, and asks a
-*compile server* (a second Python process, ``python -m fmpc_shield._tiers``, started at the
-first such call) to compile that signature into the cache. When the server says it is done the
-next call loads the machine code from the cache (milliseconds) and every later call runs it.
-The process thus steps at once, interpreted (a car step 20-80 ms instead of 0.7 ms), while the
-compiling happens beside it; the cache the server fills is the one every later process loads.
+types that misses the cache runs the kernel's own Python source (``py_func``) instead, and asks
+a *compile server* (a second Python process started at the first such call, ``_BOOT``: it
+imports the same copy of the package) to compile that signature into the cache. When the
+server says it is done, the next call loads the machine code from the cache (milliseconds) and
+every later call runs it. The process thus steps at once, interpreted (a car step 20-80 ms
+instead of 0.7 ms), while the compiling happens beside it; the cache the server fills is the
+one every later process loads (``docs/results/speed.md``, "The tiered cold start").
 
 **The same bits.** Tiering may change where a kernel runs, never what it returns: a kernel's
 source run as Python gives the compiled kernel's results bit for bit (no kernel uses fast-math,
@@ -67,6 +68,16 @@ MODES = ("tiered", "compile")
 #: Seconds the compile server waits for a request before it exits.
 IDLE_S = 60.0
 _log = logging.getLogger("fmpc_shield._jit")
+#: The server's command: this very package (its folder put first only where the interpreter's
+#: own path would import another copy, so a site-packages folder never shadows the stdlib).
+_BOOT = """import importlib.util, os, sys
+root = sys.argv[1]
+spec = importlib.util.find_spec("fmpc_shield")
+if spec is None or not os.path.abspath(spec.origin).startswith(os.path.join(root, "")):
+    sys.path.insert(0, root)
+from fmpc_shield._tiers import _serve_main
+_serve_main(sys.argv[2:])
+"""
 
 
 def _read_mode() -> str:
@@ -91,16 +102,18 @@ class _Server:
     def __init__(self) -> None:
         req_r, req_w = os.pipe()
         rep_r, rep_w = os.pipe()
-        # The server imports this very package (its folder first), compiling in its process.
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
-        env = {**os.environ, MODE_VAR: "compile", "PYTHONPATH": path}
+        env = {**os.environ, MODE_VAR: "compile"}
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "fmpc_shield._tiers", str(req_r), str(rep_w)],
+                [sys.executable, "-c", _BOOT, root, str(req_r), str(rep_w)],
                 pass_fds=(req_r, rep_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL, env=env,
             )  # fmt: skip
+        except BaseException:
+            os.close(req_w)
+            os.close(rep_r)
+            raise
         finally:
             os.close(req_r)
             os.close(rep_w)
@@ -294,7 +307,8 @@ def serve(requests: Connection, replies: Connection, idle_s: float = IDLE_S) -> 
             replies.send((number, error))
 
 
-if __name__ == "__main__":
+def _serve_main(argv: list[str]) -> None:
+    """The server process's entry (``_BOOT``): ``argv`` the request and reply pipes' ends."""
     with contextlib.suppress(KeyboardInterrupt):
-        requests = Connection(int(sys.argv[1]), writable=False)
-        serve(requests, Connection(int(sys.argv[2]), readable=False))
+        requests = Connection(int(argv[0]), writable=False)
+        serve(requests, Connection(int(argv[1]), readable=False))

@@ -183,3 +183,23 @@ print(json.dumps({"server": tiers.server_pid(), **jit.kernel_stats()}))
 """
     out = _run(code, cache=tmp_path)
     assert out["server"] is None and out["compiled"] + out["loaded"] == 1
+
+
+def test_the_server_imports_the_copy_of_its_process(tmp_path: Path) -> None:
+    """``_BOOT`` puts the asking process's package folder first only where the interpreter's
+    own path would import another copy of the package (never a folder ahead of the stdlib
+    otherwise)."""
+    fake = tmp_path / "fmpc_shield"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("")
+    head, serve_line = _tiers._BOOT.rsplit("from fmpc_shield._tiers import", 1)
+    probe = head + "import fmpc_shield\nprint(fmpc_shield.__file__, sys.path[0] == root)\n"
+    real_root = str(Path(_tiers.__file__).resolve().parents[1])
+    cases = ((str(tmp_path), fake, "True"), (real_root, Path(real_root, "fmpc_shield"), "False"))
+    for root, package, inserted in cases:
+        proc = subprocess.run([sys.executable, "-c", probe, root, "7", "8"], cwd=tmp_path.parent,
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        file, flag = proc.stdout.split()
+        assert Path(file).resolve() == (package / "__init__.py").resolve() and flag == inserted
+    assert "_serve_main(sys.argv[2:])" in serve_line
