@@ -9,8 +9,10 @@ process (its pid, killed here). Each tiered process is a fresh interpreter with 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -90,17 +92,41 @@ def _compiled_rollout(env_id: str, steps: int) -> list[list[float]]:
 
 def test_a_cold_tiered_process_steps_interpreted_with_the_compiled_bits(tmp_path: Path) -> None:
     cold = _run(_ROLLOUT, CAR, str(STEPS), cache=tmp_path)
-    assert cold["mode"] == "tiered" and cold["server"] is not None
-    # its first step ran as Python: nothing compiled in it, nothing in the cache yet
-    assert cold["first"]["compiled"] == 0 and cold["first"]["loaded"] == 0
-    assert cold["last"]["compiled"] == 0  # whatever ran compiled was the server's
-    assert cold["rows"] == _compiled_rollout(CAR, STEPS)  # bit for bit
-    # the server finishes what it was asked after the process exits; the next process loads it
-    _wait_gone(cold["server"])
-    warm = _run(_ROLLOUT, CAR, "1", cache=tmp_path)
-    assert warm["server"] is None and warm["first"]["compiled"] == 0
-    assert warm["first"]["loaded"] > 0
-    assert warm["rows"] == cold["rows"][:1]
+    try:
+        assert cold["mode"] == "tiered" and cold["server"] is not None
+        # its first step ran as Python: nothing compiled in it, nothing in the cache yet
+        assert cold["first"]["compiled"] == 0 and cold["first"]["loaded"] == 0
+        assert cold["last"]["compiled"] == 0  # whatever ran compiled was the server's
+        assert cold["rows"] == _compiled_rollout(CAR, STEPS)  # bit for bit
+    finally:  # its server would go on compiling the car's kernels beside the other tests
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(cold["server"], signal.SIGKILL)
+
+
+def test_the_server_fills_the_cache_the_process_and_the_next_load(tmp_path: Path) -> None:
+    code = """
+import json, time, numpy as np
+import fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
+from fmpc_shield._vectors import span_norm
+x = np.arange(5.0)
+first = span_norm(x, 1, 4)
+stats = [jit.kernel_stats()]
+server = tiers._TIERS.server
+while server is not None and not server.done:  # its reply: compiled into the cache
+    time.sleep(0.02)
+second = span_norm(x, 1, 4)
+stats.append(jit.kernel_stats())
+print(json.dumps({"server": tiers.server_pid(), "values": [first, second], "stats": stats}))
+"""
+    cold = _run(code, cache=tmp_path)
+    assert cold["server"] is not None
+    assert cold["values"] == [float(np.sqrt(1.0 + 4.0 + 9.0))] * 2
+    after_first, after_second = cold["stats"]
+    assert after_first["compiled"] == after_first["loaded"] == 0  # interpreted
+    assert after_second["compiled"] == 0 and after_second["loaded"] == 1  # the server's code
+    _wait_gone(cold["server"])  # it exits once its process has
+    warm = _run(code, cache=tmp_path)
+    assert warm["server"] is None and warm["stats"][0] == {**after_second, "loaded": 1}
 
 
 def test_every_id_interpreted_gives_the_compiled_bits(tmp_path: Path) -> None:
