@@ -39,6 +39,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from multiprocessing.connection import Connection
 from typing import Any
@@ -120,16 +121,25 @@ class _Server:
         self._send = Connection(req_w, readable=False)
         self._recv = Connection(rep_r, writable=False)
         self.done: set[int] = set()
+        self._count = threading.Lock()
+        self.asked = self.batch = 0  # requests sent, and those of the batch being compiled
+        self.batch_start: float | None = None  # when the batch's first request was sent
         self.alive = True
         threading.Thread(target=self._read, name="fmpc_shield-compile-server", daemon=True).start()
 
     def ask(self, number: int, module: str, qualname: str, sig: tuple[Any, ...]) -> bool:
         """Send a request; False if the server is gone."""
+        with self._count:  # counted first: the reply may be read before send returns
+            if self.batch_start is None:
+                self.batch_start, self.batch = time.perf_counter(), 0
+            self.asked += 1
+            self.batch += 1
         try:
             self._send.send((number, module, qualname, sig))
         except (OSError, ValueError):
             self.alive = False
-        return self.alive
+            return False
+        return True
 
     def _read(self) -> None:
         try:
@@ -139,6 +149,12 @@ class _Server:
                     _log.warning("the compile server could not compile a kernel (%s); it is "
                                  "compiled in this process instead", error)  # fmt: skip
                 self.done.add(number)  # done or failed: the next call compiles or loads it here
+                with self._count:
+                    if len(self.done) == self.asked and self.batch_start is not None:
+                        _log.info("the compile server compiled %d kernel signatures in %.1f s; "
+                                  "they load from the cache from now on", self.batch,
+                                  time.perf_counter() - self.batch_start)  # fmt: skip
+                        self.batch_start = None
         except (EOFError, OSError):
             pass
         self.alive = False
@@ -152,15 +168,16 @@ class _Tiers:
     """The process's tiering: its mode, its server and the requests sent to it."""
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh state (a forked child's: the parent's server and requests are not its)."""
         self.mode = _read_mode()
         self.local = _Depth()
         self.lock = threading.Lock()
         self.server: _Server | None = None
         self.failed = False  # the server could not start or died: compile here from now on
         self.requests: dict[tuple[int, tuple[Any, ...]], tuple[int, _Server]] = {}
-
-    def reset_after_fork(self) -> None:
-        self.__init__()  # type: ignore[misc]  # the parent's server and requests are not ours
 
     def ready(self, dispatcher: TieredDispatcher, sig: tuple[Any, ...]) -> bool:
         """True if ``dispatcher`` should compile or load ``sig`` now (numba's way); False if it
@@ -198,7 +215,7 @@ class _Tiers:
 
 _TIERS = _Tiers()
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_TIERS.reset_after_fork)
+    os.register_at_fork(after_in_child=_TIERS.reset)
 
 
 def mode() -> str:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -105,7 +106,13 @@ def test_a_cold_tiered_process_steps_interpreted_with_the_compiled_bits(tmp_path
 
 def test_the_server_fills_the_cache_the_process_and_the_next_load(tmp_path: Path) -> None:
     code = """
-import json, time, numpy as np
+import json, logging, time, numpy as np
+messages = []
+class Collect(logging.Handler):
+    def emit(self, record):
+        messages.append(record.getMessage())
+logging.getLogger("fmpc_shield").setLevel(logging.INFO)
+logging.getLogger("fmpc_shield").addHandler(Collect())
 import fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
 from fmpc_shield._vectors import span_norm
 x = np.arange(5.0)
@@ -116,7 +123,13 @@ while server is not None and not server.done:  # its reply: compiled into the ca
     time.sleep(0.02)
 second = span_norm(x, 1, 4)
 stats.append(jit.kernel_stats())
-print(json.dumps({"server": tiers.server_pid(), "values": [first, second], "stats": stats}))
+deadline = time.monotonic() + 30  # the reader thread logs right after the reply
+while not any(m.startswith("the compile server compiled") for m in messages):
+    if time.monotonic() > deadline:
+        break
+    time.sleep(0.01)
+print(json.dumps({"server": tiers.server_pid(), "values": [first, second], "stats": stats,
+                  "log": messages}))
 """
     cold = _run(code, cache=tmp_path)
     assert cold["server"] is not None
@@ -124,6 +137,10 @@ print(json.dumps({"server": tiers.server_pid(), "values": [first, second], "stat
     after_first, after_second = cold["stats"]
     assert after_first["compiled"] == after_first["loaded"] == 0  # interpreted
     assert after_second["compiled"] == 0 and after_second["loaded"] == 1  # the server's code
+    # the log says so: the server's pid when it starts, one line with the time when it is done
+    assert any(f"compile server (pid {cold['server']})" in m for m in cold["log"]), cold["log"]
+    done = [m for m in cold["log"] if m.startswith("the compile server compiled")]
+    assert len(done) == 1 and re.search(r"compiled 1 kernel signatures in [0-9.]+ s", done[0])
     _wait_gone(cold["server"])  # it exits once its process has
     warm = _run(code, cache=tmp_path)
     assert warm["server"] is None and warm["stats"][0] == {**after_second, "loaded": 1}
