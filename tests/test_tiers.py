@@ -24,10 +24,18 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import fmpc_shield  # noqa: F401  (registers the ids)
 from fmpc_shield import _tiers
 from fmpc_shield._vectors import span_norm
+from fmpc_shield.barriers.ellipse_distance import dual_bound, ellipse_axes
+from fmpc_shield.safe_set.quadratic_contacts import (
+    _cholesky_lower,
+    _jacobi_eigh,
+    quadratic_forms,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CAR = "fmpc_shield/AckermannBarriersShielded-v0"
@@ -246,3 +254,48 @@ def test_the_server_imports_the_copy_of_its_process(tmp_path: Path) -> None:
         file, flag = proc.stdout.split()
         assert Path(file).resolve() == (package / "__init__.py").resolve() and flag == inserted
     assert "_serve_main(sys.argv[2:])" in serve_line
+
+
+_finite = st.floats(-50.0, 50.0, allow_nan=False, allow_subnormal=False)
+
+
+def _spd(seed: int, n: int) -> np.ndarray:
+    m = np.random.default_rng(seed).normal(size=(n, n))
+    return m @ m.T + 0.1 * np.eye(n)
+
+
+@settings(max_examples=60, deadline=None)
+@given(e=st.tuples(_finite, _finite, _finite, _finite),
+       q=st.tuples(st.floats(0.0, 20.0), st.floats(0.0, 20.0)),
+       axes=st.tuples(st.floats(0.1, 10.0), st.floats(0.1, 10.0)),
+       sigma=st.sampled_from([1.0, -1.0]))  # fmt: skip
+def test_scalar_kernels_interpreted_give_their_compiled_bits(e, q, axes, sigma) -> None:
+    """What the tiered mode runs before a kernel compiles (its ``py_func``) returns the
+    compiled kernel's bits, on random inputs of scalar kernels with square roots, divisions and
+    a Newton loop."""
+    assert ellipse_axes.py_func(*e) == ellipse_axes(*e)
+    a0, a1 = max(axes), min(axes)
+    args = (q[0], q[1], a0, a1, sigma * a0 * a0, sigma * a1 * a1, -sigma * a1 * a1 + 1e-9, sigma)
+    interpreted, compiled = dual_bound.py_func(*args), dual_bound(*args)
+    assert interpreted == compiled or (np.isnan(interpreted) and np.isnan(compiled))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 4), k=st.integers(1, 6))
+def test_array_kernels_interpreted_give_their_compiled_bits(seed: int, n: int, k: int) -> None:
+    """The same for array kernels: quadratic forms, a Cholesky factor and a Jacobi
+    eigen-decomposition (in place) of random symmetric positive-definite matrices."""
+    rng = np.random.default_rng(seed)
+    d, centers = rng.normal(size=n + 2), rng.normal(size=(k, n))
+    E = np.stack([_spd(seed + j, n) for j in range(k)])
+    assert np.array_equal(quadratic_forms.py_func(d, centers, E), quadratic_forms(d, centers, E))
+    S = _spd(seed, n)
+    assert np.array_equal(_cholesky_lower.py_func(S), _cholesky_lower(S))
+    outs = []
+    for run in (_jacobi_eigh.py_func, _jacobi_eigh):
+        a, U, s = S.copy(), np.empty((n, n)), np.empty(n)
+        with np.errstate(all="ignore"):  # as the tiered mode runs it
+            run(a, U, s)
+        outs.append((a, U, s))
+    for x, y in zip(*outs, strict=True):
+        assert np.array_equal(x, y)
