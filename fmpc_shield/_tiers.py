@@ -13,10 +13,12 @@ one every later process loads (``docs/results/speed.md``, "The tiered cold start
 
 **The same bits.** Tiering may change where a kernel runs, never what it returns: a kernel's
 source run as Python gives the compiled kernel's results bit for bit (no kernel uses fast-math,
-numba's LLVM passes keep IEEE order, and every scalar function is the C library's in both).
-``tests/test_tiers.py`` checks it on seeded rollouts of every registered id, and that a tiered
-process's rollouts equal a compiling process's. Floating-point warnings of the interpreted run
-are silenced (the compiled kernels raise none).
+numba's LLVM passes keep IEEE order, and every scalar function is the C library's in both, but
+for CPython's own ``math.hypot``: the tiers run the source with ``_MATH``, whose ``hypot`` is the
+C library's). ``tests/test_tiers.py`` checks it on seeded rollouts of every registered id in
+the ``interpret`` mode, on random inputs of single kernels, and that a tiered process's
+rollouts equal a compiling process's. Floating-point warnings of the interpreted run are
+silenced (the compiled kernels raise none).
 
 **Which calls are served.** A call from Python into a kernel (not a kernel's call of another
 kernel, which runs in its caller's tier) of a kernel of this package's modules with a writable
@@ -26,20 +28,24 @@ server compiles the signatures in the order asked (a kernel compiles the kernels
 it), exits after ``IDLE_S`` seconds without a request (a later miss starts a new one) and, when
 the process that started it exits, finishes what it was asked and exits.
 
-**The mode**, read once from ``FMPC_SHIELD_JIT`` at import: ``tiered`` (default) or ``compile``
+**The mode**, read once from ``FMPC_SHIELD_JIT`` at import: ``tiered`` (default), ``compile``
 (numba's way: compile in the process at the first call; the server itself runs so, and so do
-the tests). A process forked after the server started asks a server of its own.
+the tests) or ``interpret`` (every kernel as Python, never compiled: 30-100 times slower; what
+the tests compare with the compiled bits, and a debugger can step into). A process forked after
+the server started asks a server of its own.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import subprocess
 import sys
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator
 from multiprocessing.connection import Connection
 from typing import Any
@@ -65,7 +71,7 @@ __all__ = [
 
 #: The environment variable that chooses the mode, and its values (the first is the default).
 MODE_VAR = "FMPC_SHIELD_JIT"
-MODES = ("tiered", "compile")
+MODES = ("tiered", "compile", "interpret")
 #: Seconds the compile server waits for a request before it exits.
 IDLE_S = 60.0
 _log = logging.getLogger("fmpc_shield._jit")
@@ -86,6 +92,19 @@ def _read_mode() -> str:
     if value not in MODES:
         raise InvalidArgumentError(f"{MODE_VAR} must be one of {', '.join(MODES)}; got {value!r}")
     return value
+
+
+def _c_hypot(x: float, y: float) -> float:
+    """The C library's ``hypot``, which numba's ``math.hypot`` calls (numpy's ``hypot`` calls
+    it too); CPython's ``math.hypot`` has its own rounding, 1 ulp apart on about 0.6% of inputs."""
+    return float(np.hypot(x, y))
+
+
+#: ``math`` as compiled kernels see it: CPython's, but for ``hypot`` (the only function of those
+#: the kernels call whose CPython and numba bits differ: ``tests/test_tiers.py``).
+_MATH = types.ModuleType("math", "math with the C library's hypot (fmpc_shield._tiers)")
+_MATH.__dict__.update({k: v for k, v in vars(math).items() if not k.startswith("__")})
+_MATH.hypot = _c_hypot  # type: ignore[attr-defined]
 
 
 class _Depth(threading.local):
@@ -254,7 +273,7 @@ class TieredDispatcher(CPUDispatcher):
                 and "<locals>" not in fn.__qualname__)  # fmt: skip
 
     def _compile_for_args(self, *args: Any, **kws: Any) -> Callable[..., Any]:
-        if _TIERS.local.depth:  # called by an interpreted kernel: interpreted as well
+        if _TIERS.local.depth or _TIERS.mode == "interpret":  # in an interpreted kernel
             return self._interpreted
         if self._servable():
             sig = tuple(types_of(self, args))
@@ -280,24 +299,38 @@ class TieredDispatcher(CPUDispatcher):
             self.add_overload(cres)
             return cres.entry_point
 
+    def python(self) -> Callable[..., Any]:
+        """The kernel's source as the tiers run it: ``py_func`` reading ``_MATH`` for ``math``
+        (made once)."""
+        fn = self.__dict__.get("_python")
+        if fn is None:
+            py = self.py_func
+            fn = py
+            if py.__globals__.get("math") is math:  # a snapshot: kernels read only constants
+                fn = types.FunctionType(py.__code__, {**py.__globals__, "math": _MATH},
+                                        py.__name__, py.__defaults__, py.__closure__)  # fmt: skip
+                fn.__kwdefaults__ = py.__kwdefaults__
+            self.__dict__["_python"] = fn
+        return fn
+
     def _interpreted(self, *args: Any) -> Any:
         args = tuple(a.value if type(a) is OmittedArg else a for a in args)
         local = _TIERS.local
         if local.depth:
-            return self.py_func(*args)
+            return self.python()(*args)
         local.depth = 1
         try:
             with np.errstate(all="ignore"):
-                return self.py_func(*args)
+                return self.python()(*args)
         finally:
             local.depth = 0
 
 
 def types_of(dispatcher: CPUDispatcher, args: tuple[Any, ...]) -> list[Any]:
     """numba's argument types of a call, as its ``_compile_for_args`` computes them."""
-    from numba.core import types
+    from numba.core import types as nb_types
 
-    return [types.Omitted(a.value) if isinstance(a, OmittedArg) else dispatcher.typeof_pyval(a)
+    return [nb_types.Omitted(a.value) if isinstance(a, OmittedArg) else dispatcher.typeof_pyval(a)
             for a in args]  # fmt: skip
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import signal
@@ -22,6 +23,7 @@ from multiprocessing.connection import Pipe
 from pathlib import Path
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -46,6 +48,7 @@ STEPS = 40
 _ROLLOUT = """
 import json, sys
 import gymnasium as gym
+import numba
 import numpy as np
 import fmpc_shield, fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
 env = gym.make(sys.argv[1])
@@ -157,7 +160,7 @@ print(json.dumps({"server": tiers.server_pid(), "values": [first, second], "stat
 def test_every_id_interpreted_gives_the_compiled_bits(tmp_path: Path) -> None:
     script = str(ROOT / "scripts" / "behaviour_fingerprint.py")
     runs = {}
-    for name, extra in (("compiled", {}), ("interpreted", {"NUMBA_DISABLE_JIT": "1"})):
+    for name, extra in (("compiled", {}), ("interpreted", {_tiers.MODE_VAR: "interpret"})):
         out = tmp_path / f"{name}.npz"
         subprocess.run([sys.executable, script, "record", "--seeds", "1", "--steps", "25",
                         "--out", str(out)], env={**os.environ, **extra}, check=True,
@@ -220,7 +223,7 @@ def test_an_unknown_mode_is_refused_naming_the_variable() -> None:
     proc = subprocess.run([sys.executable, "-c", "import fmpc_shield"], env=env,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode != 0
-    assert "FMPC_SHIELD_JIT must be one of tiered, compile; got 'fast'" in proc.stderr
+    assert "FMPC_SHIELD_JIT must be one of tiered, compile, interpret; got 'fast'" in proc.stderr
 
 
 def test_compiling_compiles_here_whatever_the_mode(tmp_path: Path) -> None:
@@ -270,13 +273,15 @@ def _spd(seed: int, n: int) -> np.ndarray:
        axes=st.tuples(st.floats(0.1, 10.0), st.floats(0.1, 10.0)),
        sigma=st.sampled_from([1.0, -1.0]))  # fmt: skip
 def test_scalar_kernels_interpreted_give_their_compiled_bits(e, q, axes, sigma) -> None:
-    """What the tiered mode runs before a kernel compiles (its ``py_func``) returns the
-    compiled kernel's bits, on random inputs of scalar kernels with square roots, divisions and
-    a Newton loop."""
-    assert ellipse_axes.py_func(*e) == ellipse_axes(*e)
+    """What the tiered mode runs before a kernel compiles (its source, ``python()``) returns
+    the compiled kernel's bits, on random inputs of scalar kernels with hypot, square roots,
+    divisions and a Newton loop (CPython's own ``math.hypot`` would not: a test below)."""
+    assert ellipse_axes.python()(*e) == ellipse_axes(*e)
     a0, a1 = max(axes), min(axes)
-    args = (q[0], q[1], a0, a1, sigma * a0 * a0, sigma * a1 * a1, -sigma * a1 * a1 + 1e-9, sigma)
-    interpreted, compiled = dual_bound.py_func(*args), dual_bound(*args)
+    sa0, sa1 = sigma * a0 * a0, sigma * a1 * a1
+    lo = max(-sa0, -sa1) + 1e-9 * a0 * a0  # right of every pole 1 / (nu + sa_i)
+    args = (q[0], q[1], a0, a1, sa0, sa1, lo, sigma)
+    interpreted, compiled = dual_bound.python()(*args), dual_bound(*args)
     assert interpreted == compiled or (np.isnan(interpreted) and np.isnan(compiled))
 
 
@@ -288,14 +293,34 @@ def test_array_kernels_interpreted_give_their_compiled_bits(seed: int, n: int, k
     rng = np.random.default_rng(seed)
     d, centers = rng.normal(size=n + 2), rng.normal(size=(k, n))
     E = np.stack([_spd(seed + j, n) for j in range(k)])
-    assert np.array_equal(quadratic_forms.py_func(d, centers, E), quadratic_forms(d, centers, E))
+    assert np.array_equal(quadratic_forms.python()(d, centers, E), quadratic_forms(d, centers, E))
     S = _spd(seed, n)
-    assert np.array_equal(_cholesky_lower.py_func(S), _cholesky_lower(S))
+    assert np.array_equal(_cholesky_lower.python()(S), _cholesky_lower(S))
     outs = []
-    for run in (_jacobi_eigh.py_func, _jacobi_eigh):
+    for run in (_jacobi_eigh.python(), _jacobi_eigh):
         a, U, s = S.copy(), np.empty((n, n)), np.empty(n)
         with np.errstate(all="ignore"):  # as the tiered mode runs it
             run(a, U, s)
         outs.append((a, U, s))
     for x, y in zip(*outs, strict=True):
         assert np.array_equal(x, y)
+
+
+def test_the_tiers_hypot_is_numbas_where_cpythons_is_not() -> None:
+    """numba's ``math.hypot`` is the C library's; CPython's rounds on its own, so the tiers
+    run kernels with ``_MATH.hypot`` (the C library's through numpy)."""
+
+    @numba.njit(cache=False)
+    def hypots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        out = np.empty(x.size)
+        for i in range(x.size):
+            out[i] = math.hypot(x[i], y[i])
+        return out
+
+    x, y = np.random.default_rng(0).normal(size=(2, 20000)) * 10.0
+    compiled = hypots(x, y)
+    ours = np.array([_tiers._MATH.hypot(a, b) for a, b in zip(x.tolist(), y.tolist())])
+    cpython = np.array([math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist())])
+    assert np.array_equal(ours, compiled)
+    assert not np.array_equal(cpython, compiled)  # why _MATH exists
+    assert _tiers._MATH.sqrt is math.sqrt and _tiers._MATH.atan2 is math.atan2
