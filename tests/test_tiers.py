@@ -324,3 +324,13 @@ def test_the_tiers_hypot_is_numbas_where_cpythons_is_not() -> None:
     assert np.array_equal(ours, compiled)
     assert not np.array_equal(cpython, compiled)  # why _MATH exists
     assert _tiers._MATH.sqrt is math.sqrt and _tiers._MATH.atan2 is math.atan2
+
+
+def test_kernel_modules_read_math_through_the_module() -> None:
+    """The tiers swap ``math`` in a kernel's globals (``_MATH``); a name bound by ``from math
+    import`` (or ``math`` under another name) would keep CPython's ``hypot``."""
+    from fmpc_shield import _jit
+
+    binding = re.compile(rb"^\s*(from\s+math\s+import|import\s+math\s+as)\b", re.MULTILINE)
+    offenders = [name for name, _, source in _jit._kernel_sources() if binding.search(source)]
+    assert offenders == []
