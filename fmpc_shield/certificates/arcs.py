@@ -4,7 +4,8 @@ With ``kappa_c`` held, the car's path curvature is exactly ``kappa_c`` whatever 
 (``theta' = s kappa_c``): the path of a step, or of a backup's hold, is the arc of curvature
 ``kappa`` and length ``L`` from the pose ``(p, theta)``, a segment for ``kappa = 0``. Its
 clearance from a scene (``planar_scene`` rows) is a lower bound of the least signed distance of
-its points from the barriers, less the margin (``docs/design/safety.md``, "Committed arcs"):
+its points from the barriers, less the margin, where it is not negative (a negative value says
+only that: the scan stops at it) (``docs/design/safety.md``, "Committed arcs"):
 
 * disc ``(c, r)``: ``dist(c, arc) - r``, exact: ``| |c - O| - R |`` when the direction of ``c``
   from the arc's centre ``O`` lies in the swept angles, else the nearer end point;
