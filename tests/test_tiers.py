@@ -67,8 +67,12 @@ print(json.dumps({"first": first, "last": jit.kernel_stats(), "server": tiers.se
 """
 
 
-def _run(code: str, *args: str, cache: Path, mode: str = "tiered") -> dict:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), _tiers.MODE_VAR: mode}
+def _run(code: str, *args: str, cache: Path | None, mode: str = "tiered") -> dict:
+    """``code`` in a fresh interpreter with ``mode`` and the cache ``cache`` (None: the
+    suite's own); its last line of output as JSON."""
+    env = {**os.environ, _tiers.MODE_VAR: mode}
+    if cache is not None:
+        env["NUMBA_CACHE_DIR"] = str(cache)
     proc = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
                           text=True, timeout=600, cwd=ROOT)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -334,3 +338,36 @@ def test_kernel_modules_read_math_through_the_module() -> None:
     binding = re.compile(rb"^\s*(from\s+math\s+import|import\s+math\s+as)\b", re.MULTILINE)
     offenders = [name for name, _, source in _jit._kernel_sources() if binding.search(source)]
     assert offenders == []
+
+
+#: Seeded shielded rollouts under options the registered ids' defaults do not reach (the ECBF
+#: filter, polygon and box obstacles, moving and appearing barriers): a digest of the states and
+#: rewards per case, as JSON.
+_OPTIONS = """
+import hashlib, json
+import gymnasium as gym, numpy as np
+import fmpc_shield
+car, quad = "fmpc_shield/AckermannBarriersShielded-v0", "fmpc_shield/QuadrotorBarriersShielded-v0"
+cases = [(car, {"filter": "ecbf"}), (car, {"config": {"polygon_fraction": 0.5}}),
+         (quad, {"config": {"box_fraction": 0.5, "moving": True, "appear": True}})]
+out = []
+for env_id, kwargs in cases:
+    env = gym.make(env_id, **kwargs)
+    h = hashlib.sha256()
+    env.reset(seed=1)
+    env.action_space.seed(1)
+    for _ in range(20):
+        _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        h.update(np.asarray(env.unwrapped.state, dtype=np.float64).tobytes())
+        h.update(np.float64(reward).tobytes())
+        if terminated or truncated:
+            break
+    out.append(h.hexdigest())
+print(json.dumps(out))
+"""
+
+
+def test_options_beyond_the_ids_interpreted_give_the_compiled_bits(tmp_path: Path) -> None:
+    compiled = _run(_OPTIONS, cache=None, mode="compile")  # the suite's cache
+    interpreted = _run(_OPTIONS, cache=tmp_path, mode="interpret")
+    assert interpreted == compiled and len(set(compiled)) == 3
