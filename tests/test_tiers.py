@@ -139,7 +139,7 @@ while server is not None and not server.done:  # its reply: compiled into the ca
 second = span_norm(x, 1, 4)
 stats.append(jit.kernel_stats())
 deadline = time.monotonic() + 30  # the reader thread logs right after the reply
-while not any(m.startswith("the compile server compiled") for m in messages):
+while server is not None and not any(m.startswith("the compile server c") for m in messages):
     if time.monotonic() > deadline:
         break
     time.sleep(0.01)
