@@ -139,7 +139,8 @@ while server is not None and not server.done:  # its reply: compiled into the ca
 second = span_norm(x, 1, 4)
 stats.append(jit.kernel_stats())
 deadline = time.monotonic() + 30  # the reader thread logs right after the reply
-while server is not None and not any(m.startswith("the compile server c") for m in messages):
+done_line = "the compile server compiled"
+while server is not None and not any(m.startswith(done_line) for m in messages):
     if time.monotonic() > deadline:
         break
     time.sleep(0.01)
