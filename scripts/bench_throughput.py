@@ -156,28 +156,25 @@ def jit_times(cold: bool) -> dict[str, Any]:
 def import_and_jit(cold: bool, platform: str = "car") -> dict[str, Any]:
     """The bench's "Import and JIT" section and its cold-start targets (``cold_cache``'s
     ``first_step_s`` and ``process_s``), in fresh interpreters: numba's import; with ``cold``,
-    ``scripts/cold_start.py``'s ``measure`` of ``platform``'s shielded env (its first steps)
-    with an empty cache (the tiered mode's: kernels run as Python while a compile server fills
-    the cache, ``server_s`` its finish), then with the cache it filled, and with an empty cache
-    compiling every kernel in the process (``cold_compiling``); without, only the warm first steps
-    with the install's own cache (``jit_times``: no compile). Where ``scripts/cold_start.py``
-    is missing, ``jit_times`` measures both (the paper scene's ``Shield``)."""
+    ``scripts/cold_start.py``'s ``round_processes`` of ``platform``'s shielded env (its first
+    steps): with an empty cache (the tiered mode's: kernels run as Python while a compile server
+    fills the cache, ``server_s`` its finish), then with the cache it filled, and with an empty
+    cache compiling every kernel in the process (``cold_compiling``); without, only the warm
+    first steps with the install's own cache (``jit_times``: no compile). Where
+    ``scripts/cold_start.py`` is missing, ``jit_times`` measures both (the paper scene's
+    ``Shield``)."""
     try:
-        from cold_start import kernel_table, measure
+        from cold_start import kernel_table, round_processes
     except ImportError:
         return {**jit_times(cold), "method": "bench_throughput.jit_times"}
     if not cold:
         return {**jit_times(cold=False), "method": "bench_throughput.jit_times"}
     out: dict[str, Any] = {"numba_import": numba_import()}
-    for keys, mode in ((("cold_cache", "warm_cache"), "tiered"), (("cold_compiling",), "compile")):
-        with tempfile.TemporaryDirectory(prefix="fmpc_shield-bench-cache-") as cache:
-            for key in keys:
-                run = measure(platform, cache, mode)
-                rows = kernel_table([{"compiles": run.pop("compiles", [])}])[:5]
-                run["slowest_compiles_s"] = {
-                    r["kernel"]: r["self_s"] + r["library_s"] for r in rows
-                }
-                out[key] = run
+    keys = ("cold_cache", "warm_cache", "cold_compiling")  # the bench's names of LABELS
+    for key, (_, run) in zip(keys, round_processes(platform), strict=True):
+        rows = kernel_table([{"compiles": run.pop("compiles", [])}])[:5]
+        run["slowest_compiles_s"] = {r["kernel"]: r["self_s"] + r["library_s"] for r in rows}
+        out[key] = run
     return {**out, "method": "cold_start.measure", "platform": platform}
 
 

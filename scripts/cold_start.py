@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,14 +48,17 @@ PLATFORMS = {
     "car": "fmpc_shield/AckermannBarriersShielded-v0",
     "quadrotor": "fmpc_shield/QuadrotorBarriersShielded-v0",
 }
-#: The processes of a round, per platform (label, ``FMPC_SHIELD_JIT``): the cold start a user
-#: gets (tiered: kernels run as Python while a server compiles them), a process of the cache
-#: it filled, and the cold start of numba's way (every kernel compiled in the process).
+#: The processes of a round, per platform (label, ``FMPC_SHIELD_JIT``, whether the cache is
+#: emptied first): the cold start a user gets (tiered: kernels run as Python while a server
+#: compiles them), a process of the cache it filled, and the cold start of numba's way (every
+#: kernel compiled in the process).
 LABELS = (
-    ("empty cache", "tiered"),
-    ("warm cache", "tiered"),
-    ("empty cache, compiling", "compile"),
+    ("empty cache", "tiered", True),
+    ("warm cache", "tiered", False),
+    ("empty cache, compiling", "compile", True),
 )
+#: The label of the process that compiles in itself: its compiles make the kernel table.
+COMPILING = LABELS[2][0]
 #: The phases the child times, in order.
 PHASES = ("import", "make", "reset", "first_step", "second_step")
 
@@ -255,13 +259,24 @@ def report(results: dict[str, Any], top: int) -> str:
     lines.append("(compiled: in the process, the package's kernels + numba's library "
                  "functions; server: from the start to the compile server's exit)")  # fmt: skip
     for platform, rows in results["kernels"].items():
-        lines += ["", f"{platform}, {LABELS[2][0]}: the {top} costliest of {len(rows)} kernel "
+        lines += ["", f"{platform}, {COMPILING}: the {top} costliest of {len(rows)} kernel "
                   "compiles in the process (s: own, numba library functions inside, with "
                   "callees)"]  # fmt: skip
         for r in rows[:top]:
             lines.append(f"  {r['self_s']:6.2f} {r['library_s']:6.2f} {r['total_s']:6.2f}  "
                          f"{r['phase']:<11s} {r['kernel']}")  # fmt: skip
     return "\n".join(lines)
+
+
+def round_processes(platform: str) -> Iterator[tuple[str, dict[str, Any]]]:
+    """``(label, measure's result)`` of one process of each of ``LABELS`` for ``platform``, in
+    order, in one temporary cache folder (emptied where ``LABELS`` says)."""
+    with tempfile.TemporaryDirectory(prefix="fmpc_shield-cold-") as cache:
+        for label, mode, empty in LABELS:
+            if empty:
+                shutil.rmtree(cache)
+                os.mkdir(cache)
+            yield label, measure(platform, cache, mode)
 
 
 def run(platforms: list[str], repeats: int) -> dict[str, Any]:
@@ -271,28 +286,18 @@ def run(platforms: list[str], repeats: int) -> dict[str, Any]:
     load_before = os.getloadavg()
     for _ in range(repeats):
         for platform in platforms:
-            cache = tempfile.mkdtemp(prefix="fmpc_shield-cold-")
-            try:
-                for label, mode in LABELS:
-                    k += 1
-                    print(f"[{k}/{total}] {platform}, {label} ...", end=" ", file=sys.stderr,
-                          flush=True)  # fmt: skip
-                    if label == LABELS[2][0]:  # numba's way needs an empty cache of its own
-                        shutil.rmtree(cache, ignore_errors=True)
-                        os.makedirs(cache)
-                    out = measure(platform, cache, mode)
-                    runs.setdefault(f"{platform}, {label}", []).append(out)
-                    print(f"first step {out['first_step_s']:.2f} s, process "
-                          f"{out['process_s']:.2f} s", file=sys.stderr)  # fmt: skip
-            finally:
-                shutil.rmtree(cache, ignore_errors=True)
+            for label, out in round_processes(platform):
+                k += 1
+                runs.setdefault(f"{platform}, {label}", []).append(out)
+                print(f"[{k}/{total}] {platform}, {label}: first step {out['first_step_s']:.2f} "
+                      f"s, process {out['process_s']:.2f} s", file=sys.stderr)  # fmt: skip
     return {
         "repeats": repeats,
         "load_before": load_before,
         "load_after": os.getloadavg(),
         "cpu": _cpu_name(),
         "summary": {label: _summary(rs) for label, rs in runs.items()},
-        "kernels": {p: kernel_table(runs[f"{p}, {LABELS[2][0]}"]) for p in platforms},
+        "kernels": {p: kernel_table(runs[f"{p}, {COMPILING}"]) for p in platforms},
         "runs": runs,
     }
 
