@@ -238,7 +238,7 @@ if hasattr(os, "register_at_fork"):
 
 
 def mode() -> str:
-    """This process's mode (``FMPC_SHIELD_JIT``): ``"tiered"`` or ``"compile"``."""
+    """This process's mode (``FMPC_SHIELD_JIT``): one of ``MODES``."""
     return _TIERS.mode
 
 
@@ -276,7 +276,7 @@ class TieredDispatcher(CPUDispatcher):
         if _TIERS.local.depth or _TIERS.mode == "interpret":  # in an interpreted kernel
             return self._interpreted
         if self._servable():
-            sig = tuple(types_of(self, args))
+            sig = types_of(self, args)
             if (id(self), sig) not in _TIERS.requests:  # its first call so: the cache first
                 loaded = self._load(sig)
                 if loaded is not None:
@@ -326,12 +326,12 @@ class TieredDispatcher(CPUDispatcher):
             local.depth = 0
 
 
-def types_of(dispatcher: CPUDispatcher, args: tuple[Any, ...]) -> list[Any]:
+def types_of(dispatcher: CPUDispatcher, args: tuple[Any, ...]) -> tuple[Any, ...]:
     """numba's argument types of a call, as its ``_compile_for_args`` computes them."""
     from numba.core import types as nb_types
 
-    return [nb_types.Omitted(a.value) if isinstance(a, OmittedArg) else dispatcher.typeof_pyval(a)
-            for a in args]  # fmt: skip
+    return tuple(nb_types.Omitted(a.value) if isinstance(a, OmittedArg)
+                 else dispatcher.typeof_pyval(a) for a in args)  # fmt: skip
 
 
 def serve(requests: Connection, replies: Connection, idle_s: float = IDLE_S) -> None:
