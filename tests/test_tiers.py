@@ -22,14 +22,12 @@ import time
 from multiprocessing.connection import Pipe
 from pathlib import Path
 
-import gymnasium as gym
 import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import fmpc_shield  # noqa: F401  (registers the ids)
 from fmpc_shield import _tiers
 from fmpc_shield._vectors import span_norm
 from fmpc_shield.barriers.ellipse_distance import dual_bound, ellipse_axes
@@ -48,7 +46,6 @@ STEPS = 40
 _ROLLOUT = """
 import json, sys
 import gymnasium as gym
-import numba
 import numpy as np
 import fmpc_shield, fmpc_shield._jit as jit, fmpc_shield._tiers as tiers
 env = gym.make(sys.argv[1])
@@ -90,22 +87,6 @@ def _wait_gone(pid: int, timeout: float = 300.0) -> None:
     pytest.fail(f"the compile server {pid} still runs after {timeout:.0f} s")
 
 
-def _compiled_rollout(env_id: str, steps: int) -> list[list[float]]:
-    """The same rollout in this (compiling) process."""
-    env = gym.make(env_id)
-    env.reset(seed=3)
-    env.action_space.seed(3)
-    rows = []
-    for _ in range(steps):
-        action = env.action_space.sample()
-        _, _, terminated, truncated, _ = env.step(action)
-        rows.append([*map(float, action), *map(float, env.unwrapped.state)])
-        if terminated or truncated:
-            env.reset()
-    env.close()
-    return rows
-
-
 def test_a_cold_tiered_process_steps_interpreted_with_the_compiled_bits(tmp_path: Path) -> None:
     cold = _run(_ROLLOUT, CAR, str(STEPS), cache=tmp_path)
     try:
@@ -113,7 +94,8 @@ def test_a_cold_tiered_process_steps_interpreted_with_the_compiled_bits(tmp_path
         # its first step ran as Python: nothing compiled in it, nothing in the cache yet
         assert cold["first"]["compiled"] == 0 and cold["first"]["loaded"] == 0
         assert cold["last"]["compiled"] == 0  # whatever ran compiled was the server's
-        assert cold["rows"] == _compiled_rollout(CAR, STEPS)  # bit for bit
+        compiled = _run(_ROLLOUT, CAR, str(STEPS), cache=None, mode="compile")  # the suite's
+        assert cold["rows"] == compiled["rows"]  # bit for bit
     finally:  # its server would go on compiling the car's kernels beside the other tests
         with contextlib.suppress(ProcessLookupError):
             os.kill(cold["server"], signal.SIGKILL)
@@ -203,13 +185,13 @@ def test_serve_compiles_what_it_is_asked_and_names_what_it_cannot() -> None:
     replies_r, replies_w = Pipe(duplex=False)
     server = threading.Thread(target=_tiers.serve, args=(requests_r, replies_w, 5.0))
     server.start()
-    sig = tuple(_tiers.types_of(span_norm, (np.zeros(3), 0, 3)))
+    sig = _tiers.types_of(span_norm, (np.zeros(3), 0, 3))
     requests_w.send((0, "fmpc_shield._vectors", "span_norm", sig))
     requests_w.send((1, "fmpc_shield._vectors", "no_such_kernel", sig))
     assert replies_r.recv() == (0, None)
     number, error = replies_r.recv()
     assert number == 1 and "no_such_kernel" in error and "AttributeError" in error
-    assert tuple(sig) in {tuple(s) for s in span_norm.overloads}
+    assert sig in span_norm.overloads
     requests_w.close()  # the asking process is gone: the server returns
     server.join(timeout=10)
     assert not server.is_alive()
