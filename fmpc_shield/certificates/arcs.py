@@ -5,7 +5,7 @@ With ``kappa_c`` held, the car's path curvature is exactly ``kappa_c`` whatever 
 ``kappa`` and length ``L`` from the pose ``(p, theta)``, a segment for ``kappa = 0``. Its
 clearance from a scene (``planar_scene`` rows) is a lower bound of the least signed distance of
 its points from the barriers, less the margin, where it is not negative (a negative value says
-only that: the scan stops at it) (``docs/design/safety.md``, "Committed arcs"):
+only that: the scan stops at it; ``docs/design/safety.md``, "Committed arcs"):
 
 * disc ``(c, r)``: ``dist(c, arc) - r``, exact: ``| |c - O| - R |`` when the direction of ``c``
   from the arc's centre ``O`` lies in the swept angles, else the nearer end point;
@@ -226,10 +226,10 @@ def _keep_in_arc(
     margin: float, ellipses: Array, consts: Array, idx: Array, n: int, best: float,
 ) -> float:  # fmt: skip
     """The least of ``best`` and the keep-in ellipses' depth bound along the arc (``m`` its
-    midpoint): the depth is
-    concave inside a convex set, so along a chord it is at least its ends' least, and a piece
-    of arc length ``l`` (swept angle at most ``pi / 2``) lies within ``|kappa| l^2 / 8`` of its
-    chord; pieces are halved until that sagitta is at most half the ends' least."""
+    midpoint): the depth is concave inside a convex set, so along a chord it is at least its
+    ends' least, and a piece of arc length ``l`` (swept angle at most ``pi / 2``) lies within
+    ``|kappa| l^2 / 8`` of its chord; pieces are halved until that sagitta is at most half the
+    ends' least."""
     # The depth is 1-Lipschitz: no point of the arc is shallower than the start's less L, the
     # midpoint's less L / 2, or its centre's less the radius (cheap bounds first, no solve).
     if _depth_floor(px, py, ellipses, consts, idx, n, margin) - L >= best:
