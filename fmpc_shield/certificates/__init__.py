@@ -5,6 +5,7 @@ only inputs whose next state is certified.
 |-----------------|--------------------------------------------------------------------------|
 | `backup`        | `BackupPolicy` (the protocol), `default_backup`, `default_clearance`     |
 | `hold_arcs`     | `BackupArcs`, the car's hold-then-circle family (its default)            |
+| `hold_kernels`  | its compiled kernels: rollout, held steps, options, the whole search     |
 | `circles`       | `BackupCircles`, the car's two tightest turns (the one-step ablation)    |
 | `arcs`          | compiled clearance of a constant-curvature path (held steps, holds)      |
 | `ring_kernels`  | compiled clearance of a ring flown for ever                              |

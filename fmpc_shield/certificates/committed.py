@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,7 +32,13 @@ from numpy.typing import NDArray
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.certificates.backup import TrajectoryCertificate
 
-__all__ = ["DEFAULT_MAX_TRIES", "Commitment", "CommittedPath", "CommittedTrajectory"]
+__all__ = [
+    "DEFAULT_MAX_TRIES",
+    "Commitment",
+    "CommittedPath",
+    "CommittedTrajectory",
+    "SearchingCertificate",
+]
 
 Array = NDArray[np.float64]
 
@@ -116,6 +123,20 @@ class Commitment:
 
     trajectory: CommittedTrajectory | None
     clear_steps: int
+
+
+@runtime_checkable
+class SearchingCertificate(TrajectoryCertificate, Protocol):
+    """A trajectory certificate that runs ``search`` itself: ``cert.search(x, inputs, dt,
+    barriers, max_tries)`` returns what ``search(cert, ...)`` returns (the car's
+    ``BackupArcs``: one compiled call instead of the methods below and the Python between them;
+    the gatekeeper calls it when a certificate has it)."""
+
+    def search(
+        self, x: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], max_tries: int
+    ) -> Commitment:
+        """``search(self, x, inputs, dt, barriers, max_tries)``."""
+        ...
 
 
 def switch_steps(K: int, max_tries: int) -> NDArray[np.int64]:

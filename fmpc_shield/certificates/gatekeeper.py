@@ -49,7 +49,9 @@ from fmpc_shield.certificates.backup import (
 )
 from fmpc_shield.certificates.committed import (
     DEFAULT_MAX_TRIES,
+    Commitment,
     CommittedTrajectory,
+    SearchingCertificate,
     from_state,
     path_clearance,
     search,
@@ -202,6 +204,7 @@ class Gatekeeper:
         check_margin(backup, self._dt)
         self._max_tries = positive_int(max_tries, "max_tries")
         self._trajectories = isinstance(backup, TrajectoryCertificate)
+        self._search = backup.search if isinstance(backup, SearchingCertificate) else None
         self._option: int | None = None
         self._committed: CommittedTrajectory | None = None
         self._next = 0
@@ -345,8 +348,7 @@ class Gatekeeper:
         """The committed-trajectory step (``fmpc_shield.certificates.committed``)."""
         model, cert, dt = self._model, self._backup, self._dt
         barriers = cert.compile(barriers)  # once for the step's checks
-        found = search(cert, x, self._plan_inputs(u_candidate, plan), dt, barriers,
-                       self._max_tries)  # fmt: skip
+        found = self._find(x, self._plan_inputs(u_candidate, plan), barriers)
         if found.trajectory is not None:
             self._committed, self._next, self._option = found.trajectory, 1, None
             x_next = model.step(x, u_candidate, dt)
@@ -362,6 +364,12 @@ class Gatekeeper:
         traj, ok = from_state(cert, x, dt, barriers)
         self._committed, self._next = (traj, 1) if ok else (None, 0)
         return self._fly(x, u_candidate, traj.inputs, traj, ok, found.clear_steps)
+
+    def _find(self, x: Array, inputs: Array, barriers: Sequence[Barrier]) -> Commitment:
+        """``committed.search`` of the candidate, by the certificate's own when it has one."""
+        if self._search is not None:
+            return self._search(x, inputs, self._dt, barriers, self._max_tries)
+        return search(self._backup, x, inputs, self._dt, barriers, self._max_tries)  # type: ignore[arg-type]
 
     def _fly(
         self,

@@ -1,4 +1,5 @@
-"""Hold, then circle: the car's default backup family, and its committed-trajectory kernels.
+"""Hold, then circle: the car's default backup family, and the committed trajectories it
+certifies (its compiled kernels: ``hold_kernels``).
 
 **Options.** With a curvature held the car's path is an arc of exactly that curvature, whatever
 its speed does (``circles`` module docstring). Besides the two tightest rings from the state
@@ -16,23 +17,21 @@ is the ``command`` of option 0 or 1 held for ever.
 **Committed trajectories.** ``rollout`` integrates held inputs with the plant's exact step (the
 same operations as ``Ackermann.step``), ``step_clearance`` checks each held step as the arc it
 is during its own time interval, and ``switch_clearance`` the options from any state and time:
-what the gatekeeper's committed trajectories need (``TrajectoryCertificate``).
+what the gatekeeper's committed trajectories need (``TrajectoryCertificate``). ``search`` is
+``committed.search`` for this family in one compiled call (``SearchingCertificate``).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, nonnegative_float, positive_float
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.certificates.arcs import arc_point
 from fmpc_shield.certificates.backup import (
     BackupPolicy,
     check_option,
@@ -40,9 +39,15 @@ from fmpc_shield.certificates.backup import (
     named_backup,
 )
 from fmpc_shield.certificates.circles import BackupCircles
+from fmpc_shield.certificates.committed import Commitment, CommittedTrajectory
+from fmpc_shield.certificates.hold_kernels import (
+    committed_search,
+    option_clearances,
+    rollout,
+    step_clearances,
+)
 from fmpc_shield.certificates.planar_scene import compile_planar, refuse_ellipse
-from fmpc_shield.certificates.polygon_arcs import arc_scene_clearance
-from fmpc_shield.certificates.ring_kernels import ellipse_consts, pose_ring
+from fmpc_shield.certificates.ring_kernels import ellipse_consts
 from fmpc_shield.errors import ArgumentTypeError, InvalidArgumentError
 from fmpc_shield.models.ackermann import Ackermann
 
@@ -52,101 +57,6 @@ Array = NDArray[np.float64]
 
 #: Hold times (s) of the default family: 1.5 to 42 m of arc at 3 to 12 m/s.
 DEFAULT_HOLD_TIMES = (0.5, 1.0, 2.0, 3.5)
-#: ``np.sinc``'s stand-in for a zero argument, as ``Ackermann._step_one``.
-_EPS = float(np.finfo(float).eps)
-
-
-@kernel
-def _rollout(x0: Array, U: Array, dt: float, a_s: float, b_s: float) -> Array:
-    """``Ackermann.step`` held ``dt`` for each row of ``U``, from ``x0``: ``(k + 1, 4)``."""
-    k = U.shape[0]
-    X = np.empty((k + 1, 4))
-    for i in range(4):  # element loops: a row assignment compiles numba's broadcasting
-        X[0, i] = x0[i]
-    decay = math.exp(a_s * dt)
-    expm = math.expm1(a_s * dt) / a_s
-    for i in range(k):
-        px, py, theta, s0 = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        s_c, kappa = U[i, 0], U[i, 1]
-        s_ss = (-b_s / a_s) * s_c
-        L = s_ss * dt + (s0 - s_ss) * expm
-        turn = kappa * L
-        mid = theta + 0.5 * turn
-        y = math.pi * (turn / (2.0 * np.pi))
-        y = y if y != 0.0 else _EPS
-        chord = L * (math.sin(y) / y)
-        X[i + 1, 0] = px + chord * math.cos(mid)
-        X[i + 1, 1] = py + chord * math.sin(mid)
-        X[i + 1, 2] = theta + turn
-        X[i + 1, 3] = s_ss + (s0 - s_ss) * decay
-    return X
-
-
-@kernel
-def _steps(
-    X: Array, U: Array, dt: float, t0: float, a_s: float, b_s: float, margin: float,
-    circles: Array, capsules: Array, ellipses: Array, consts: Array, timed: Array,
-    verts: Array, polys: Array,
-) -> Array:  # fmt: skip
-    """Each held step's arc clearance, ``-inf`` after the first negative one."""
-    k = U.shape[0]
-    out = np.full(k, -math.inf)
-    expm = math.expm1(a_s * dt) / a_s
-    for i in range(k):
-        s_ss = (-b_s / a_s) * U[i, 0]
-        L = s_ss * dt + (X[i, 3] - s_ss) * expm
-        c = arc_scene_clearance(
-            X[i, 0], X[i, 1], X[i, 2], U[i, 1], L, t0 + i * dt, t0 + (i + 1) * dt, margin,
-            circles, capsules, ellipses, consts, timed, verts, polys,
-        )  # fmt: skip
-        out[i] = c
-        if c < 0.0:
-            break
-    return out
-
-
-@kernel
-def _options(
-    X: Array, T: Array, dt: float, hold_steps: NDArray[np.int64], a_s: float, b_s: float,
-    speed: Array, curv: Array, margin: float, circles: Array, capsules: Array,
-    ellipses: Array, consts: Array, timed: Array, verts: Array, polys: Array, first: bool,
-) -> tuple[Array, int]:  # fmt: skip
-    """Each option's clearance at the states ``X`` and times ``T`` (module docstring); with
-    ``first``, the rows after the first state with a certified option are not computed (the
-    second output: the rows computed)."""
-    M = X.shape[0]
-    k_lo, k_hi = curv[0], curv[1]
-    k_zero = min(max(0.0, k_lo), k_hi)
-    holds = ((k_lo, k_hi), (k_zero, k_hi), (k_zero, k_lo), (k_hi, k_lo))
-    out = np.full((M, 2 + 4 * hold_steps.shape[0]), -math.inf)
-    for i in range(M):
-        px, py, th, s = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        scene = (circles, capsules, ellipses, consts, timed, verts, polys)
-        out[i, 0] = pose_ring(px, py, th, k_hi, margin, *scene, math.inf)
-        out[i, 1] = pose_ring(px, py, th, k_lo, margin, *scene, math.inf)
-        s_c = min(max(-(a_s / b_s) * s, speed[0]), speed[1])
-        s_ss = (-b_s / a_s) * s_c
-        for h in range(hold_steps.shape[0]):
-            tau = hold_steps[h] * dt
-            L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
-            for c in range(4):
-                kh, kt = holds[c]
-                v = arc_scene_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
-                if v >= 0.0:
-                    qx, qy = arc_point(px, py, th, kh, L)
-                    v = pose_ring(qx, qy, th + kh * L, kt, margin, *scene, v)
-                out[i, 2 + 4 * h + c] = v
-        if first:  # stop at a certified option: out[i].max() >= 0 (a NaN max is not)
-            certified = False
-            for o in range(out.shape[1]):
-                v = out[i, o]
-                if v != v:
-                    certified = False
-                    break
-                certified = certified or v >= 0.0
-            if certified:
-                return out, i + 1
-    return out, M
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,7 +154,7 @@ class BackupArcs:
         X = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
         T = np.ascontiguousarray(times, dtype=float).reshape(-1)
         model = self.model
-        out, rows = _options(
+        out, rows = option_clearances(
             X, T, self.dt, self._hold_steps, model.a_s, model.b_s, self._speed,
             self._curvature, self.margin, *self._scene(barriers), first,
         )  # fmt: skip
@@ -295,7 +205,7 @@ class BackupArcs:
     def rollout(self, x: Array, inputs: Array, dt: float) -> Array:
         """``TrajectoryCertificate.rollout``: ``Ackermann.step``'s operations, compiled."""
         U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
-        return _rollout(np.asarray(x, dtype=float), U, dt, self.model.a_s, self.model.b_s)
+        return rollout(np.asarray(x, dtype=float), U, dt, self.model.a_s, self.model.b_s)
 
     def step_clearance(
         self, states: Array, inputs: Array, dt: float, barriers: Sequence[Barrier], t0: float
@@ -304,7 +214,27 @@ class BackupArcs:
         X = np.ascontiguousarray(states, dtype=float)
         U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
         m = self.model
-        return _steps(X, U, dt, t0, m.a_s, m.b_s, self.margin, *self._scene(barriers))
+        return step_clearances(X, U, dt, t0, m.a_s, m.b_s, self.margin, *self._scene(barriers))
+
+    def search(
+        self,
+        x: Array,
+        inputs: Array,
+        dt: float,
+        barriers: Sequence[Barrier] | CarScene,
+        max_tries: int,
+    ) -> Commitment:
+        """``committed.search(self, x, inputs, dt, barriers, max_tries)`` in one compiled call
+        (``hold_kernels.committed_search``: the same kernels in the same order, the same result). A
+        subclass that changes how the steps or the options are checked overrides this too."""
+        m, U = self.model, np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
+        K, j, option, tail, least, states, held = committed_search(
+            np.asarray(x, dtype=float), U, dt, max_tries, self._hold_steps, m.a_s, m.b_s,
+            self._speed, self._curvature, self.margin, *self._scene(barriers),
+        )  # fmt: skip
+        if j < 0:
+            return Commitment(None, K)
+        return Commitment(CommittedTrajectory(states, held, tail, j, option, least), K)
 
     def step_deviation(self, dt: float) -> float:
         """0: a gatekeeper checks each held step as the arc it is (``step_clearance``), so no
