@@ -26,6 +26,7 @@ result, no checks).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -38,7 +39,7 @@ from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.contacts import keep_out_contacts
 from fmpc_shield.safe_set.keep_in import DEFAULT_HULL_POINTS, keep_in_rows
-from fmpc_shield.safe_set.polytope import Polytope
+from fmpc_shield.safe_set.polytope import UNIT_TOL, Polytope
 from fmpc_shield.safe_set.positions import check_flat_dims, position_dim
 
 __all__ = [
@@ -53,6 +54,11 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
+
+#: The sources and fallback flags of no rows (read only: shared by every call).
+_NO_SOURCE = np.zeros(0, dtype=np.int64)
+_NO_FALLBACK = np.zeros(0, dtype=np.bool_)
+_NO_SOURCE.flags.writeable = _NO_FALLBACK.flags.writeable = False
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,19 +305,16 @@ def approximate_safe_set_unchecked(
     n = z.size
     out_idx = [i for i, bar in enumerate(barriers) if not bar.keep_in]
     in_idx = [i for i, bar in enumerate(barriers) if bar.keep_in]
-
-    A_blocks: list[Array] = []
-    b_blocks: list[Array] = []
-    src_blocks: list[NDArray[np.int64]] = []
-    fb_blocks: list[NDArray[np.bool_]] = []
-    if out_idx:
+    if out_idx:  # the keep-out rows, one per barrier
         Q = _stretch(z, beta, output_dim)
         c = keep_out_contacts(z, Q, [barriers[i] for i in out_idx], out_idx, "z")
-        A_blocks.append(c.A)
-        b_blocks.append(c.b)
-        src_blocks.append(np.array(out_idx, dtype=np.int64))
-        fb_blocks.append(c.fallback)
-    for i in in_idx:
+        A1, b1, s1, f1 = c.A, c.b, np.array(out_idx, dtype=np.int64), c.fallback
+    else:
+        A1, b1, s1, f1 = np.zeros((0, n)), np.zeros(0), _NO_SOURCE, _NO_FALLBACK
+    A_in: list[Array] = []
+    b_in: list[Array] = []
+    s_in: list[NDArray[np.int64]] = []
+    for i in in_idx:  # then the facets of each keep-in barrier
         bar = barriers[i]
         try:
             h_i = float(bar.h(z))
@@ -320,39 +323,63 @@ def approximate_safe_set_unchecked(
         if h_i < 0.0:
             raise NoSafeSetError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
         Ae, be = keep_in_rows(bar, n, hull_points)
-        A_blocks.append(Ae)
-        b_blocks.append(be)
-        src_blocks.append(np.full(be.size, i, dtype=np.int64))
-        fb_blocks.append(np.zeros(be.size, dtype=bool))
-
-    if not A_blocks:
-        A_blocks, b_blocks = [np.zeros((0, n))], [np.zeros(0)]
-        src_blocks, fb_blocks = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=bool)]
-    if len(A_blocks) == 1:  # (memoised keep-in rows are read-only: _from_rows copies them)
-        A, b, source, fallback = A_blocks[0], b_blocks[0], src_blocks[0], fb_blocks[0]
+        A_in.append(Ae)
+        b_in.append(be)
+        s_in.append(np.full(be.size, i, dtype=np.int64))
+    if len(A_in) == 1:
+        A2, b2, s2 = A_in[0], b_in[0], s_in[0]
+    elif A_in:
+        A2, b2, s2 = np.concatenate(A_in), np.concatenate(b_in), np.concatenate(s_in)
     else:
-        A, b = np.concatenate(A_blocks), np.concatenate(b_blocks)
-        source, fallback = np.concatenate(src_blocks), np.concatenate(fb_blocks)
-    if reach is not None or position_reach is not None:
-        inf = np.inf
-        far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
-        keep = _within(A, b, z, *far, output_dim)
-        A, b, source, fallback = A[keep], b[keep], source[keep], fallback[keep]
-    return Polytope._from_rows(A, b, source, fallback)
+        A2, b2, s2 = np.zeros((0, n)), np.zeros(0), _NO_SOURCE
+    inf, select = np.inf, reach is not None or position_reach is not None
+    far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
+    A, b, source, fallback, unit = _assemble(A1, b1, s1, f1, A2, b2, s2, z, select, *far,
+                                             output_dim, 2.0 * UNIT_TOL)  # fmt: skip
+    if unit:
+        return Polytope._adopt(A, b, source, fallback)
+    return Polytope(A, b, source, fallback)  # raises the constructor's error (or accepts)
 
 
 @kernel
-def _within(
-    A: Array, b: Array, z: Array, reach: float, position_reach: float, q: int
-) -> NDArray[np.bool_]:
-    """The rows whose distance ``b_i - a_i^T z`` is within ``reach`` and, for a row of the
-    position alone, within ``position_reach`` (a row with other components is kept)."""
-    r, n = A.shape
-    keep = np.empty(r, dtype=np.bool_)
-    for i in range(r):
-        dist, position_only = b[i], True
+def _assemble(
+    A1: Array, b1: Array, s1: NDArray[np.int64], f1: NDArray[np.bool_], A2: Array, b2: Array,
+    s2: NDArray[np.int64], z: Array, select: bool, reach: float, position_reach: float, q: int,
+    tol: float,
+) -> tuple[Array, Array, NDArray[np.int64], NDArray[np.bool_], bool]:  # fmt: skip
+    """The keep-out rows ``(A1, b1)`` (sources ``s1``, fallback flags ``f1``), then the keep-in
+    rows ``(A2, b2)`` (sources ``s2``); with ``select``, without those whose distance ``b_i -
+    a_i^T z`` is not within ``reach`` or, for a row of the position alone, ``position_reach`` (a
+    row with other components is kept); and ``Polytope._from_rows``'s test of the result: every
+    row's ``| ||a_i||^2 - 1 | <= tol`` and ``b^T b`` finite (a NaN or inf fails it)."""
+    r1, r2, n = b1.size, b2.size, z.size
+    keep = np.empty(r1 + r2, dtype=np.bool_)
+    count = 0
+    for i in range(r1 + r2):
+        dist, position_only = b1[i] if i < r1 else b2[i - r1], True
         for j in range(n):
-            dist -= A[i, j] * z[j]
-            position_only = position_only and (j < q or A[i, j] == 0.0)
-        keep[i] = dist <= reach and (dist <= position_reach or not position_only)
-    return keep
+            a = A1[i, j] if i < r1 else A2[i - r1, j]
+            dist -= a * z[j]
+            position_only = position_only and (j < q or a == 0.0)
+        keep[i] = not select or (dist <= reach and (dist <= position_reach or not position_only))
+        count += keep[i]
+    A = np.empty((count, n))
+    b = np.empty(count)
+    source = np.empty(count, dtype=np.int64)
+    fallback = np.empty(count, dtype=np.bool_)
+    row, unit, bb = 0, True, 0.0
+    for i in range(r1 + r2):
+        if not keep[i]:
+            continue
+        norm2 = 0.0
+        for j in range(n):
+            a = A1[i, j] if i < r1 else A2[i - r1, j]
+            A[row, j] = a
+            norm2 += a * a
+        unit = unit and abs(norm2 - 1.0) <= tol
+        b[row] = b1[i] if i < r1 else b2[i - r1]
+        bb += b[row] * b[row]
+        source[row] = s1[i] if i < r1 else s2[i - r1]
+        fallback[row] = f1[i] if i < r1 else False
+        row += 1
+    return A, b, source, fallback, unit and math.isfinite(bb)

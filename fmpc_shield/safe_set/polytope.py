@@ -24,7 +24,7 @@ __all__ = ["Polytope"]
 Array = NDArray[np.float64]
 
 #: Tolerance on ``| ||a_i|| - 1 |`` accepted by ``Polytope``.
-_UNIT_TOL = 1e-9
+UNIT_TOL = 1e-9
 
 
 def _frozen(arr: NDArray) -> NDArray:
@@ -83,7 +83,7 @@ class Polytope:
             raise InvalidArgumentError("Polytope: source indices must be >= 0")
         if r:
             dev = np.abs(np.einsum("ij,ij->i", A, A) - 1.0)
-            if dev.max() > 2.0 * _UNIT_TOL:
+            if dev.max() > 2.0 * UNIT_TOL:
                 worst = int(np.argmax(dev))
                 raise InvalidArgumentError(
                     "Polytope: rows of A must have unit norm, row "
@@ -121,8 +121,16 @@ class Polytope:
             # A NaN or inf in A makes its row's deviation NaN or inf, failing the norm test; a
             # finite b @ b means a finite b (an overflow only sends it to the full check).
             dev = float(np.abs(np.einsum("ij,ij->i", A, A) - 1.0).max())
-            if not (dev <= 2.0 * _UNIT_TOL and math.isfinite(float(b @ b))):
+            if not (dev <= 2.0 * UNIT_TOL and math.isfinite(float(b @ b))):
                 return cls(A, b, source, fallback)
+        return cls._adopt(A, b, source, fallback)
+
+    @classmethod
+    def _adopt(
+        cls, A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_]
+    ) -> Polytope:
+        """``_from_rows`` once its test has passed (its caller made it: ``approximation.
+        _assemble``): the arrays frozen, copied only where they are not fresh."""
         out = object.__new__(cls)
         # As __post_init__, whose np.array copies keep the memory layout ("K"): a fresh, owned,
         # writeable C-ordered array needs no copy; a read-only one (memoised rows) is copied.

@@ -181,6 +181,32 @@ def test_reach_drops_only_far_rows():
     assert approximate_safe_set(z, bars, reach=15.0).num_rows < full.num_rows
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), reach=st.floats(1.0, 80.0), near=st.floats(1.0, 80.0))
+def test_the_reaches_keep_the_rows_of_their_rule_in_order(seed, reach, near):
+    """Keep-outs first, then each keep-in's facets, in the order of the barriers; with
+    ``reach`` and ``position_reach`` exactly the rows within both (every row here is on the
+    position alone), their sources and fallback flags with them."""
+    rng = np.random.default_rng(seed)
+    z = np.array([*rng.uniform(-5.0, 5.0, 2), *rng.uniform(-6.0, 6.0, 2)])
+    bars = [KeepInEllipse((0.0, 0.0), (60.0, 45.0), rng.uniform(-0.5, 0.5))]
+    for _ in range(rng.integers(0, 6)):
+        c = rng.uniform(-40.0, 40.0, 2)
+        if np.linalg.norm(c - z[:2]) > 12.0:
+            bars.insert(rng.integers(0, len(bars) + 1), random_obstacle(
+                rng, rng.integers(3), c, (1.0, 5.0), (1.0, 5.0), 4.0, (0.5, 2.0)))  # fmt: skip
+    bars.append(KeepInEllipse(z[:2] + rng.uniform(-1.0, 1.0, 2), (30.0, 20.0), 0.3))
+    full = approximate_safe_set(z, bars)
+    kinds = [bars[i].keep_in for i in full.source]
+    assert kinds == sorted(kinds)  # keep-outs, then keep-ins
+    assert np.all(np.diff(full.source[np.array(kinds, dtype=bool)]) >= 0)
+    dist = full.h(z)
+    keep = (dist <= reach) & (dist <= near)
+    cut = approximate_safe_set(z, bars, reach=reach, position_reach=near)
+    for name in ("A", "b", "source", "fallback"):
+        assert getattr(cut, name).tobytes() == getattr(full, name)[keep].tobytes(), name
+
+
 # --------------------------------------------------------------------------------------------
 # input validation
 # --------------------------------------------------------------------------------------------
