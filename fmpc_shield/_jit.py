@@ -306,28 +306,38 @@ _LEAN_PIPELINES = _lean_pipelines()
 @overload
 def kernel(fn: F, /) -> F: ...
 @overload
-def kernel(*, opt: int | None = None) -> Callable[[F], F]: ...
+def kernel(*, opt: int | None = None, inline: bool = False) -> Callable[[F], F]: ...
 
 
-def kernel(fn: F | None = None, /, *, opt: int | None = None) -> F | Callable[[F], F]:
+def kernel(
+    fn: F | None = None, /, *, opt: int | None = None, inline: bool = False
+) -> F | Callable[[F], F]:
     """``fn`` compiled by ``numba.njit`` in nopython mode, cached on disk under the key of the
     package's kernel sources (module docstring): ``@kernel``, or ``@kernel(opt=...)`` with
     ``opt`` LLVM's optimisation level (0-3) of the passes over this kernel's code, for a kernel
     whose speed does not matter (less compile time, the same results); None is numba's
     (``NUMBA_OPT``, 3). Per kernel: no setting of numba's is changed, and the machine code
-    generation keeps numba's level.
+    generation keeps numba's level. ``@kernel(inline=True)``: numba's ``inline="always"``, the
+    kernel's code written into every kernel that calls it (a call from Python is unchanged):
+    for a kernel called in a loop with many array arguments, each of which a compiled call
+    passes by value and reference-counts (the car certificate's scene, seven arrays through
+    three call levels: ``docs/design/speed.md``, "Inlined scene kernels"). The same results; more
+    to compile at each call site, so a caller calls it from one site where it can.
 
     Raises:
-        InvalidArgumentError: ``opt`` out of its range.
+        InvalidArgumentError: ``opt`` out of its range, or ``inline`` not a bool.
     """
     if opt is not None and (not isinstance(opt, int) or isinstance(opt, bool) or not 0 <= opt <= 3):
         raise InvalidArgumentError(f"kernel: opt must be None or 0, 1, 2, 3; got {opt!r}")
+    if not isinstance(inline, bool):
+        raise InvalidArgumentError(f"kernel: inline must be True or False; got {inline!r}")
     if fn is None:
-        return functools.partial(_declare, opt=opt, stacklevel=2)  # type: ignore[return-value]
-    return _declare(fn, opt, stacklevel=3)
+        declare = functools.partial(_declare, opt=opt, inline=inline, stacklevel=2)
+        return declare  # type: ignore[return-value]
+    return _declare(fn, opt, inline, stacklevel=3)
 
 
-def _declare(fn: F, opt: int | None, stacklevel: int) -> F:
+def _declare(fn: F, opt: int | None, inline: bool, stacklevel: int) -> F:
     """``kernel``'s work: the dispatcher, its cache, and the compile log's watch
     (``stacklevel``: the warning's, at the line that declares the kernel)."""
     options: dict[str, Any] = {}
@@ -335,7 +345,9 @@ def _declare(fn: F, opt: int | None, stacklevel: int) -> F:
         options["pipeline_class"] = _LEAN_PIPELINES(opt)
     if numba_config.DISABLE_JIT:  # numba's switch: the plain function
         return fn
-    targetoptions = {"nopython": True, "boundscheck": None}  # numba.njit's
+    targetoptions: dict[str, Any] = {"nopython": True, "boundscheck": None}  # numba.njit's
+    if inline:
+        targetoptions["inline"] = "always"
     dispatcher = TieredDispatcher(fn, locals={}, targetoptions=targetoptions, **options)
     try:
         dispatcher._cache = _KeyedCache(fn)  # what Dispatcher.enable_caching does

@@ -263,8 +263,10 @@ def {name}(x, y):
 _OPTIONS = "import math\nfrom fmpc_shield._jit import kernel\n" + "".join(
     f"\n{decorator}{_BODY.format(name=name)}"
     for name, decorator in [("body", ""), ("plain", "@kernel"), ("lean", "@kernel(opt=1)"),
-                            ("flat", "@kernel(opt=0)")]
-) + "\n\n@kernel(opt=1)\ndef caller(x, y):\n    return plain(x, y) + 1.0\n"  # fmt: skip
+                            ("flat", "@kernel(opt=0)"), ("inlined", "@kernel(inline=True)")]
+) + "\n\n@kernel(opt=1)\ndef caller(x, y):\n    return plain(x, y) + 1.0\n" + (
+    "\n\n@kernel\ndef inliner(x, y):\n    return inlined(x, y) + 1.0\n"
+)  # fmt: skip
 
 
 def _module(path: Path, source: str):
@@ -279,6 +281,9 @@ def test_the_options_are_checked():
     for bad in (4, -1, True, "1", 1.0):
         with pytest.raises(InvalidArgumentError, match="opt"):
             jit.kernel(opt=bad)
+    for bad in (1, "always", None):
+        with pytest.raises(InvalidArgumentError, match="inline must be True or False"):
+            jit.kernel(inline=bad)
 
 
 def test_a_kernel_of_lower_optimisation_gives_the_same_bits(tmp_path, monkeypatch):
@@ -289,9 +294,12 @@ def test_a_kernel_of_lower_optimisation_gives_the_same_bits(tmp_path, monkeypatc
     rng = np.random.default_rng(3)
     x, y = rng.normal(size=257), rng.uniform(0.0, 5.0, size=257)
     expected = m.body(x, y)
-    for kernel_ in (m.plain, m.lean, m.flat):
+    for kernel_ in (m.plain, m.lean, m.flat, m.inlined):
         assert kernel_(x, y) == expected  # bit for bit
     assert m.caller(x, y) == expected + 1.0
+    assert m.inliner(x, y) == expected + 1.0
+    assert m.inlined.targetoptions["inline"] == "always"  # numba's option, and only there
+    assert "inline" not in m.plain.targetoptions
     if jit._LEAN_PIPELINES is not None:
         (cres,) = m.lean.overloads.values()
         assert type(cres.library).opt == 1

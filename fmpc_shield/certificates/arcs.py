@@ -324,7 +324,8 @@ def _ellipses_arc(
     return best
 
 
-@kernel
+# inlined (``kernel``): called for every held step and hold with the scene's arrays
+@kernel(inline=True)
 def arc_clearance(
     px: float, py: float, th: float, kappa: float, L: float, t0: float, t1: float,
     margin: float, circles: Array, capsules: Array, ellipses: Array, consts: Array,

@@ -93,21 +93,30 @@ def option_clearances(
     out = np.full((M, 2 + 4 * hold_steps.shape[0]), -math.inf)
     for i in range(M):
         px, py, th, s = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        scene = (circles, capsules, ellipses, consts, timed, verts, polys)
-        out[i, 0] = pose_ring(px, py, th, k_hi, margin, *scene, math.inf)
-        out[i, 1] = pose_ring(px, py, th, k_lo, margin, *scene, math.inf)
         s_c = min(max(-(a_s / b_s) * s, speed[0]), speed[1])
         s_ss = (-b_s / a_s) * s_c
-        for h in range(hold_steps.shape[0]):
-            tau = hold_steps[h] * dt
-            L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
-            for c in range(4):
+        # one call site of each kernel it inlines (pose_ring, arc_scene_clearance: one copy
+        # to compile), the scene's arrays written out (a call with *args is not inlined)
+        for o in range(out.shape[1]):
+            qx, qy, qth, v = px, py, th, math.inf  # options 0 and 1: a ring from the state
+            kt = k_hi if o == 0 else k_lo
+            if o >= 2:  # a hold, then its ring from where it ends
+                h, c = (o - 2) // 4, (o - 2) % 4
+                tau = hold_steps[h] * dt
+                L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
                 kh, kt = holds[c]
-                v = arc_scene_clearance(px, py, th, kh, L, T[i], T[i] + tau, margin, *scene)
-                if v >= 0.0:
-                    qx, qy = arc_point(px, py, th, kh, L)
-                    v = pose_ring(qx, qy, th + kh * L, kt, margin, *scene, v)
-                out[i, 2 + 4 * h + c] = v
+                t0 = T[i]
+                v = arc_scene_clearance(
+                    px, py, th, kh, L, t0, t0 + tau, margin, circles, capsules, ellipses,
+                    consts, timed, verts, polys,
+                )  # fmt: skip
+                if not v >= 0.0:
+                    out[i, o] = v
+                    continue
+                qx, qy = arc_point(px, py, th, kh, L)
+                qth = th + kh * L
+            out[i, o] = pose_ring(qx, qy, qth, kt, margin, circles, capsules, ellipses, consts,
+                                  timed, verts, polys, v)  # fmt: skip
         if first:  # stop at a certified option: out[i].max() >= 0 (a NaN max is not)
             certified = False
             for o in range(out.shape[1]):

@@ -134,7 +134,8 @@ def polygons_arc(
     return best
 
 
-@kernel
+# inlined (``kernel``): called for every held step and hold with the scene's arrays
+@kernel(inline=True)
 def arc_scene_clearance(
     px: float, py: float, th: float, kappa: float, L: float, t0: float, t1: float,
     margin: float, circles: Array, capsules: Array, ellipses: Array, consts: Array,

@@ -132,7 +132,8 @@ def polygons_ring(
     return best
 
 
-@kernel
+# inlined (``kernel``): called for every option's ring with the scene's arrays
+@kernel(inline=True)
 def ring_one(
     ox: float, oy: float, R: float, margin: float, circles: Array, capsules: Array,
     ellipses: Array, consts: Array, timed: Array, verts: Array, polys: Array, best: float,
@@ -181,7 +182,8 @@ def ring_one(
     return polygons_ring(ox, oy, R, margin, verts, polys, best)
 
 
-@kernel
+# inlined (``kernel``): called for every option's ring with the scene's arrays
+@kernel(inline=True)
 def pose_ring(
     px: float, py: float, th: float, kappa: float, margin: float, circles: Array,
     capsules: Array, ellipses: Array, consts: Array, timed: Array, verts: Array,
