@@ -15,17 +15,19 @@ the types that are supported, instead of an ``isinstance`` chain's silent fall-t
     def _(barrier: Circle, origin, directions): ...
 
 Pure geometry (``h``, its gradient, an envelope) stays a method of the barrier class.
+``implementations(capability, barriers)`` resolves a scene's implementations once per type (a
+hot path calls them directly, without ``singledispatch``'s wrapper and cache lookup per call).
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
 from fmpc_shield.errors import UnsupportedBarrierError
 
-__all__ = ["barrier_capability"]
+__all__ = ["barrier_capability", "implementations"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -50,3 +52,20 @@ def barrier_capability(name: str) -> Callable[[F], F]:
         return dispatcher  # type: ignore[return-value]
 
     return decorate
+
+
+def implementations(capability: Callable[..., Any], barriers: Iterable[object]) -> list[Any]:
+    """The implementation ``capability`` (a ``barrier_capability``) calls for each of
+    ``barriers``, in order: ``capability.dispatch`` once per type, the same function
+    ``capability(barrier, ...)`` would call (``UnsupportedBarrierError``'s raiser for an
+    unsupported type)."""
+    dispatch = capability.dispatch  # type: ignore[attr-defined]
+    found: dict[type, Any] = {}
+    out = []
+    for barrier in barriers:
+        cls = barrier.__class__  # what singledispatch dispatches on
+        impl = found.get(cls)
+        if impl is None:
+            impl = found[cls] = dispatch(cls)
+        out.append(impl)
+    return out

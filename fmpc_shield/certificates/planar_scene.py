@@ -31,7 +31,7 @@ from fmpc_shield.barriers import (
     QuadraticKeepOut,
     TimedBarrier,
 )
-from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.barriers.dispatch import barrier_capability, implementations
 from fmpc_shield.barriers.ellipse_distance import check_axes, ellipse_axes
 from fmpc_shield.certificates.polygon_rows import (
     KEEP_IN,
@@ -208,8 +208,9 @@ def compile_planar(barriers: Sequence[Barrier], flat_dim: int, who: str) -> Plan
     """Group the barriers by kind, rejecting the kinds the certificate cannot handle (``who``
     names it in the messages)."""
     parts = PlanarParts(flat_dim, who)
+    adders = implementations(_add_barrier, barriers)  # once per kind
     for i, b in enumerate(barriers):
-        _add_barrier(b, parts, i)
+        adders[i](b, parts, i)
     return parts
 
 

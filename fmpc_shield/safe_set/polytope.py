@@ -123,14 +123,6 @@ class Polytope:
             dev = float(np.abs(np.einsum("ij,ij->i", A, A) - 1.0).max())
             if not (dev <= 2.0 * UNIT_TOL and math.isfinite(float(b @ b))):
                 return cls(A, b, source, fallback)
-        return cls._adopt(A, b, source, fallback)
-
-    @classmethod
-    def _adopt(
-        cls, A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_]
-    ) -> Polytope:
-        """``_from_rows`` once its test has passed (its caller made it: ``approximation.
-        _assemble``): the arrays frozen, copied only where they are not fresh."""
         out = object.__new__(cls)
         # As __post_init__, whose np.array copies keep the memory layout ("K"): a fresh, owned,
         # writeable C-ordered array needs no copy; a read-only one (memoised rows) is copied.
@@ -138,6 +130,18 @@ class Polytope:
             flags = arr.flags
             if not (flags.c_contiguous and flags.owndata and flags.writeable):
                 arr = np.array(arr)
+            object.__setattr__(out, name, _frozen(arr))
+        return out
+
+    @classmethod
+    def _adopt(
+        cls, A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_]
+    ) -> Polytope:
+        """The ``Polytope`` of arrays that passed ``_from_rows``'s test (their maker made it:
+        ``approximation._assemble``) and that nothing else holds (a kernel's fresh outputs,
+        whose memory numba owns, so ``owndata`` is False): frozen as they are, no copy."""
+        out = object.__new__(cls)
+        for name, arr in (("A", A), ("b", b), ("source", source), ("fallback", fallback)):
             object.__setattr__(out, name, _frozen(arr))
         return out
 
