@@ -336,9 +336,11 @@ def approximate_safe_set_unchecked(
     far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
     A, b, source, fallback, unit = _assemble(A1, b1, s1, f1, A2, b2, s2, z, select, *far,
                                              output_dim, 2.0 * UNIT_TOL)  # fmt: skip
-    if unit:
-        return Polytope._adopt(A, b, source, fallback)
-    return Polytope(A, b, source, fallback)  # raises the constructor's error (or accepts)
+    if not unit:
+        return Polytope(A, b, source, fallback)  # raises the constructor's error (or accepts)
+    if not b.size:  # no rows: the constructor's own empty arrays (numpy's strides for them)
+        return Polytope._from_rows(A, b, source, fallback)
+    return Polytope._adopt(A, b, source, fallback)
 
 
 @kernel
