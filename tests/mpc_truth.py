@@ -246,7 +246,8 @@ def fix_polytope(monkeypatch, A: np.ndarray, b: np.ndarray) -> dict:
     """Make the filter use the polytope ``(A, b)``, pruned the way ``reach`` says."""
     seen: dict = {}
 
-    def fake(z, barriers, beta=3.0, *, reach=None, output_dim=2, position_reach=None):
+    def fake(z, barriers, beta=3.0, *, reach=None, output_dim=2, position_reach=None,
+             keep_in_checked=False):  # fmt: skip
         seen["reach"] = reach
         keep = np.ones(A.shape[0], bool) if reach is None else (b - A @ np.asarray(z)) <= reach
         return Polytope(A[keep], b[keep], np.zeros(int(keep.sum()), dtype=np.int64))

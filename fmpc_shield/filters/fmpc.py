@@ -162,10 +162,12 @@ class _FMPCBase(CheckedEntry):
         m, speed, c = self.model.output_dim, state and state.speed, self.params.clearance
         near = None if speed is None else self.pruner.position_reach(z, inputs, speed)
         reach = self.pruner.reach(z, inputs)
-        # a row tightened by c binds c sooner: keep the rows within the reach plus c
+        # a row tightened by c binds c sooner: keep the rows within the reach plus c; _step
+        # found no barrier violated at z (violates) before it asked for the safe set
         polytope = approximate_safe_set_unchecked(
             z, barriers, self.params.beta, reach=None if reach is None else reach + c,
             output_dim=m, position_reach=None if near is None else near + c,
+            keep_in_checked=True,
         )  # fmt: skip
         return polytope.tightened(c) if c else polytope
 

@@ -293,11 +293,14 @@ def approximate_safe_set_unchecked(
     hull_points: int | None = None,
     output_dim: int = 2,
     position_reach: float | None = None,
+    keep_in_checked: bool = False,
 ) -> Polytope:
     """``approximate_safe_set``, the same rows bit for bit, with trusted arguments: ``z`` a
     finite float64 ``(n,)`` state, ``barriers`` a sequence of ``Barrier`` that act on it (empty:
     no rows), ``beta > 0``, ``reach`` and ``position_reach`` None or ``> 0``, ``hull_points``
-    None or ``>= 2``, ``output_dim`` dividing ``n``. Raises ``NoSafeSetError`` only where no
+    None or ``>= 2``, ``output_dim`` dividing ``n``; ``keep_in_checked``: the caller has found
+    no keep-in barrier's ``h(z)`` below 0 (``fmpc_shield.filters.fallback.violates`` evaluates
+    the same ``h``), so that test is not made again. Raises ``NoSafeSetError`` only where no
     safe set can be built at ``z`` (inside a keep-out or outside a keep-in barrier, a keep-out
     whose ``h`` or gradient at ``z`` is not finite or zero), and ``UnsupportedBarrierError`` for
     a barrier kind that gives no rows; anything else it raises is a malformed barrier or a bug,
@@ -316,12 +319,13 @@ def approximate_safe_set_unchecked(
     s_in: list[NDArray[np.int64]] = []
     for i in in_idx:  # then the facets of each keep-in barrier
         bar = barriers[i]
-        try:
-            h_i = float(bar.h(z))
-        except ValueError as exc:  # the barrier's refusal of z, named by its index
-            raise InvalidArgumentError(f"barriers[{i}]: {exc}") from None
-        if h_i < 0.0:
-            raise NoSafeSetError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
+        if not keep_in_checked:
+            try:
+                h_i = float(bar.h(z))
+            except ValueError as exc:  # the barrier's refusal of z, named by its index
+                raise InvalidArgumentError(f"barriers[{i}]: {exc}") from None
+            if h_i < 0.0:
+                raise NoSafeSetError(f"z is outside keep-in barrier {i} (h = {h_i:.6g} < 0)")
         Ae, be = keep_in_rows(bar, n, hull_points)
         A_in.append(Ae)
         b_in.append(be)
