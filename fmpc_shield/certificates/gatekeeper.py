@@ -204,7 +204,7 @@ class Gatekeeper:
         check_margin(backup, self._dt)
         self._max_tries = positive_int(max_tries, "max_tries")
         self._trajectories = isinstance(backup, TrajectoryCertificate)
-        self._search = backup.search if isinstance(backup, SearchingCertificate) else None
+        self._searches = isinstance(backup, SearchingCertificate)  # its own search (faster)
         self._option: int | None = None
         self._committed: CommittedTrajectory | None = None
         self._next = 0
@@ -367,9 +367,10 @@ class Gatekeeper:
 
     def _find(self, x: Array, inputs: Array, barriers: Sequence[Barrier]) -> Commitment:
         """``committed.search`` of the candidate, by the certificate's own when it has one."""
-        if self._search is not None:
-            return self._search(x, inputs, self._dt, barriers, self._max_tries)
-        return search(self._backup, x, inputs, self._dt, barriers, self._max_tries)  # type: ignore[arg-type]
+        cert = self._backup
+        if self._searches:
+            return cert.search(x, inputs, self._dt, barriers, self._max_tries)  # type: ignore[attr-defined]
+        return search(cert, x, inputs, self._dt, barriers, self._max_tries)  # type: ignore[arg-type]
 
     def _fly(
         self,

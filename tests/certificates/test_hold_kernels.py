@@ -32,7 +32,8 @@ def test_only_the_car_family_searches_itself_and_the_gatekeeper_takes_it():
     assert not isinstance(BackupCircles(CAR), SearchingCertificate)
     quad = Quadrotor()
     assert not isinstance(HoverBraking(quad, dt=0.05), SearchingCertificate)
-    assert Gatekeeper(CAR, arcs, DT)._search == arcs.search
+    assert Gatekeeper(CAR, arcs, DT)._searches
+    assert not Gatekeeper(quad, HoverBraking(quad, dt=0.05), 0.05)._searches
 
 
 def _polygon(rng, centre):
@@ -104,7 +105,7 @@ def test_a_gatekeeper_flies_the_same_steps_either_way(seed):
     barriers, centre = _scene(rng, moving=False)
     cert = BackupArcs(CAR, dt=DT)
     fast, slow = Gatekeeper(CAR, cert, DT), Gatekeeper(CAR, cert, DT)
-    slow._search = None
+    slow._searches = False  # the protocol's committed.search
     x = np.array([*centre, 0.0, 6.0])
     for _ in range(60):
         u = np.array([rng.uniform(*CAR.speed_range), rng.uniform(*CAR.curvature_range)])
