@@ -40,6 +40,7 @@ from fmpc_shield.certificates.backup import (
 )
 from fmpc_shield.certificates.circles import BackupCircles
 from fmpc_shield.certificates.committed import Commitment, CommittedTrajectory
+from fmpc_shield.certificates.committed import search as protocol_search
 from fmpc_shield.certificates.hold_kernels import (
     committed_search,
     option_clearances,
@@ -92,6 +93,7 @@ class BackupArcs:
     _hold_steps: NDArray[np.int64] = field(init=False, repr=False, compare=False)
     _curvature: Array = field(init=False, repr=False, compare=False)
     _speed: Array = field(init=False, repr=False, compare=False)
+    _compiled_search: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, Ackermann):
@@ -114,6 +116,10 @@ class BackupArcs:
         object.__setattr__(self, "num_options", 2 + 4 * len(times))
         object.__setattr__(self, "_curvature", np.array([k_lo, k_hi]))
         object.__setattr__(self, "_speed", np.array(self.model.speed_range))
+        # the compiled search flies this class's own methods: a subclass that overrides one of
+        # them gets the protocol's search, which calls its overrides
+        own = all(getattr(type(self), m) is getattr(BackupArcs, m) for m in _SEARCHED)
+        object.__setattr__(self, "_compiled_search", own)
 
     @property
     def hold_steps(self) -> tuple[int, ...]:
@@ -225,8 +231,11 @@ class BackupArcs:
         max_tries: int,
     ) -> Commitment:
         """``committed.search(self, x, inputs, dt, barriers, max_tries)`` in one compiled call
-        (``hold_kernels.committed_search``: the same kernels in the same order, the same result). A
-        subclass that changes how the steps or the options are checked overrides this too."""
+        (``hold_kernels.committed_search``: the same kernels in the same order, the same result).
+        A subclass that overrides a method the protocol's search calls (``_SEARCHED``) gets the
+        protocol's search, with its overrides."""
+        if not self._compiled_search:
+            return protocol_search(self, x, inputs, dt, barriers, max_tries)
         m, U = self.model, np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
         K, j, option, tail, least, states, held = committed_search(
             np.asarray(x, dtype=float), U, dt, max_tries, self._hold_steps, m.a_s, m.b_s,
@@ -241,6 +250,10 @@ class BackupArcs:
         path strays from what was certified."""
         positive_float(dt, "dt")
         return 0.0
+
+
+#: The methods ``committed.search`` calls; ``BackupArcs.search`` compiles them all.
+_SEARCHED = ("compile", "rollout", "step_clearance", "switch_clearance", "expand", "_scene")
 
 
 @default_backup.register(Ackermann)

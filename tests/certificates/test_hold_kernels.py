@@ -113,3 +113,25 @@ def test_a_gatekeeper_flies_the_same_steps_either_way(seed):
         assert a.u.tobytes() == b.u.tobytes() and a.backup_used == b.backup_used
         assert a.clear_steps == b.clear_steps and a.option == b.option
         x = CAR.step(x, a.u, DT)
+
+
+class Wider(BackupArcs):
+    """A subclass that checks each held step with a metre more: the gatekeeper must fly that."""
+
+    def step_clearance(self, states, inputs, dt, barriers, t0):
+        return super().step_clearance(states, inputs, dt, barriers, t0) - 1.0
+
+
+def test_a_subclass_that_checks_its_own_way_gets_the_protocols_search():
+    rng = np.random.default_rng(11)
+    wider, base = Wider(CAR, dt=DT), BackupArcs(CAR, dt=DT)
+    assert not wider._compiled_search and base._compiled_search
+    differ = 0
+    for _ in range(40):
+        barriers, centre = _scene(rng, moving=False)
+        x = np.array([*(centre + rng.uniform(-25, 25, 2)), rng.uniform(-np.pi, np.pi), 10.0])
+        U = np.tile([CAR.speed_range[1], rng.uniform(*CAR.curvature_range)], (50, 1))
+        got = wider.search(x, U, DT, barriers, 12)
+        _same(got, search(wider, x, U, DT, barriers, 12))  # the override is flown
+        differ += got.clear_steps != base.search(x, U, DT, barriers, 12).clear_steps
+    assert differ  # and it matters on these scenes
