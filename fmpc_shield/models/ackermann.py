@@ -315,7 +315,9 @@ class Ackermann(FlatSystem):
         v1, v2 = v[..., 0], v[..., 1]
         s_c = (z3 * v1 + z4 * v2 - self.a_s * s**2) / (self.b_s * s)
         kappa = (z3 * v2 - z4 * v1) / s**3
-        return np.stack([s_c, kappa], axis=-1)
+        u = np.empty((*s.shape, 2))  # np.stack's result, without its Python
+        u[..., 0], u[..., 1] = s_c, kappa
+        return u
 
     def input_polytope(self, z: ArrayLike) -> tuple[Array, Array]:
         """Exact image of the input box at ``z`` (math.md eq. 16, corrected).

@@ -16,6 +16,7 @@ The condensed form itself is tested in ``test_condensed.py``. No timing is asser
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 
 import numpy as np
@@ -31,7 +32,13 @@ from fmpc_shield.filters.ecbf import ECBF
 from fmpc_shield.filters.fmpc import FILTER_WEIGHTS, FMPCCBF, FMPCCLFCBF
 from fmpc_shield.filters.result import FilterStatus
 from fmpc_shield.models.ackermann import Ackermann
-from fmpc_shield.qp.backends import QPBackend, StandardQP, available_backends, make_backend
+from fmpc_shield.qp.backends import (
+    QPBackend,
+    QPOutcome,
+    StandardQP,
+    available_backends,
+    make_backend,
+)
 from fmpc_shield.qp.backends.daqp import PIQP_SUFFIX, DAQPBackend, DAQPCounts
 from fmpc_shield.qp.backends.piqp import PIQPBackend
 from fmpc_shield.qp.condensed import CondensedMPCQP
@@ -369,3 +376,21 @@ def test_a_pickled_filter_continues_bit_identically(kind):
     filt.reset()
     fresh = FMPCCBF(MODEL) if kind == "cbf" else FMPCCLFCBF(MODEL, goal=GOAL)
     _assert_identical(_loop(filt, sc.x0.copy(), 10), _loop(fresh, sc.x0.copy(), 10))
+
+
+def test_the_hot_paths_copy_of_an_outcome_is_dataclasses_replace():
+    """``daqp._with`` writes every field of ``QPOutcome`` itself (``dataclasses.replace``'s field
+    inspection is a tenth of the backend's Python): the same outcome as ``replace``, and a field
+    added to ``QPOutcome`` fails here until ``_with`` copies it."""
+    from fmpc_shield.qp.backends import daqp as backend
+    from fmpc_shield.qp.problem import MPCPlan
+
+    plan = MPCPlan(v=np.ones((3, 2)), z=np.zeros((4, 4)), xi=0.5)
+    o = QPOutcome("solved", np.arange(7.0), plan, 1.5, 9, True, None)
+    assert [f.name for f in dataclasses.fields(QPOutcome)] == [
+        "status", "x", "plan", "objective", "iterations", "setup", "fault",
+    ]  # fmt: skip
+    got, want = backend._with(o, -2.0, 17), dataclasses.replace(o, objective=-2.0, iterations=17)
+    for f in dataclasses.fields(QPOutcome):  # the same values (the same arrays, by identity)
+        a, b = getattr(got, f.name), getattr(want, f.name)
+        assert a is b or a == b, f.name

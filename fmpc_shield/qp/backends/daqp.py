@@ -133,6 +133,13 @@ def _check_settings(settings: Mapping[str, Any]) -> dict[str, float | int]:
     return out
 
 
+def _with(outcome: QPOutcome, objective: float, iterations: int) -> QPOutcome:
+    """``dataclasses.replace(outcome, objective=..., iterations=...)``, without its field
+    inspection (a step's hot path)."""
+    return QPOutcome(outcome.status, outcome.x, outcome.plan, objective, iterations,
+                     outcome.setup, outcome.fault)  # fmt: skip
+
+
 class DAQPBackend(QPBackend):
     """DAQP on the condensed FMPC QP, PIQP behind it (see the module docstring).
 
@@ -249,10 +256,10 @@ class DAQPBackend(QPBackend):
             total += 0 if outcome is None else outcome.iterations
         if outcome is None or outcome.plan is None:
             self._last = None
-            return None if outcome is None else dataclasses.replace(outcome, iterations=total)
+            return None if outcome is None else _with(outcome, outcome.objective, total)
         self._last = (outcome.plan.z, outcome.plan.xi)
         value = qp.objective(outcome.x)  # type: ignore[arg-type]
-        return dataclasses.replace(outcome, objective=value, iterations=total)
+        return _with(outcome, value, total)
 
     def _by_piqp(self, outcome: QPOutcome, counter: str) -> QPOutcome:
         self._counts[counter] += 1
