@@ -41,22 +41,25 @@ its diagonal path (it tests ``|H_ij| <= 1e-12``; its dense path is many times sl
 ``docs/design/solvers.md``, "DAQP's diagonal path"). FMPC-CLF-CBF's
 state cost (eq. 12) makes it dense, which a dense solver takes as it is. The same problem as
 the row and reduced forms (same cost, same constraints, same optimum). CBF row ``i`` is imposed
-from step ``starts[i]`` on (``CBFRows``). One compiled kernel (``fmpc_shield._jit``) writes a
-step's numbers (``_write``: the CBF rows, their bounds, the box bounds, the linear term and
-FMPC-CBF's diagonal blocks), two read an answer back (``_check``: the largest violation and
-the bounds' scale; ``_plan``: ``v_k = T w_k`` and the states by the dynamics).
+from step ``starts[i]`` on (``CBFRows``). Compiled kernels (``fmpc_shield.qp.condensed_kernels``)
+write a step's numbers (``write_step``, in the box coordinates of ``unit_box``), add a working
+set's rows (``append_rows``) and read an answer back (``check_plan``, ``unpack_plan``).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._jit import kernel
 from fmpc_shield.errors import InvalidArgumentError
+from fmpc_shield.qp.condensed_kernels import (
+    append_rows,
+    check_plan,
+    unit_box,
+    unpack_plan,
+    write_step,
+)
 from fmpc_shield.qp.lazy_rows import PendingRows
 from fmpc_shield.qp.problem import MPCPlan, MPCProblem, MPCStructure
 from fmpc_shield.qp.pruning import CBFRows, StackedPowers
@@ -65,162 +68,6 @@ __all__ = ["CondensedMPCQP"]
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
-
-
-@kernel
-def _write(
-    H: Array,
-    f: Array,
-    blocks: Array,
-    diagonal: bool,
-    scalar: bool,
-    T: Array,
-    fv: Array,
-    xi_coef: float,
-    lo: Array,
-    hi: Array,
-    xi_max: float,
-    A: Array,
-    b: Array,
-    starts: NDArray[np.int64],
-    E_stack: Array,
-    M_stack: Array,
-    z0: Array,
-    alpha: float,
-) -> tuple[Array, Array, Array, float]:
-    """One step's numbers (the class docstring's layout): ``H``'s diagonal blocks
-    ``T^T V_k T`` (when ``diagonal``; only their diagonals when ``scalar``) and ``f`` in place;
-    returns the dense CBF rows and the ``upper``, ``lower`` bounds (simple bounds first, then one
-    per row) and ``1 + max |bound|`` over the finite bounds."""
-    r, n = A.shape
-    m = T.shape[0]
-    N = fv.size // m
-    Nm = N * m
-    nv = Nm + 1
-    if diagonal:
-        for k in range(N):  # (V_k T)^T T = T^T V_k T
-            for i in range(m):
-                for j in range(m):
-                    if scalar and i != j:
-                        H[k * m + i, k * m + j] = 0.0
-                        continue
-                    acc = 0.0
-                    for a in range(m):
-                        vt = 0.0
-                        for c in range(m):
-                            vt += blocks[k * m + a, c] * T[c, i]
-                        acc += vt * T[a, j]
-                    H[k * m + i, k * m + j] = acc
-    for k in range(N):
-        for j in range(m):
-            acc = 0.0
-            for i in range(m):
-                acc += fv[k * m + i] * T[i, j]
-            f[k * m + j] = acc
-    f[Nm] = xi_coef
-    nc = 0
-    for i in range(r):
-        nc += N - starts[i]
-    rows = np.zeros((nc, nv))
-    upper = np.empty(nv + nc)
-    lower = np.empty(nv + nc)
-    for k in range(N):
-        for j in range(m):
-            upper[k * m + j] = hi[j]
-            lower[k * m + j] = lo[j]
-    upper[Nm], lower[Nm] = xi_max, 0.0
-    Ez = np.zeros((N, n))  # E_k z_t
-    for k in range(N):
-        for a in range(n):
-            for c in range(n):
-                Ez[k, a] += E_stack[k * n + a, c] * z0[c]
-    rev = np.empty((N, m))  # a_i^T M_q T at row N - 1 - q: row (i, k) copies rev[N-1-k:]
-    row = 0
-    for i in range(r):
-        for q in range(N):
-            for j in range(m):
-                acc = 0.0
-                for c in range(m):
-                    am = 0.0
-                    for a in range(n):
-                        am += A[i, a] * M_stack[a, q * m + c]
-                    acc += am * T[c, j]
-                rev[N - 1 - q, j] = acc
-        for k in range(starts[i], N):
-            # sum_{p<=k} a_i^T M_{k-p} T w_p: the Toeplitz band, zero where p > k (element
-            # loops: a slice assignment compiles numba's broadcasting and its error messages)
-            for p in range(k + 1):
-                for j in range(m):
-                    rows[row, p * m + j] = rev[N - 1 - k + p, j]
-            rows[row, Nm] = 1.0
-            aez = 0.0
-            for a in range(n):
-                aez += A[i, a] * Ez[k, a]
-            upper[nv + row] = alpha * b[i] - aez
-            lower[nv + row] = -math.inf
-            row += 1
-    big = 0.0
-    for i in range(nv):
-        big = max(big, abs(upper[i]), abs(lower[i]))
-    for i in range(nc):
-        big = max(big, abs(upper[nv + i]))
-    return rows, upper, lower, 1.0 + big
-
-
-@kernel
-def _check(
-    x: Array,
-    z: Array,
-    A: Array,
-    b: Array,
-    starts: NDArray[np.int64],
-    alpha: float,
-    upper: Array,
-    lower: Array,
-) -> float:
-    """The largest excess (``>= 0``) at ``x`` of the simple bounds and of the CBF rows, these
-    read off the plan's states ``z`` (``_plan``): ``xi - (h_i(z_{k+1}) - (1 - alpha) h_i(z_k))``
-    for row ``i``, ``k >= starts[i]`` (the dense rows' own inequality, by the dynamics)."""
-    nv = x.size
-    worst = 0.0
-    for i in range(nv):
-        worst = max(worst, x[i] - upper[i], lower[i] - x[i])
-    xi = x[nv - 1]
-    N = z.shape[0] - 1
-    for i in range(A.shape[0]):
-        h_prev = b[i]
-        for a in range(A.shape[1]):
-            h_prev -= A[i, a] * z[starts[i], a]
-        for k in range(starts[i], N):
-            h_next = b[i]
-            for a in range(A.shape[1]):
-                h_next -= A[i, a] * z[k + 1, a]
-            worst = max(worst, xi - (h_next - (1.0 - alpha) * h_prev))
-            h_prev = h_next
-    return worst
-
-
-@kernel
-def _plan(x: Array, T: Array, z0: Array, Fd: Array, Gd: Array) -> tuple[Array, Array]:
-    """``v_k = T w_k`` and ``z_0 = z_t``, ``z_{k+1} = F_d z_k + G_d v_k`` (eq. 6)."""
-    m, n = T.shape[0], z0.size
-    N = (x.size - 1) // m
-    v = np.zeros((N, m))
-    z = np.zeros((N + 1, n))
-    for i in range(n):  # element loops: a row assignment compiles numba's broadcasting
-        z[0, i] = z0[i]
-    for k in range(N):
-        for i in range(m):
-            for j in range(m):
-                v[k, i] += T[i, j] * x[k * m + j]
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += Fd[i, j] * z[k, j]
-            for j in range(m):
-                acc += Gd[i, j] * v[k, j]
-            z[k + 1, i] = acc
-    return v, z
 
 
 class CondensedMPCQP:
@@ -258,7 +105,7 @@ class CondensedMPCQP:
         GZ = self._Gamma.T @ Zb
         Hv = scipy.linalg.block_diag(*structure.v_hessian) + GZ @ self._Gamma
         self._Hv = 0.5 * (Hv + Hv.T)
-        #: With no state cost H_v is block diagonal (``_write`` writes its blocks in H).
+        #: With no state cost H_v is block diagonal (``write_step`` writes its blocks in H).
         self._diagonal = not np.any(structure.z_hessian)
         self._blocks = np.ascontiguousarray(np.array(structure.v_hessian).reshape(N * m, m))
         Vh = structure.v_hessian  # are the V_k multiples of I?
@@ -296,8 +143,8 @@ class CondensedMPCQP:
             )
         N, m = self.horizon, self.input_dim
         # D: unit half-widths (in unscaled ones DAQP misjudged feasible QPs: solvers.md).
-        half = np.where(box.hi > box.lo, 0.5 * (box.hi - box.lo), 1.0)
-        Nm, T = N * m, box.T * half
+        T, lo, hi = unit_box(box.T, box.lo, box.hi)
+        Nm = N * m
         z0, rows, cost = problem.z0, problem.rows, problem.cost
         written = self._no_rows if lazy else rows
 
@@ -315,9 +162,9 @@ class CondensedMPCQP:
             constant += float(d @ (self._Phi @ z0))
         starts = np.array(written.starts, dtype=np.int64)
         scalar = self._scalar_v and box.orthonormal
-        self.A, self.upper, self.lower, self._scale = _write(
+        self.A, self.upper, self.lower, self._scale = write_step(
             self.H, self.f, self._blocks, self._diagonal, scalar, T, np.ascontiguousarray(fv),
-            cost.xi, box.lo / half, box.hi / half, self.xi_max, written.A, written.b, starts,
+            cost.xi, lo, hi, self.xi_max, written.A, written.b, starts,
             self._E_stack, self._M_stack, z0, self.alpha,
         )  # fmt: skip
         self.num_rows = self.A.shape[0]
@@ -338,10 +185,9 @@ class CondensedMPCQP:
             return 0
         block, bound = self.pending.take(cbf, state)
         if bound.size:
-            self.A = np.concatenate([self.A, block])
-            self.upper = np.concatenate([self.upper, bound])
-            self.lower = np.concatenate([self.lower, np.full(bound.size, -np.inf)])
-            self._scale = max(self._scale, 1.0 + float(np.abs(bound).max()))
+            self.A, self.upper, self.lower, self._scale = append_rows(
+                self.A, self.upper, self.lower, block, bound, self._scale
+            )
             self.num_rows = self.A.shape[0]
         return int(bound.size)
 
@@ -360,7 +206,7 @@ class CondensedMPCQP:
     def plan_violation(self, x: Array, plan: MPCPlan) -> float:
         """``max_violation(x)`` given ``plan = unpack(x)``."""
         A, b, starts = self._rows
-        worst = _check(x, plan.z, A, b, starts, self.alpha, self.upper, self.lower)
+        worst = check_plan(x, plan.z, A, b, starts, self.alpha, self.upper, self.lower)
         if self.pending is not None:
             worst = max(worst, self.pending.scan(plan.z, plan.xi)[2])
         return worst
@@ -372,5 +218,5 @@ class CondensedMPCQP:
     def unpack(self, x: ArrayLike) -> MPCPlan:
         """Split a solution into ``v_0..v_{N-1}`` (``v_k = T w_k``), ``z_0..z_N`` and ``xi``."""
         x = np.asarray(x, float)
-        v, z = _plan(x, self._T, self._z0, self._Fd, self._Gd)
+        v, z = unpack_plan(x, self._T, self._z0, self._Fd, self._Gd)
         return MPCPlan(v=v, z=z, xi=float(x[-1]))
