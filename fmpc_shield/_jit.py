@@ -321,8 +321,8 @@ def kernel(
     kernel's code written into every kernel that calls it (a call from Python is unchanged):
     for a kernel called in a loop with many array arguments, each of which a compiled call
     passes by value and reference-counts (the car certificate's scene, seven arrays through
-    three call levels: ``docs/design/speed.md``, "Inlined scene kernels"). The same results; more
-    to compile at each call site, so a caller calls it from one site where it can.
+    three call levels: ``docs/results/speed.md``, "Inlined scene kernels"). The same results;
+    more to compile at each call site, so a caller calls it from one site where it can.
 
     Raises:
         InvalidArgumentError: ``opt`` out of its range, or ``inline`` not a bool.
