@@ -94,12 +94,13 @@ class CondensedMPCQP:
         self.horizon, self.flat_dim, self.input_dim = N, n, m
         self.alpha, self.xi_max = structure.alpha, structure.xi_max
         powers = StackedPowers.of(structure.Fd, structure.Gd, structure.alpha, N)
-        self._E_stack, self._M_stack = powers.E_stack, powers.M_stack
+        self._E_stack = powers.E_stack
         lag = np.arange(N)[:, None] - np.arange(N)[None, :]
         blocks = np.where((lag >= 0)[:, :, None, None], powers.FG[np.maximum(lag, 0)], 0.0)
         self._Gamma = blocks.transpose(0, 2, 1, 3).reshape(N * n, N * m)  # z_{1..N} from v
         self._Phi = powers.F[1:].reshape(N * n, n)  # z_{1..N} from z_t
         M = np.ascontiguousarray(powers.M_stack.reshape(n, N, m).transpose(1, 0, 2))
+        self._M = M  # M_p as (N, n, m): the CBF rows' bands (condensed_kernels.band)
         self._powers = (powers.E_stack, M, self._Phi, powers.FG)  # for PendingRows
         Zb = scipy.linalg.block_diag(*structure.z_hessian)
         GZ = self._Gamma.T @ Zb
@@ -165,7 +166,7 @@ class CondensedMPCQP:
         self.A, self.upper, self.lower, self._scale = write_step(
             self.H, self.f, self._blocks, self._diagonal, scalar, T, np.ascontiguousarray(fv),
             cost.xi, lo, hi, self.xi_max, written.A, written.b, starts,
-            self._E_stack, self._M_stack, z0, self.alpha,
+            self._E_stack, self._M, z0, self.alpha,
         )  # fmt: skip
         self.num_rows = self.A.shape[0]
         self._T, self._z0, self._constant = T, z0, constant

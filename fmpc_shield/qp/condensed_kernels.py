@@ -1,7 +1,8 @@
 """The compiled kernels of the condensed QP (``fmpc_shield.qp.condensed`` has its layout):
 ``write_step`` writes a step's numbers (the CBF rows, their bounds, the box bounds, the linear
-term and FMPC-CBF's diagonal blocks), ``unit_box`` the box coordinates they are written in,
-``append_rows`` adds a working set's rows, ``check_plan`` and ``unpack_plan`` read an answer
+term and FMPC-CBF's diagonal blocks; each CBF row's Toeplitz band by ``band``, as the working
+set's rows of ``fmpc_shield.qp.lazy_rows``), ``unit_box`` the box coordinates they are written
+in, ``append_rows`` adds a working set's rows, ``check_plan`` and ``unpack_plan`` read an answer
 back (the largest violation; ``v_k = T w_k`` and the states by the dynamics).
 """
 
@@ -14,9 +15,25 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 
-__all__ = ["append_rows", "check_plan", "unit_box", "unpack_plan", "write_step"]
+__all__ = ["append_rows", "band", "check_plan", "unit_box", "unpack_plan", "write_step"]
 
 Array = NDArray[np.float64]
+
+
+@kernel
+def band(a: Array, P: Array, T: Array, rev: Array) -> None:
+    """``rev = a^T P_q T`` for ``q = 0..N-1`` (``P (N, n, m)``), lag ``q`` at block
+    ``N - 1 - q``: the row of step ``k`` is the slice from block ``N - 1 - k`` on."""
+    N, n, m = P.shape
+    for q in range(N):
+        for c in range(m):
+            acc = 0.0
+            for e in range(m):
+                ap = 0.0
+                for j in range(n):
+                    ap += a[j] * P[q, j, e]
+                acc += ap * T[e, c]
+            rev[(N - 1 - q) * m + c] = acc
 
 
 @kernel
@@ -36,7 +53,7 @@ def write_step(
     b: Array,
     starts: NDArray[np.int64],
     E_stack: Array,
-    M_stack: Array,
+    M: Array,
     z0: Array,
     alpha: float,
 ) -> tuple[Array, Array, Array, float]:
@@ -86,24 +103,16 @@ def write_step(
         for a in range(n):
             for c in range(n):
                 Ez[k, a] += E_stack[k * n + a, c] * z0[c]
-    rev = np.empty((N, m))  # a_i^T M_q T at row N - 1 - q: row (i, k) copies rev[N-1-k:]
+    rev = np.empty(N * m)  # a_i^T M_q T at block N - 1 - q: row (i, k) copies rev's tail
     row = 0
     for i in range(r):
-        for q in range(N):
-            for j in range(m):
-                acc = 0.0
-                for c in range(m):
-                    am = 0.0
-                    for a in range(n):
-                        am += A[i, a] * M_stack[a, q * m + c]
-                    acc += am * T[c, j]
-                rev[N - 1 - q, j] = acc
+        band(A[i], M, T, rev)
         for k in range(starts[i], N):
             # sum_{p<=k} a_i^T M_{k-p} T w_p: the Toeplitz band, zero where p > k (element
             # loops: a slice assignment compiles numba's broadcasting and its error messages)
             for p in range(k + 1):
                 for j in range(m):
-                    rows[row, p * m + j] = rev[N - 1 - k + p, j]
+                    rows[row, p * m + j] = rev[(N - 1 - k + p) * m + j]
             rows[row, Nm] = 1.0
             aez = 0.0
             for a in range(n):

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield.models.flat import StateConstraints
+from fmpc_shield.qp.condensed_kernels import band
 from fmpc_shield.qp.pruning import CBFRows
 
 __all__ = ["GUESS_TOL", "VIOLATION_TOL", "PendingRows"]
@@ -43,22 +44,6 @@ VIOLATION_TOL = 1e-9
 #: this of binding, on the same scale (1e-2 took 1.5 solves a step on the quadrotor's closed
 #: loop, 1e-5 took 1.8).
 GUESS_TOL = 1e-2
-
-
-@kernel
-def _band(a: Array, P: Array, T: Array, rev: Array) -> None:
-    """``rev = a^T P_q T`` for ``q = 0..N-1`` (``P (N, n, m)``), lag ``q`` at block
-    ``N - 1 - q``: the row of step ``k`` is the slice from block ``N - 1 - k`` on."""
-    N, n, m = P.shape
-    for q in range(N):
-        for c in range(m):
-            acc = 0.0
-            for e in range(m):
-                ap = 0.0
-                for j in range(n):
-                    ap += a[j] * P[q, j, e]
-                acc += ap * T[e, c]
-            rev[(N - 1 - q) * m + c] = acc
 
 
 @kernel
@@ -84,7 +69,7 @@ def _take(
             if not ((every or marked[k, j]) and imposed[k, j] and not current[k, j]):
                 continue
             if not done[j]:
-                _band(A[j], P, T, bands[j])
+                band(A[j], P, T, bands[j])
                 done[j] = True
             current[k, j] = True
             for t in range((k + 1) * m):  # element loops: no slice assignment to compile
