@@ -35,9 +35,10 @@ the QP starts with no CBF or state rows, and ``add_rows`` gives it the pairs of 
 of the others); otherwise every CBF row and every state row is written at once.
 
 FMPC-CBF (eq. 11) has ``Z = 0``: ``H`` is block diagonal with ``T^T V_k T``, and diagonal when
-``V_k = c_k I`` and the box has orthonormal ``M`` (the quadrotor's: ``T = M^T D``, ``T^T T =
-D^2``); its off-diagonal entries, rounding then, are written as zeros, which DAQP needs to take
-its diagonal path (it tests ``|H_ij| <= 1e-12``; its dense path is many times slower:
+``V_k = c_k I`` and the box's ``M`` has orthogonal rows (``Parallelepiped.orthogonal``: the
+quadrotor's are orthonormal, ``T = M^T D``; the car's have the speed as their norm, ``T = M^T
+S^-2 D``); its off-diagonal entries, rounding then, are written as zeros, which DAQP needs to
+take its diagonal path (it tests ``|H_ij| <= 1e-12``; its dense path is several times slower:
 ``docs/design/solvers.md``, "DAQP's diagonal path"). FMPC-CLF-CBF's
 state cost (eq. 12) makes it dense, which a dense solver takes as it is. The same problem as
 the row and reduced forms (same cost, same constraints, same optimum). CBF row ``i`` is imposed
@@ -162,7 +163,7 @@ class CondensedMPCQP:
             fv = fv + self._Gamma.T @ d
             constant += float(d @ (self._Phi @ z0))
         starts = np.array(written.starts, dtype=np.int64)
-        scalar = self._scalar_v and box.orthonormal
+        scalar = self._scalar_v and box.orthogonal
         self.A, self.upper, self.lower, self._scale = write_step(
             self.H, self.f, self._blocks, self._diagonal, scalar, T, np.ascontiguousarray(fv),
             cost.xi, lo, hi, self.xi_max, written.A, written.b, starts,

@@ -38,9 +38,12 @@ class Parallelepiped:
         M: ``(m, m)`` invertible; ``w = M v`` are the box coordinates.
         T: ``M^-1`` (``v = T w``).
         lo, hi: ``(m,)`` bounds on ``w``, ``lo <= hi``.
-        orthonormal: the rows of ``M`` are orthonormal (to ``1e-12``), and ``T = M^T`` exactly:
-            a cost ``c |v|^2`` is then ``c |D w|^2`` for box coordinates scaled by ``D``, a
-            diagonal form (``fmpc_shield.qp.condensed``).
+        orthonormal: the rows of ``M`` are orthonormal (to ``1e-12``), and ``T = M^T`` exactly.
+        orthogonal: the rows of ``M`` are mutually orthogonal (``|cos| <= 1e-12`` between each
+            pair; true of every orthonormal ``M``, and of the car's, whose rows both have the
+            speed as their norm): ``T``'s columns are then orthogonal, and a cost ``c |v|^2`` is
+            ``c |T D w|^2``, a diagonal form for box coordinates scaled by ``D``
+            (``fmpc_shield.qp.condensed``).
     """
 
     M: Array
@@ -48,6 +51,7 @@ class Parallelepiped:
     lo: Array
     hi: Array
     orthonormal: bool = False
+    orthogonal: bool = False
 
     @classmethod
     def from_polytope(cls, H: ArrayLike, g: ArrayLike, tol: float = 1e-12) -> Parallelepiped | None:
@@ -63,7 +67,7 @@ class Parallelepiped:
         if H.ndim != 2 or g.shape != (H.shape[0],):
             return None
         out = _parallelepiped(np.ascontiguousarray(H), np.ascontiguousarray(g), tol)
-        return None if out is None else cls(*out[:4], orthonormal=out[5])
+        return None if out is None else cls(*out[:4], orthonormal=out[5], orthogonal=out[6])
 
     def vertices(self) -> Array:
         """The ``2^m`` vertices ``T c``, ``c`` the corners of ``[lo, hi]``; shape ``(2^m, m)``."""
@@ -121,8 +125,9 @@ def _inverse(M: Array) -> tuple[Array, float]:
 @kernel
 def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     """``Parallelepiped.from_polytope``'s test and its ``(M, T, lo, hi, vertices,
-    orthonormal)``, or None. Element loops throughout: a row slice's assignment or product
-    would compile numba's broadcasting and its error messages (about 2 s of a cold start)."""
+    orthonormal, orthogonal)``, or None. Element loops throughout: a row slice's assignment or
+    product would compile numba's broadcasting and its error messages (about 2 s of a cold
+    start)."""
     p, m = H.shape
     if p != 2 * m or m < 1:
         return None
@@ -170,16 +175,18 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
     # Linear independence, scale-free: |det M| against the product of its row norms.
     if det <= 1e-12 * scale:
         return None
-    orthonormal = True
+    orthonormal, orthogonal = True, True
     for i in range(m):
         for j in range(m):
             mm = row_dot(M, i, M, j)
             orthonormal = orthonormal and abs(mm - (1.0 if i == j else 0.0)) <= 1e-12
+            if i != j:
+                orthogonal = orthogonal and abs(mm) <= 1e-12 * norms[reps[i]] * norms[reps[j]]
     if orthonormal:
         for i in range(m):
             for j in range(m):
                 T[i, j] = M[j, i]  # M^-1 = M^T
-    return M, T, lo, hi, _corners(T, lo, hi), orthonormal
+    return M, T, lo, hi, _corners(T, lo, hi), orthonormal, orthogonal
 
 
 @lru_cache(maxsize=32)
@@ -238,8 +245,8 @@ class InputSet:
         out = _parallelepiped(H, g, 1e-12) if H.ndim == 2 and g.shape == (H.shape[0],) else None
         if out is None:
             return cls(H, g, None, _polytope_vertices(H, g))
-        M, T, lo, hi, vertices, orthonormal = out
-        return cls(H, g, Parallelepiped(M, T, lo, hi, orthonormal), vertices)
+        M, T, lo, hi, vertices, orthonormal, orthogonal = out
+        return cls(H, g, Parallelepiped(M, T, lo, hi, orthonormal, orthogonal), vertices)
 
     @property
     def num_rows(self) -> int:

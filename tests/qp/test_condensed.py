@@ -126,6 +126,27 @@ def test_condensed_qp_is_eq11_and_eq12_at_random_plans(x, seed, N, kind):
     assert qp.max_violation(np.append(w, 0.0)) > 0
 
 
+@HYP
+@given(x=states, seed=st.integers(0, 2**31 - 1), kind=st.sampled_from(["paper", "minimal"]))
+def test_fmpc_cbfs_hessian_on_the_car_is_diagonal_and_its_cost(x, seed, kind):
+    """The car's box has orthogonal rows, so FMPC-CBF's ``T^T V_k T`` is diagonal: written with
+    exact zeros off the diagonal (DAQP's diagonal path), and still the eq. 11 cost of the plan
+    to rounding (the zeros stand for rounding, not for a change of the cost)."""
+    rng = np.random.default_rng(seed)
+    z = MODEL.to_flat(x)
+    problem, obj = make_problem(kind, 50, z, random_rows(rng, z, 3, 50), rng.normal(size=2))
+    assert problem.inputs.box.orthogonal
+    qp = CondensedMPCQP(problem.structure)
+    qp.update(problem)
+    assert np.count_nonzero(qp.H - np.diag(np.diag(qp.H))) == 0
+    Vh, _ = obj.hessians()
+    for _ in range(3):
+        xv = np.append(rng.uniform(qp.lower[:100], qp.upper[:100]), 0.0)
+        v = qp.unpack(xv).v
+        exact = 0.5 * np.einsum("ki,kij,kj->", v, Vh, v)
+        assert 0.5 * xv @ qp.H @ xv == pytest.approx(exact, rel=1e-13)
+
+
 # ------------------------------------------------------------------------------ vs reduced
 def condensed_problem(qp: CondensedMPCQP) -> Problem:
     nv = qp.num_variables

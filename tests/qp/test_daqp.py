@@ -53,6 +53,7 @@ GOAL = np.array([80.0, 0.0, 0.0, 0.0])
 HYP = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 #: quadprog's Hessian on ``xi``.
 REG = 1e-10
+EPS = float(np.finfo(float).eps)
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-11, "eps_duality_gap_abs": 1e-10,
          "eps_duality_gap_rel": 1e-12, "max_iter": 200}  # fmt: skip
 
@@ -123,6 +124,13 @@ def exact(qp: CondensedMPCQP):
     return x, g - 0.5 * REG * qp.xi_max**2, float(np.abs(mu).sum())
 
 
+def terms(qp: CondensedMPCQP, x: np.ndarray) -> float:
+    """The magnitudes summed in ``qp.objective(x)``: ``1/2 |x|^T |H| |x| + |f|^T |x| + |c|``."""
+    ax = np.abs(x)
+    constant = abs(qp.objective(np.zeros(qp.num_variables)))
+    return float(0.5 * ax @ np.abs(qp.H) @ ax + np.abs(qp.f) @ ax + constant)
+
+
 def kkt_residual(qp: CondensedMPCQP, x: np.ndarray, tol: float = 1e-6) -> float:
     """Stationarity residual ``|H x + f + J^T mu|`` at ``x``, ``mu >= 0`` fitted by NNLS on the
     constraints within ``tol`` (DAQP's primal tolerance) of their bound (gradients ``J``),
@@ -181,7 +189,10 @@ def test_daqp_is_exact_against_quadprog_on_random_scenes(seed, case, horizon):
     xq, lower, mu_l1 = ref
     f_d, f_q = qp.objective(xd), qp.objective(xq)
     scale = 1.0 + abs(f_q) + abs(qp.f[-1] * xq[-1])  # the terms' size
-    noise = 1e-12 * scale  # float rounding of the values
+    # float rounding of the values: each objective is a sum whose terms can be far larger than
+    # it (0.5 x^T H x and f^T x of 3e5 cancelling to -46), so its rounding is bounded by
+    # nv eps times the sum of its terms' magnitudes (Higham's gamma_n), at both answers
+    noise = 1e-12 * scale + qp.num_variables * EPS * (terms(qp, xd) + terms(qp, xq))
     assert out.objective == f_d
     assert f_q - lower <= 1e-8 * scale  # the reference is exact (a certified optimum)
     # DAQP's answer: no better than the optimum beyond what its violation buys (DAQP's primal

@@ -72,6 +72,9 @@ def test_parallelepiped_is_the_input_polytope(x, seed):
     near = np.min(np.abs(v @ H.T - g) / np.linalg.norm(H, axis=1), axis=1) < 1e-9 * s**3
     assert np.array_equal(in_rows[~near], in_box[~near])
     np.testing.assert_allclose(box.T @ box.M, np.eye(2), atol=1e-12)
+    # The car's rows (the speed and the curvature's) are orthogonal, both of norm s: not unit.
+    cos = (box.M[0] @ box.M[1]) / np.prod(np.linalg.norm(box.M, axis=1))
+    assert box.orthogonal and abs(cos) <= 1e-12 and not box.orthonormal
     verts = box.vertices()
     assert verts.shape == (4, 2)
     slack = g - verts @ H.T
@@ -111,3 +114,12 @@ def test_parallelepiped_in_other_dimensions(m):
     assert verts.shape == (2**m, m)
     assert np.all(verts @ H.T <= g + 1e-9)
     assert Parallelepiped.from_polytope(np.vstack([M, M]), np.ones(2 * m)) is None
+    # Orthogonal rows of any norms (a rotation's rows scaled) are flagged, and only they are.
+    assert box.orthogonal == (m == 1)  # a random M has no orthogonal rows; one row is alone
+    Q, _ = np.linalg.qr(M)
+    rows = Q * rng.uniform(0.5, 3, m)[:, None]
+    ortho = Parallelepiped.from_polytope(np.vstack([rows, -rows]), np.ones(2 * m))
+    assert ortho.orthogonal and not ortho.orthonormal  # the scales are not 1
+    rows[0] += 1e-9 * rows[-1] if m > 1 else 0.0  # a tilt far above rounding
+    tilted = Parallelepiped.from_polytope(np.vstack([rows, -rows]), np.ones(2 * m))
+    assert tilted.orthogonal == (m == 1)
