@@ -55,7 +55,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.qp.condensed_kernels import (
-    append_rows,
     check_plan,
     unit_box,
     unpack_plan,
@@ -181,17 +180,15 @@ class CondensedMPCQP:
 
     # ------------------------------------------------------------------ the working set
     def add_rows(self, cbf: Mask | None = None, state: Mask | None = None) -> int:
-        """Give the QP the pending pairs marked (``PendingRows.take``; None: all of them); the
+        """Give the QP the pending pairs marked (``PendingRows.append``; None: all of them); the
         number of rows added."""
         if self.pending is None:
             return 0
-        block, bound = self.pending.take(cbf, state)
-        if bound.size:
-            self.A, self.upper, self.lower, self._scale = append_rows(
-                self.A, self.upper, self.lower, block, bound, self._scale
-            )
-            self.num_rows = self.A.shape[0]
-        return int(bound.size)
+        qp_rows = (self.A, self.upper, self.lower, self._scale)
+        *qp_rows, added = self.pending.append(qp_rows, cbf, state)  # type: ignore[assignment]
+        self.A, self.upper, self.lower, self._scale = qp_rows
+        self.num_rows = self.A.shape[0]
+        return added
 
     # ------------------------------------------------------------------ use
     def objective(self, x: ArrayLike) -> float:
@@ -212,6 +209,18 @@ class CondensedMPCQP:
         if self.pending is not None:
             worst = max(worst, self.pending.scan(plan.z, plan.xi)[2])
         return worst
+
+    def read(self, x: Array) -> tuple[MPCPlan, float]:
+        """``(unpack(x), max_violation(x))`` of a float ``x`` of the QP's size, in one compiled
+        call when there are pending rows (``PendingRows.read``)."""
+        if self.pending is None:
+            plan = self.unpack(x)
+            return plan, self.plan_violation(x, plan)
+        A, b, starts = self._rows
+        v, z, worst, pending = self.pending.read(
+            x, (self._T, self._z0, self._Fd, self._Gd), (A, b, starts, self.upper, self.lower)
+        )
+        return MPCPlan(v=v, z=z, xi=float(x[-1])), max(worst, pending)
 
     def scale(self) -> float:
         """``1 + max |bound|`` over the finite bounds (for relative tolerances)."""

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield.models.flat import StateConstraints
-from fmpc_shield.qp.condensed_kernels import band
+from fmpc_shield.qp.condensed_kernels import append_rows, band, check_plan, unpack_plan
 from fmpc_shield.qp.pruning import CBFRows
 
 __all__ = ["GUESS_TOL", "VIOLATION_TOL", "PendingRows"]
@@ -158,6 +158,49 @@ def _scan(
     return hot_cbf, hot_state, worst
 
 
+@kernel
+def _append(
+    qA: Array, qupper: Array, qlower: Array, scale: float, cmarked: Mask, cevery: bool,
+    imposed: Mask, cbf_set: Mask, A: Array, cbf_rhs: Array, M: Array, smarked: Mask,
+    severy: bool, every_state: Mask, state_set: Mask, G: Array, state_rhs: Array, FG: Array,
+    T: Array,
+) -> tuple[Array, Array, Array, float, int]:  # fmt: skip
+    """The QP's rows ``qA`` and bounds with the pairs marked appended (``_take`` of the CBF
+    pairs, then of the state pairs when there are state rows, by ``append_rows``): ``(A, upper,
+    lower, scale, added)``, the QP's own arrays when none is added."""
+    rows, bound = _take(cmarked, cevery, imposed, cbf_set, A, cbf_rhs, M, T, 1.0)
+    if G.shape[0]:
+        more, extra = _take(smarked, severy, every_state, state_set, G, state_rhs, FG, T, 0.0)
+        if extra.size:  # CBF pairs first (element loops: no slice assignment to compile)
+            r, e, w = bound.size, extra.size, rows.shape[1]
+            both, bounds = np.empty((r + e, w)), np.empty(r + e)
+            for i in range(r + e):
+                for j in range(w):
+                    both[i, j] = rows[i, j] if i < r else more[i - r, j]
+                bounds[i] = bound[i] if i < r else extra[i - r]
+            rows, bound = both, bounds
+    if bound.size == 0:
+        return qA, qupper, qlower, scale, 0
+    A2, up, lo, big = append_rows(qA, qupper, qlower, rows, bound, scale)
+    return A2, up, lo, big, bound.size
+
+
+@kernel
+def _read(
+    x: Array, T: Array, z0: Array, Fd: Array, Gd: Array, A: Array, b: Array,
+    starts: NDArray[np.int64], alpha: float, upper: Array, lower: Array, pA: Array, pb: Array,
+    pstarts: NDArray[np.int64], G: Array, h: Array, cbf_set: Mask, state_set: Mask,
+    cbf_scale: Array, tol: float,
+) -> tuple[Array, Array, float, Mask, Mask, float]:  # fmt: skip
+    """An answer read in one call: ``unpack_plan``, ``check_plan`` of the written rows and the
+    bounds, then ``_scan`` of the pending pairs at the plan (the same kernels, in that order)."""
+    v, z = unpack_plan(x, T, z0, Fd, Gd)
+    worst = check_plan(x, z, A, b, starts, alpha, upper, lower)
+    hot_cbf, hot_state, pending = _scan(z, x[x.size - 1], pA, pb, pstarts, alpha, G, h, cbf_set,
+                                        state_set, cbf_scale, tol)  # fmt: skip
+    return v, z, worst, hot_cbf, hot_state, pending
+
+
 class PendingRows:
     """One step's CBF and state constraints of the condensed QP, and the working set among them.
 
@@ -214,17 +257,32 @@ class PendingRows:
         self._scanned = (z, xi, tol, out)
         return out
 
-    def take(self, cbf: Mask | None, state: Mask | None) -> tuple[Array, Array]:
-        """The dense rows and upper bounds of the pairs marked (None: every pair) that are not
-        yet in the working set, CBF pairs first; they join it."""
+    def read(
+        self, x: Array, unpack: tuple[Array, ...], written: tuple[Array, ...]
+    ) -> tuple[Array, Array, float, float]:
+        """An answer ``x`` read in one compiled call: ``(v, z)`` of ``unpack_plan(x, *unpack)``
+        (``T, z_t, F_d, G_d``), the largest excess of the ``written`` rows and bounds
+        (``check_plan``'s ``A, b, starts, upper, lower``) and of the working set at the plan, which
+        is ``scan``'s (kept for the next ``scan`` of the same plan)."""
+        A, b, starts, upper, lower = written
+        v, z, worst, hot_cbf, hot_state, pending = _read(
+            x, *unpack, A, b, starts, self._alpha, upper, lower, self._A, self._b, self._starts,
+            self._G, self._h, self.cbf_set, self.state_set, self._cbf_scale, VIOLATION_TOL,
+        )  # fmt: skip
+        xi = float(x[-1])
+        self._scanned = (z, xi, VIOLATION_TOL, (hot_cbf, hot_state, pending))
+        return v, z, worst, pending
+
+    def append(
+        self, qp_rows: tuple[Array, Array, Array, float], cbf: Mask | None, state: Mask | None
+    ) -> tuple[Array, Array, Array, float, int]:
+        """The QP's ``(A, upper, lower, scale)`` with the dense rows and upper bounds (lower
+        ``-inf``) of the pairs marked (None: every pair) that are not yet in the working set
+        appended, CBF pairs first (``condensed_kernels.append_rows``); they join it. Returns the
+        four and the number of rows added (none: the QP's own arrays)."""
         self._scanned = None
-        marked = self.cbf_set if cbf is None else cbf  # (not read when every pair is taken)
-        rows, upper = _take(marked, cbf is None, self._imposed, self.cbf_set, self._A,
-                            self._cbf_rhs, self._M, self._T, 1.0)  # fmt: skip
-        if self._h.size:
-            marked = self.state_set if state is None else state
-            more, bound = _take(marked, state is None, self._every_state, self.state_set,
-                                self._G, self._state_rhs, self._FG, self._T, 0.0)  # fmt: skip
-            if bound.size:
-                rows, upper = np.concatenate([rows, more]), np.concatenate([upper, bound])
-        return rows, upper
+        cmarked = self.cbf_set if cbf is None else cbf  # (not read when every pair is taken)
+        smarked = self.state_set if state is None else state
+        return _append(*qp_rows, cmarked, cbf is None, self._imposed, self.cbf_set, self._A,
+                       self._cbf_rhs, self._M, smarked, state is None, self._every_state,
+                       self.state_set, self._G, self._state_rhs, self._FG, self._T)  # fmt: skip

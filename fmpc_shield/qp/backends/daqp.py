@@ -216,8 +216,10 @@ class DAQPBackend(QPBackend):
             return None
         if isinstance(qp, CondensedMPCQP):  # the plan checks the rows on its states: once
             x = finite_answer(qp, raw)
-            plan = None if x is None else qp.unpack(x)
-            if x is None or verdict(qp.plan_violation(x, plan), qp.scale()) != "solved":
+            if x is None:
+                return None
+            plan, violation = qp.read(x)
+            if verdict(violation, qp.scale()) != "solved":
                 return None
         else:
             x, _ = check_answer(qp, raw)
