@@ -24,6 +24,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, finite_floats, positive_float, real_float
 from fmpc_shield.errors import InvalidArgumentError
 from fmpc_shield.models.flat import FlatSystem
@@ -302,9 +303,17 @@ class Ackermann(FlatSystem):
         return u
 
     def plan_inputs(self, z: Array, v: Array) -> Array | None:
-        """``FlatSystem.plan_inputs``: ``physical_input``'s operations, then ``np.clip``."""
-        u = self._psi_inv(z, v)
-        return None if u is None else np.clip(u, *self._bounds)
+        """``FlatSystem.plan_inputs``: ``physical_input``'s operations, then ``np.clip``; of
+        ``(k, 4)`` and ``(k, 2)`` arrays in one kernel, ``|w|`` and ``|w|^3`` by numpy (its
+        ``hypot`` and power, as ``_psi_inv``), so the same bits."""
+        if z.ndim != 2:
+            u = self._psi_inv(z, v)
+            return None if u is None else np.clip(u, *self._bounds)
+        s = np.hypot(z[:, 2], z[:, 3])
+        if not (s > 0.0).all():
+            return None
+        lo, hi = self._bounds
+        return _plan_inputs(z, v, s, s**3, self.a_s, self.b_s, lo, hi)
 
     def _psi_inv(self, z: Array, v: Array) -> Array | None:
         """``psi^-1`` of float arrays ``(..., 4)`` and ``(..., 2)``; None at zero speed."""
@@ -348,3 +357,19 @@ class Ackermann(FlatSystem):
 
 
 _SINGULAR = "physical_input: the flat map is singular at zero speed (|z[2:4]| = 0)"
+
+
+@kernel
+def _plan_inputs(
+    z: Array, v: Array, s: Array, s3: Array, a_s: float, b_s: float, lo: Array, hi: Array
+) -> Array:
+    """``np.clip(psi^-1(z_k, v_k), lo, hi)`` for each row (``Ackermann._psi_inv``'s operations
+    in its order, ``s**2`` as numpy's square ``s * s``, ``s = |w|`` and ``s3 = s**3`` given)."""
+    u = np.empty((s.size, 2))
+    for k in range(s.size):
+        z3, z4, v1, v2 = z[k, 2], z[k, 3], v[k, 0], v[k, 1]
+        s_c = (z3 * v1 + z4 * v2 - a_s * (s[k] * s[k])) / (b_s * s[k])
+        kappa = (z3 * v2 - z4 * v1) / s3[k]
+        u[k, 0] = s_c if s_c != s_c else min(max(s_c, lo[0]), hi[0])  # np.clip's, NaN kept
+        u[k, 1] = kappa if kappa != kappa else min(max(kappa, lo[1]), hi[1])
+    return u

@@ -116,6 +116,23 @@ def test_single_state_fast_paths_keep_the_bits_of_the_general_path(car):
     assert np.isnan(car.clip_input(np.array([np.nan, 0.0]))[0])
 
 
+@pytest.mark.parametrize("car", [Ackermann(), Ackermann(a_s=-0.5, b_s=2.0)])
+def test_plan_inputs_kernel_keeps_the_bits_of_numpys_psi_inv_and_clip(car):
+    """``plan_inputs`` of ``(k, 4)`` and ``(k, 2)`` rows (a compiled loop, numpy's ``hypot``
+    and power) against ``np.clip(psi^-1)`` in numpy: the same bits, over five orders of
+    magnitude, on and beyond the bounds, with infinities and NaNs; None at zero speed."""
+    rng = np.random.default_rng(11)
+    for scale in (1e-2, 1.0, 1e1, 1e3, 1e200):
+        z = rng.normal(size=(300, 4)) * scale
+        v = rng.normal(size=(300, 2)) * rng.choice([1e-3, 1.0, 1e3, 1e300], size=(300, 1))
+        v[:5] = [[np.inf, 1.0], [-np.inf, 0.0], [1.0, np.nan], [0.0, -0.0], [-0.0, 0.0]]
+        with np.errstate(all="ignore"):  # overflows to infinity, inf - inf: both sides
+            expect = np.clip(car._psi_inv(z, v), car.input_lower, car.input_upper)
+            assert _bits(car.plan_inputs(z, v)) == _bits(expect)
+    z[7, 2:] = 0.0
+    assert car.plan_inputs(z, v) is None
+
+
 @pytest.mark.parametrize("m,q", [(1, 1), (2, 2), (3, 2), (2, 3), (1, 4)])
 def test_zoh_matches_matrix_exponential(m, q):
     dt = 0.05
