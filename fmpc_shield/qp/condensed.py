@@ -184,10 +184,11 @@ class CondensedMPCQP:
         number of rows added."""
         if self.pending is None:
             return 0
-        qp_rows = (self.A, self.upper, self.lower, self._scale)
-        *qp_rows, added = self.pending.append(qp_rows, cbf, state)  # type: ignore[assignment]
-        self.A, self.upper, self.lower, self._scale = qp_rows
-        self.num_rows = self.A.shape[0]
+        A, upper, lower, scale, added = self.pending.append(
+            (self.A, self.upper, self.lower, self._scale), cbf, state
+        )
+        self.A, self.upper, self.lower, self._scale = A, upper, lower, scale
+        self.num_rows = A.shape[0]
         return added
 
     # ------------------------------------------------------------------ use

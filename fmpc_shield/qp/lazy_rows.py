@@ -18,7 +18,8 @@ relative to its size, far below the tolerance an answer is held to (``FEASIBILIT
 
 Compiled kernels (``fmpc_shield._jit``) do the work: ``_prepare`` every pair's bound, ``_scan``
 the excess of a plan, ``_take`` the dense rows of the pairs taken (the Toeplitz band of each
-row computed once).
+row computed once); ``_append`` takes them and appends them to the QP's rows in one call,
+``_read`` unpacks an answer, checks it and scans the pending pairs in one.
 """
 
 from __future__ import annotations

@@ -147,6 +147,29 @@ def test_fmpc_cbfs_hessian_on_the_car_is_diagonal_and_its_cost(x, seed, kind):
         assert 0.5 * xv @ qp.H @ xv == pytest.approx(exact, rel=1e-13)
 
 
+@HYP
+@given(x=states, seed=st.integers(0, 2**31 - 1))
+def test_read_is_unpack_and_max_violation_bit_for_bit(x, seed):
+    """With pending rows (the working set), ``read`` (one kernel call) gives ``unpack``'s plan
+    and ``max_violation``'s excess, bit for bit, and keeps the scan that ``scan`` returns."""
+    rng = np.random.default_rng(seed)
+    z = MODEL.to_flat(x)
+    problem, _ = make_problem("minimal", 30, z, random_rows(rng, z, 4, 30), rng.normal(size=2))
+    qp = CondensedMPCQP(problem.structure)
+    qp.update(problem, lazy=True)
+    qp.add_rows(np.arange(30 * 4).reshape(30, 4) % 3 == 0, None)  # a third of the pairs in
+    for _ in range(3):
+        xv = np.append(rng.uniform(qp.lower[:60], qp.upper[:60]) * 1.5, rng.uniform(-1, 6))
+        plan, excess = qp.read(xv)
+        kept = qp.pending.scan(plan.z, plan.xi)  # the same plan: read's scan, kept
+        ref = qp.unpack(xv)
+        assert plan.v.tobytes() == ref.v.tobytes() and plan.z.tobytes() == ref.z.tobytes()
+        assert plan.xi == ref.xi
+        assert excess == qp.plan_violation(xv, ref)  # a fresh scan of ref's (another) z
+        fresh = qp.pending.scan(ref.z, ref.xi)
+        assert all(np.array_equal(a, b) for a, b in zip(kept, fresh, strict=True))
+
+
 # ------------------------------------------------------------------------------ vs reduced
 def condensed_problem(qp: CondensedMPCQP) -> Problem:
     nv = qp.num_variables
