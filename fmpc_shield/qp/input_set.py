@@ -186,6 +186,7 @@ def _parallelepiped(H: Array, g: Array, tol: float) -> tuple | None:
         for i in range(m):
             for j in range(m):
                 T[i, j] = M[j, i]  # M^-1 = M^T
+    orthogonal = orthogonal or orthonormal  # the two tests' tolerances differ at 1e-24
     return M, T, lo, hi, _corners(T, lo, hi), orthonormal, orthogonal
 
 
