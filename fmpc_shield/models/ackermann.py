@@ -303,12 +303,9 @@ class Ackermann(FlatSystem):
         return u
 
     def plan_inputs(self, z: Array, v: Array) -> Array | None:
-        """``FlatSystem.plan_inputs``: ``physical_input``'s operations, then ``np.clip``; of
-        ``(k, 4)`` and ``(k, 2)`` arrays in one kernel, ``|w|`` and ``|w|^3`` by numpy (its
+        """``FlatSystem.plan_inputs``: ``physical_input``'s operations, then ``np.clip``, in one
+        kernel over the ``(k, 4)`` and ``(k, 2)`` rows, ``|w|`` and ``|w|^3`` by numpy (its
         ``hypot`` and power, as ``_psi_inv``), so the same bits."""
-        if z.ndim != 2:
-            u = self._psi_inv(z, v)
-            return None if u is None else np.clip(u, *self._bounds)
         s = np.hypot(z[:, 2], z[:, 3])
         if not (s > 0.0).all():
             return None
