@@ -153,41 +153,51 @@ def _worst_case(
 ) -> tuple[Array, NDArray[np.int64]]:
     """``min c_k`` of each row ``(r, N)`` (``RowPruner``) and each row's first step ``k`` with
     ``min c_k < xi_max + 1e-9 (1 + |b| + |a^T z|)`` (``N``: none). With ``stop``, a row's
-    entries after that step are left NaN (not needed to find it)."""
+    entries after that step are left NaN (not needed to find it).
+
+    Per row, ``a^T E_k z_t`` and ``a^T M_k`` are accumulated for every ``k`` at once, ``j``
+    outermost: the inner loops run along contiguous memory and vectorise, and each entry still
+    sums its ``n`` products in the order ``j = 0..n-1`` (the same bits as one entry at a time);
+    about half the rows of a car step never bind, so they need every step anyway."""
     r, n = A.shape
     N = E_stack.shape[0] // n
     m = M_stack.shape[1] // N
-    Ez = np.zeros((N, n))  # E_k z_t
+    Ez = np.empty((n, N))  # Ez[i, k] = (E_k z_t)_i
     for k in range(N):
         for i in range(n):
+            acc = 0.0
             for j in range(n):
-                Ez[k, i] += E_stack[k * n + i, j] * z[j]
+                acc += E_stack[k * n + i, j] * z[j]
+            Ez[i, k] = acc
     worst = np.full((r, N), np.nan)
     first = np.full(r, N, dtype=np.int64)
-    am = np.empty(m)
+    aez = np.empty(N)  # a_i^T E_k z_t
+    am = np.empty(N * m)  # a_i^T M_k, k-major
+    support = np.empty(N)  # max over the vertices of a_i^T M_k u
     for i in range(r):
         az = 0.0
         for j in range(n):
             az += A[i, j] * z[j]
         threshold = xi_max + 1e-9 * (1.0 + abs(b[i]) + abs(az))
-        total = 0.0
-        for k in range(N):
-            aez = 0.0
-            for j in range(n):
-                aez += A[i, j] * Ez[k, j]
-            for c in range(m):  # a_i^T M_k
-                acc = 0.0
-                for j in range(n):
-                    acc += A[i, j] * M_stack[j, k * m + c]
-                am[c] = acc
-            support = -math.inf  # max over the vertices of a_i^T M_k u
-            for v in range(vertices.shape[0]):
+        aez[:] = 0.0
+        am[:] = 0.0
+        for j in range(n):
+            a = A[i, j]
+            for k in range(N):
+                aez[k] += a * Ez[j, k]
+            for q in range(N * m):
+                am[q] += a * M_stack[j, q]
+        support[:] = -math.inf
+        for v in range(vertices.shape[0]):
+            for k in range(N):
                 acc = 0.0
                 for c in range(m):
-                    acc += am[c] * vertices[v, c]
-                support = max(support, acc)
-            total += support
-            worst[i, k] = alpha * b[i] - aez - total
+                    acc += am[k * m + c] * vertices[v, c]
+                support[k] = max(support[k], acc)
+        total = 0.0
+        for k in range(N):
+            total += support[k]
+            worst[i, k] = alpha * b[i] - aez[k] - total
             if worst[i, k] < threshold and first[i] == N:
                 first[i] = k
                 if stop:
