@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_int
-from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut
+from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, KeepInEllipse, QuadraticKeepOut
 from fmpc_shield.barriers.dispatch import barrier_capability
 from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.filters.result import FilterStatus
@@ -31,9 +31,10 @@ __all__ = ["Fallback", "clear_test", "violates"]
 
 Array = NDArray[np.float64]
 
-#: ``violates`` settles a batched keep-out as safe with one compiled evaluation when its test
-#: value (``(p - c)^T E (p - c) - 1`` of a quadratic, the largest excess ``n_i . p - c_i`` of a
-#: polygon or a box) exceeds this; closer ones are evaluated by their own ``h``.
+#: ``violates`` settles a batched barrier as safe with one compiled evaluation when its test
+#: value (``(p - c)^T E (p - c) - 1`` of a quadratic keep-out, ``1 - (p - c)^T E (p - c)`` of a
+#: planar keep-in ellipse, the largest excess ``n_i . p - c_i`` of a polygon or a box) exceeds
+#: this; closer ones are evaluated by their own ``h``.
 _CLEAR_MARGIN = 1e-9
 
 #: ``test(z, group)``: which barriers of a group of one kind are clearly safe at ``z``.
@@ -43,7 +44,8 @@ ClearTest = Callable[[Array, list[Barrier]], list[bool]]
 def _quadratic_clear(z: Array, group: list[Barrier]) -> list[bool]:
     """Circles, ellipses, spheres, ellipsoids (``h = scale ((p - c)^T E (p - c) - 1)``,
     ``scale > 0``): safe when the quadratic form (``quadratic_forms``, per position dimension)
-    is clearly above 1."""
+    is clearly above 1; planar keep-in ellipses (``h = 1 - (p - c)^T E (p - c)``), in the same
+    call, when it is clearly below 1."""
     clear = [False] * len(group)
     dims: dict[int, list[int]] = {}
     for i, b in enumerate(group):
@@ -52,7 +54,7 @@ def _quadratic_clear(z: Array, group: list[Barrier]) -> list[bool]:
         centers = np.array([group[i].center for i in rows])  # type: ignore[attr-defined]
         form = quadratic_forms(z, centers, np.array([group[i].E for i in rows]))  # type: ignore[attr-defined]
         for i, f in zip(rows, form.tolist(), strict=True):
-            clear[i] = f - 1.0 > _CLEAR_MARGIN
+            clear[i] = (1.0 - f if group[i].keep_in else f - 1.0) > _CLEAR_MARGIN
     return clear
 
 
@@ -89,6 +91,11 @@ def _(barrier: QuadraticKeepOut) -> ClearTest | None:
 
 
 @clear_test.register
+def _(barrier: KeepInEllipse) -> ClearTest | None:  # the arena, batched with the keep-outs
+    return _quadratic_clear
+
+
+@clear_test.register
 def _(barrier: ConvexPolygon) -> ClearTest | None:
     return _polygon_clear
 
@@ -101,9 +108,10 @@ def _(barrier: Box) -> ClearTest | None:
 def violates(z: Array, barriers: tuple[Barrier, ...]) -> bool:
     """``any(b.h(z) < 0 for b in barriers)``, with the keep-outs of a compiled test batched.
 
-    Each kind with a ``clear_test`` (quadratics, polygons, boxes) is tested in one call per
-    kind; a barrier its test finds clearly safe (by ``_CLEAR_MARGIN``) is safe, and the others,
-    and every other barrier, are decided by their own ``h`` (so the answer is ``h``'s, exactly).
+    Each kind with a ``clear_test`` (quadratic keep-outs with planar keep-in ellipses,
+    polygons, boxes) is tested in one call per kind; a barrier its test finds clearly safe (by
+    ``_CLEAR_MARGIN``) is safe, and the others, and every other barrier, are decided by their
+    own ``h`` (so the answer is ``h``'s, exactly).
     """
     groups: dict[ClearTest, list[Barrier]] = {}
     undecided: list[Barrier] = []

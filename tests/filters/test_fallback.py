@@ -90,7 +90,7 @@ def test_unsafe_state_test_is_the_barriers_own(x, seed):
     barriers.append(Capsule((x[0] + 5.0, x[1]), (x[0] + 5.0, x[1] + 8.0), 1.0))
     points = [flat_state(x)]
     for bar in barriers:  # points just inside, on and just outside each boundary
-        if isinstance(bar, (Circle, Ellipse)):
+        if isinstance(bar, (Circle, Ellipse, KeepInEllipse)):  # the arena's boundary too
             for t in (1.0 - 1e-12, 1.0, 1.0 + 1e-12, 0.5, 2.0):
                 ang = rng.uniform(0, 2 * np.pi)
                 u = np.array([np.cos(ang), np.sin(ang)])
