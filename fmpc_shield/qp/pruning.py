@@ -179,15 +179,16 @@ def _worst_case(
         for j in range(n):
             az += A[i, j] * z[j]
         threshold = xi_max + 1e-9 * (1.0 + abs(b[i]) + abs(az))
-        aez[:] = 0.0
-        am[:] = 0.0
+        for k in range(N):  # element loops: a slice assignment compiles numba's broadcasting
+            aez[k], support[k] = 0.0, -math.inf
+        for q in range(N * m):
+            am[q] = 0.0
         for j in range(n):
             a = A[i, j]
             for k in range(N):
                 aez[k] += a * Ez[j, k]
             for q in range(N * m):
                 am[q] += a * M_stack[j, q]
-        support[:] = -math.inf
         for v in range(vertices.shape[0]):
             for k in range(N):
                 acc = 0.0
