@@ -329,13 +329,13 @@ def _ellipses_arc(
 def arc_clearance(
     px: float, py: float, th: float, kappa: float, L: float, t0: float, t1: float,
     margin: float, circles: Array, capsules: Array, ellipses: Array, consts: Array,
-    timed: Array,
+    timed: Array, best: float = math.inf,
 ) -> float:  # fmt: skip
-    """The clearance (m) of the arc flown during ``[t0, t1]`` (s from now) from every barrier,
-    less ``margin`` (module docstring); ``inf`` with none. Stops early once negative."""
+    """The least of ``best`` and the clearance (m) of the arc flown during ``[t0, t1]`` (s from
+    now) from every barrier, less ``margin`` (module docstring); ``best`` itself with none.
+    Stops early once negative."""
     # A barrier whose distance from the start, less L, leaves best as it is, is not solved:
     # every point of the arc is within L of the start. The disc nearest the start goes first.
-    best = math.inf
     nc = circles.shape[0]
     first, low = 0, math.inf
     for j in range(nc):
@@ -349,15 +349,14 @@ def arc_clearance(
     for i in range(nc):
         j = (first + i) % nc
         c = circles[j]
-        if i:
-            if _far(c[0], c[1], px, py) - L - c[2] - margin >= best:
+        if _far(c[0], c[1], px, py) - L - c[2] - margin >= best:
+            continue
+        if curved and best < math.inf:
+            if R == 0.0:
+                R = 1.0 / abs(kappa)
+                ox, oy = _centre(px, py, th, kappa)
+            if abs(_far(c[0], c[1], ox, oy) - R) - 1e-15 * R - c[2] - margin >= best:
                 continue
-            if curved:
-                if R == 0.0:
-                    R = 1.0 / abs(kappa)
-                    ox, oy = _centre(px, py, th, kappa)
-                if abs(_far(c[0], c[1], ox, oy) - R) - 1e-15 * R - c[2] - margin >= best:
-                    continue
         best = min(best, point_arc(c[0], c[1], px, py, th, kappa, L) - c[2] - margin)
     for j in range(capsules.shape[0]):
         c = capsules[j]

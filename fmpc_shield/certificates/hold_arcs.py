@@ -220,7 +220,8 @@ class BackupArcs:
         X = np.ascontiguousarray(states, dtype=float)
         U = np.ascontiguousarray(inputs, dtype=float).reshape(-1, 2)
         m = self.model
-        return step_clearances(X, U, dt, t0, m.a_s, m.b_s, self.margin, *self._scene(barriers))
+        scene = self._scene(barriers)
+        return step_clearances(X, U, dt, t0, m.a_s, m.b_s, self.margin, *scene, False)
 
     def search(
         self,

@@ -58,22 +58,27 @@ def rollout(x0: Array, U: Array, dt: float, a_s: float, b_s: float) -> Array:
 def step_clearances(
     X: Array, U: Array, dt: float, t0: float, a_s: float, b_s: float, margin: float,
     circles: Array, capsules: Array, ellipses: Array, consts: Array, timed: Array,
-    verts: Array, polys: Array,
+    verts: Array, polys: Array, running: bool,
 ) -> Array:  # fmt: skip
-    """Each held step's arc clearance, ``-inf`` after the first negative one."""
+    """Each held step's arc clearance, ``-inf`` after the first negative one; with ``running``
+    the least of the steps' up to each instead (the same signs and the same least: a barrier
+    that cannot lower the least so far is not solved)."""
     k = U.shape[0]
     out = np.full(k, -math.inf)
     expm = math.expm1(a_s * dt) / a_s
+    least = math.inf
     for i in range(k):
         s_ss = (-b_s / a_s) * U[i, 0]
         L = s_ss * dt + (X[i, 3] - s_ss) * expm
         c = arc_scene_clearance(
             X[i, 0], X[i, 1], X[i, 2], U[i, 1], L, t0 + i * dt, t0 + (i + 1) * dt, margin,
-            circles, capsules, ellipses, consts, timed, verts, polys,
+            circles, capsules, ellipses, consts, timed, verts, polys, least,
         )  # fmt: skip
         out[i] = c
         if c < 0.0:
             break
+        if running:
+            least = c
     return out
 
 
@@ -108,7 +113,7 @@ def option_clearances(
                 t0 = T[i]
                 v = arc_scene_clearance(
                     px, py, th, kh, L, t0, t0 + tau, margin, circles, capsules, ellipses,
-                    consts, timed, verts, polys,
+                    consts, timed, verts, polys, math.inf,
                 )  # fmt: skip
                 if not v >= 0.0:
                     out[i, o] = v
@@ -176,7 +181,7 @@ def committed_search(
     prefix either way)."""
     X = rollout(x, U, dt, a_s, b_s)
     steps = step_clearances(X, U, dt, 0.0, a_s, b_s, margin, circles, capsules, ellipses,
-                            consts, timed, verts, polys)  # fmt: skip
+                            consts, timed, verts, polys, True)  # fmt: skip
     N = U.shape[0]
     K = N  # the first step that is not clear, or whose end state is not finite
     for i in range(N):

@@ -139,13 +139,14 @@ def polygons_arc(
 def arc_scene_clearance(
     px: float, py: float, th: float, kappa: float, L: float, t0: float, t1: float,
     margin: float, circles: Array, capsules: Array, ellipses: Array, consts: Array,
-    timed: Array, verts: Array, polys: Array,
+    timed: Array, verts: Array, polys: Array, best: float = math.inf,
 ) -> float:  # fmt: skip
-    """The clearance (m) of the arc flown during ``[t0, t1]`` from every barrier of the scene,
-    less ``margin``: ``arcs.arc_clearance`` (discs, capsules, timed capsules, ellipses), then
-    the polygons; ``inf`` with none. Stops early once negative."""
+    """The least of ``best`` and the clearance (m) of the arc flown during ``[t0, t1]`` from
+    every barrier of the scene, less ``margin``: ``arcs.arc_clearance`` (discs, capsules, timed
+    capsules, ellipses), then the polygons; ``best`` itself with none. Stops early once
+    negative."""
     best = arc_clearance(px, py, th, kappa, L, t0, t1, margin, circles, capsules, ellipses,
-                         consts, timed)  # fmt: skip
+                         consts, timed, best)  # fmt: skip
     if best < 0.0 or polys.shape[0] == 0:
         return best
     return polygons_arc(px, py, th, kappa, L, t0, t1, margin, verts, polys, best)
