@@ -40,6 +40,14 @@ def barrier_tuple(
         raise ArgumentTypeError(
             f"{name} must be a sequence of Barrier, got {type(barriers).__name__}"
         )
+    allowed = ("barrier", "moving") if allow_moving else ("barrier",)
+    if allow_timed:
+        allowed += ("timed",)
+    for cls in set(map(type, barriers)):  # a scene has few types: each is looked up once
+        if _kind(cls) not in allowed:
+            break
+    else:
+        return tuple(barriers)
     for i, b in enumerate(barriers):
         kind = _kind(type(b))
         if kind == "barrier" or (kind == "moving" and allow_moving):

@@ -15,19 +15,24 @@ the types that are supported, instead of an ``isinstance`` chain's silent fall-t
     def _(barrier: Circle, origin, directions): ...
 
 Pure geometry (``h``, its gradient, an envelope) stays a method of the barrier class.
-``implementations(capability, barriers)`` resolves a scene's implementations once per type (a
-hot path calls them directly, without ``singledispatch``'s wrapper and cache lookup per call).
+``implementations(capability, barriers)`` resolves a scene's implementations once per type, and
+``resolve(capability, cls)`` one type's: from a plain dict per capability, kept exact by
+clearing it whenever an implementation is registered or an ABC gains a virtual subclass (the
+two events that change what ``singledispatch`` dispatches to), so a hot path calls
+implementations directly, without ``singledispatch``'s wrapper and weak-reference cache per
+call.
 """
 
 from __future__ import annotations
 
+import abc
 import functools
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
 from fmpc_shield.errors import UnsupportedBarrierError
 
-__all__ = ["barrier_capability", "implementations"]
+__all__ = ["barrier_capability", "implementations", "resolve"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -48,24 +53,67 @@ def barrier_capability(name: str) -> Callable[[F], F]:
             raise UnsupportedBarrierError(name, type(barrier), supported)
 
         dispatcher.register(object, unsupported)
+        register = dispatcher.register
+        resolved = _Resolved(dispatcher.dispatch)
+
+        def register_anew(cls: Any, func: Any = None) -> Any:
+            if func is None and isinstance(cls, type):  # @capability.register(SomeType)
+                return lambda f: register_anew(cls, f)
+            resolved.clear()  # a new implementation may change any type's
+            return register(cls, func)
+
+        dispatcher.register = register_anew  # type: ignore[method-assign]
         dispatcher.capability = name  # type: ignore[attr-defined]
+        dispatcher.resolved = resolved  # type: ignore[attr-defined]
         return dispatcher  # type: ignore[return-value]
 
     return decorate
 
 
+class _Resolved:
+    """``dispatch(cls)`` per type, for as long as no implementation is registered (``clear``)
+    and the ABCs' cache token (``abc.get_cache_token``: it changes with every virtual subclass
+    registered) stays the one it was filled under."""
+
+    __slots__ = ("_dispatch", "_impls", "_token")
+
+    def __init__(self, dispatch: Callable[[type], Any]) -> None:
+        self._dispatch = dispatch
+        self._impls: dict[type, Any] = {}
+        self._token = abc.get_cache_token()
+
+    def clear(self) -> None:
+        self._impls.clear()
+
+    def get_impl(self, cls: type) -> Any:
+        token = abc.get_cache_token()
+        if token != self._token:
+            self._impls.clear()
+            self._token = token
+        impl = self._impls.get(cls)
+        if impl is None:
+            impl = self._impls[cls] = self._dispatch(cls)
+        return impl
+
+
+def resolve(capability: Callable[..., Any], cls: type) -> Any:
+    """The implementation ``capability`` (a ``barrier_capability``) calls for an instance of
+    ``cls``: ``capability.dispatch(cls)``, from the capability's memo."""
+    return capability.resolved.get_impl(cls)  # type: ignore[attr-defined]
+
+
 def implementations(capability: Callable[..., Any], barriers: Iterable[object]) -> list[Any]:
     """The implementation ``capability`` (a ``barrier_capability``) calls for each of
-    ``barriers``, in order: ``capability.dispatch`` once per type, the same function
-    ``capability(barrier, ...)`` would call (``UnsupportedBarrierError``'s raiser for an
-    unsupported type)."""
-    dispatch = capability.dispatch  # type: ignore[attr-defined]
-    found: dict[type, Any] = {}
+    ``barriers``, in order: ``capability.dispatch`` of each type (``resolve``), the same
+    function ``capability(barrier, ...)`` would call (``UnsupportedBarrierError``'s raiser for
+    an unsupported type)."""
+    get_impl = capability.resolved.get_impl  # type: ignore[attr-defined]
+    found: dict[type, Any] = {}  # a scene has few kinds: one lookup per kind
     out = []
     for barrier in barriers:
         cls = barrier.__class__  # what singledispatch dispatches on
         impl = found.get(cls)
         if impl is None:
-            impl = found[cls] = dispatch(cls)
+            impl = found[cls] = get_impl(cls)
         out.append(impl)
     return out

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._validate import finite_array, positive_int
 from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, KeepInEllipse, QuadraticKeepOut
-from fmpc_shield.barriers.dispatch import barrier_capability
+from fmpc_shield.barriers.dispatch import barrier_capability, resolve
 from fmpc_shield.errors import ArgumentTypeError
 from fmpc_shield.filters.result import FilterStatus
 from fmpc_shield.safe_set.polyhedral_contacts import box_excess, polygon_excess
@@ -115,10 +115,10 @@ def violates(z: Array, barriers: tuple[Barrier, ...]) -> bool:
     """
     groups: dict[ClearTest, list[Barrier]] = {}
     undecided: list[Barrier] = []
-    kinds: dict[type, ClearTest | None] = {}  # a scene has few kinds: dispatch once per kind
+    kinds: dict[type, ClearTest | None] = {}  # a scene has few kinds: one lookup per kind
     for b in barriers:
-        cls = type(b)
-        test = kinds[cls] if cls in kinds else kinds.setdefault(cls, clear_test(b))
+        cls = b.__class__
+        test = kinds[cls] if cls in kinds else kinds.setdefault(cls, resolve(clear_test, cls)(b))
         if test is None:
             undecided.append(b)
         else:

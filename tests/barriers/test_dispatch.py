@@ -1,13 +1,16 @@
-"""``implementations``: per barrier, the function a ``barrier_capability`` would call for it
-(checked by calling both), subclasses resolved to their base's, an unsupported kind to the
-uniform error, and a registration made after a call seen by the next call."""
+"""``implementations`` and ``resolve``: per barrier, the function a ``barrier_capability`` would
+call for it (checked against ``singledispatch``'s own ``dispatch``), subclasses resolved to their
+base's, an unsupported kind to the uniform error, and a registration made after a call (by
+either form of ``register``, or an ABC's virtual subclass) seen by the next call."""
 
 from __future__ import annotations
+
+import abc
 
 import pytest
 
 from fmpc_shield.barriers import Circle, Ellipse, KeepInEllipse
-from fmpc_shield.barriers.dispatch import barrier_capability, implementations
+from fmpc_shield.barriers.dispatch import barrier_capability, implementations, resolve
 from fmpc_shield.errors import UnsupportedBarrierError
 
 
@@ -55,3 +58,34 @@ def test_an_unsupported_kind_gets_the_uniform_error_and_a_new_registration_is_se
 
     (impl,) = implementations(probe, [arena])
     assert impl(arena, "t") == probe(arena, "t") == ("arena", "t")
+
+
+def test_resolve_is_singledispatch_dispatch_after_each_kind_of_registration():
+    probe = _capability()
+    kinds = (Circle, BigCircle, Ellipse, KeepInEllipse, object)
+    for cls in kinds:  # fill the memo
+        assert resolve(probe, cls) is probe.dispatch(cls)
+
+    @probe.register(BigCircle)  # the decorator form with a type: registers when applied
+    def _(barrier, tag):
+        return ("big", tag)
+
+    big = BigCircle((5.0, 5.0), 2.0)
+    assert resolve(probe, BigCircle)(big, "t") == ("big", "t") == probe(big, "t")
+    probe.register(KeepInEllipse, lambda barrier, tag: ("arena", tag))  # the call form
+    assert resolve(probe, KeepInEllipse) is probe.dispatch(KeepInEllipse)
+
+    class Marker(abc.ABC):
+        """An ABC with an implementation: its virtual subclasses dispatch to it."""
+
+    probe.register(Marker, lambda barrier, tag: ("marked", tag))
+
+    class Loose:
+        """Unsupported until it is registered as a ``Marker``."""
+
+    assert resolve(probe, Loose) is probe.dispatch(Loose) is probe.dispatch(object)
+    Marker.register(Loose)  # changes abc's cache token, nothing of probe's
+    assert resolve(probe, Loose) is probe.dispatch(Loose)
+    assert resolve(probe, Loose)(Loose(), "t") == ("marked", "t") == probe(Loose(), "t")
+    for cls in kinds:
+        assert resolve(probe, cls) is probe.dispatch(cls)
