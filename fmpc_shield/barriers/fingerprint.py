@@ -27,7 +27,7 @@ from fmpc_shield.barriers.planar import Circle, Ellipse, KeepInEllipse
 from fmpc_shield.barriers.polygons import ConvexPolygon, KeepInPolygon
 from fmpc_shield.barriers.spatial import Ellipsoid, KeepInBox, Sphere
 
-__all__ = ["BarrierKey", "barrier_key"]
+__all__ = ["BarrierKey", "barrier_key", "fingerprinted"]
 
 #: Barrier types that ``barrier_key`` fingerprints (exact types, not subclasses).
 _FINGERPRINTED = frozenset(
@@ -37,6 +37,11 @@ _FINGERPRINTED = frozenset(
 
 #: A barrier's fingerprint (``barrier_key``).
 BarrierKey = tuple[object, ...]
+
+
+def fingerprinted(barrier: object) -> bool:
+    """``barrier`` is of a type ``barrier_key`` fingerprints (a shipped type, exactly)."""
+    return type(barrier) in _FINGERPRINTED
 
 
 def barrier_key(barrier: object) -> BarrierKey | None:

@@ -26,21 +26,23 @@ result, no checks).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._jit import kernel
 from fmpc_shield._validate import finite_array, positive_float, positive_int
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
+from fmpc_shield.barriers.dispatch import resolve
+from fmpc_shield.barriers.fingerprint import fingerprinted
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
-from fmpc_shield.safe_set.contacts import keep_out_contacts
+from fmpc_shield.safe_set.contacts import contact_solver, keep_out_contacts, solve_quadratic
 from fmpc_shield.safe_set.keep_in import DEFAULT_HULL_POINTS, keep_in_rows
 from fmpc_shield.safe_set.polytope import UNIT_TOL, Polytope
 from fmpc_shield.safe_set.positions import check_flat_dims, position_dim
+from fmpc_shield.safe_set.quadratic_contacts import MAX_ITER
+from fmpc_shield.safe_set.row_kernels import assemble, quadratic_rows, stretch
 
 __all__ = [
     "DEFAULT_HULL_POINTS",
@@ -64,26 +66,6 @@ _NO_SOURCE.flags.writeable = _NO_FALLBACK.flags.writeable = False
 # --------------------------------------------------------------------------------------------
 # The stretched ellipsoid (Section III-A, math.md section 5)
 # --------------------------------------------------------------------------------------------
-
-
-@kernel
-def _stretch(z: Array, beta: float, q: int) -> Array:
-    """``stretch_matrix`` with trusted arguments (compiled: it runs every filter step)."""
-    n = z.size
-    k = min(q, n - q)  # the velocity block of F z (none for a chain of order 1)
-    norm2 = 0.0
-    for i in range(k):
-        norm2 += z[q + i] * z[q + i]
-    Q = np.zeros((n, n))  # the identity, without compiling np.eye
-    for i in range(n):
-        Q[i, i] = 1.0
-    if norm2 == 0.0:
-        return Q
-    c = (1.0 / beta**2 - 1.0) / norm2  # zhat zhat^T = zdot zdot^T / |zdot|^2
-    for i in range(k):
-        for j in range(k):
-            Q[i, j] += c * z[q + i] * z[q + j]
-    return Q
 
 
 def stretch_matrix(z: ArrayLike, beta: float, output_dim: int = 2) -> Array:
@@ -118,7 +100,7 @@ def stretch_matrix(z: ArrayLike, beta: float, output_dim: int = 2) -> Array:
             f"z: its dimension {z.size} must be a multiple of output_dim = {q} "
             "(flat state of an integrator chain)"
         )
-    return _stretch(z, beta, q)
+    return stretch(z, beta, q)
 
 
 # --------------------------------------------------------------------------------------------
@@ -308,18 +290,70 @@ def approximate_safe_set_unchecked(
     n = z.size
     out_idx = [i for i, bar in enumerate(barriers) if not bar.keep_in]
     in_idx = [i for i, bar in enumerate(barriers) if bar.keep_in]
+    inf, select = np.inf, reach is not None or position_reach is not None
+    far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
+    group = _quadratic_group(barriers, out_idx, in_idx) if keep_in_checked and out_idx else None
+    if group is not None:  # one compiled call (row_kernels.quadratic_rows): the same rows
+        A2, b2, s2 = _keep_in(barriers, in_idx, z, hull_points, True)
+        A, b, source, fallback, unit, inside, q0 = quadratic_rows(
+            z, beta, *group, MAX_ITER, np.array(out_idx, dtype=np.int64), A2, b2, s2, select,
+            *far, output_dim, 2.0 * UNIT_TOL,
+        )  # fmt: skip
+        if inside >= 0:  # contacts._quadratic_contacts' error
+            h, j = group[2][inside] * (q0 - 1.0), out_idx[inside]
+            raise NoSafeSetError(f"z is inside keep-out barrier {j} (h = {h:.6g} < 0)")
+        return _polytope(A, b, source, fallback, unit)
     if out_idx:  # the keep-out rows, one per barrier
-        Q = _stretch(z, beta, output_dim)
+        Q = stretch(z, beta, output_dim)
         c = keep_out_contacts(z, Q, [barriers[i] for i in out_idx], out_idx, "z")
         A1, b1, s1, f1 = c.A, c.b, np.array(out_idx, dtype=np.int64), c.fallback
     else:
         A1, b1, s1, f1 = np.zeros((0, n)), np.zeros(0), _NO_SOURCE, _NO_FALLBACK
+    A2, b2, s2 = _keep_in(barriers, in_idx, z, hull_points, keep_in_checked)
+    A, b, source, fallback, unit = assemble(A1, b1, s1, f1, A2, b2, s2, z, select, *far,
+                                            output_dim, 2.0 * UNIT_TOL)  # fmt: skip
+    return _polytope(A, b, source, fallback, unit)
+
+
+def _quadratic_group(
+    barriers: Sequence[Barrier], out_idx: list[int], in_idx: list[int]
+) -> tuple[Array, Array, Array] | None:
+    """``(centers, E, scale)`` of the keep-outs ``out_idx`` when they are one group of
+    ``contacts.solve_quadratic`` (every kind's contact solver that one, one position dimension)
+    and every keep-in is of a fingerprinted type (its rows cannot raise before the keep-outs'
+    contacts would), else None."""
+    for i in in_idx:
+        if not fingerprinted(barriers[i]):
+            return None
+    bars = [barriers[i] for i in out_idx]
+    kinds: set[type] = set()
+    dim = bars[0].center.shape[0]  # type: ignore[attr-defined]
+    for b in bars:
+        cls = b.__class__
+        if cls not in kinds:  # the solver of a kind (contacts.contact_solver)
+            if resolve(contact_solver, cls)(b) is not solve_quadratic:
+                return None
+            kinds.add(cls)
+        if b.center.shape[0] != dim:  # type: ignore[attr-defined]
+            return None
+    centers = np.array([b.center for b in bars])  # type: ignore[attr-defined]
+    E = np.array([b.E for b in bars])  # type: ignore[attr-defined]
+    return centers, E, np.array([b.scale for b in bars], dtype=float)  # type: ignore[attr-defined]
+
+
+def _keep_in(
+    barriers: Sequence[Barrier], in_idx: list[int], z: Array, hull_points: int | None,
+    checked: bool,
+) -> tuple[Array, Array, NDArray[np.int64]]:  # fmt: skip
+    """The facets of the keep-in barriers ``in_idx``, stacked, and their sources; each tested
+    first (``h(z) >= 0``) unless ``checked``."""
+    n = z.size
     A_in: list[Array] = []
     b_in: list[Array] = []
     s_in: list[NDArray[np.int64]] = []
     for i in in_idx:  # then the facets of each keep-in barrier
         bar = barriers[i]
-        if not keep_in_checked:
+        if not checked:
             try:
                 h_i = float(bar.h(z))
             except ValueError as exc:  # the barrier's refusal of z, named by its index
@@ -331,61 +365,17 @@ def approximate_safe_set_unchecked(
         b_in.append(be)
         s_in.append(np.full(be.size, i, dtype=np.int64))
     if len(A_in) == 1:
-        A2, b2, s2 = A_in[0], b_in[0], s_in[0]
-    elif A_in:
-        A2, b2, s2 = np.concatenate(A_in), np.concatenate(b_in), np.concatenate(s_in)
-    else:
-        A2, b2, s2 = np.zeros((0, n)), np.zeros(0), _NO_SOURCE
-    inf, select = np.inf, reach is not None or position_reach is not None
-    far = (inf if reach is None else reach, inf if position_reach is None else position_reach)
-    A, b, source, fallback, unit = _assemble(A1, b1, s1, f1, A2, b2, s2, z, select, *far,
-                                             output_dim, 2.0 * UNIT_TOL)  # fmt: skip
+        return A_in[0], b_in[0], s_in[0]
+    if A_in:
+        return np.concatenate(A_in), np.concatenate(b_in), np.concatenate(s_in)
+    return np.zeros((0, n)), np.zeros(0), _NO_SOURCE
+
+
+def _polytope(A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_],
+              unit: bool) -> Polytope:  # fmt: skip
+    """The assembled rows as a ``Polytope`` (``unit``: they passed its test)."""
     if not unit:
         return Polytope(A, b, source, fallback)  # raises the constructor's error (or accepts)
     if not b.size:  # no rows: the constructor's own empty arrays (numpy's strides for them)
         return Polytope._from_rows(A, b, source, fallback)
     return Polytope._adopt(A, b, source, fallback)
-
-
-@kernel
-def _assemble(
-    A1: Array, b1: Array, s1: NDArray[np.int64], f1: NDArray[np.bool_], A2: Array, b2: Array,
-    s2: NDArray[np.int64], z: Array, select: bool, reach: float, position_reach: float, q: int,
-    tol: float,
-) -> tuple[Array, Array, NDArray[np.int64], NDArray[np.bool_], bool]:  # fmt: skip
-    """The keep-out rows ``(A1, b1)`` (sources ``s1``, fallback flags ``f1``), then the keep-in
-    rows ``(A2, b2)`` (sources ``s2``); with ``select``, without those whose distance ``b_i -
-    a_i^T z`` is not within ``reach`` or, for a row of the position alone, ``position_reach`` (a
-    row with other components is kept); and ``Polytope._from_rows``'s test of the result: every
-    row's ``| ||a_i||^2 - 1 | <= tol`` and ``b^T b`` finite (a NaN or inf fails it)."""
-    r1, r2, n = b1.size, b2.size, z.size
-    keep = np.empty(r1 + r2, dtype=np.bool_)
-    count = 0
-    for i in range(r1 + r2):
-        dist, position_only = b1[i] if i < r1 else b2[i - r1], True
-        for j in range(n):
-            a = A1[i, j] if i < r1 else A2[i - r1, j]
-            dist -= a * z[j]
-            position_only = position_only and (j < q or a == 0.0)
-        keep[i] = not select or (dist <= reach and (dist <= position_reach or not position_only))
-        count += keep[i]
-    A = np.empty((count, n))
-    b = np.empty(count)
-    source = np.empty(count, dtype=np.int64)
-    fallback = np.empty(count, dtype=np.bool_)
-    row, unit, bb = 0, True, 0.0
-    for i in range(r1 + r2):
-        if not keep[i]:
-            continue
-        norm2 = 0.0
-        for j in range(n):
-            a = A1[i, j] if i < r1 else A2[i - r1, j]
-            A[row, j] = a
-            norm2 += a * a
-        unit = unit and abs(norm2 - 1.0) <= tol
-        b[row] = b1[i] if i < r1 else b2[i - r1]
-        bb += b[row] * b[row]
-        source[row] = s1[i] if i < r1 else s2[i - r1]
-        fallback[row] = f1[i] if i < r1 else False
-        row += 1
-    return A, b, source, fallback, unit and math.isfinite(bb)

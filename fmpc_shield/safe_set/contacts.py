@@ -28,12 +28,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut
-from fmpc_shield.barriers.dispatch import barrier_capability, implementations
+from fmpc_shield.barriers.dispatch import barrier_capability, resolve
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.polyhedral_contacts import box_contacts, polygon_contacts
 from fmpc_shield.safe_set.quadratic_contacts import MAX_ITER, quadratic_contacts
 
-__all__ = ["contact_solver", "keep_out_contacts"]
+__all__ = ["contact_solver", "keep_out_contacts", "solve_quadratic"]
 
 Array = NDArray[np.float64]
 
@@ -266,7 +266,7 @@ def _general_contact(
 # --------------------------------------------------------------------------------------------
 
 
-def _solve_quadratic(
+def solve_quadratic(
     d: Array, Q: Array, barriers: Sequence[Barrier], index: Sequence[int], name: str
 ) -> _Contacts:
     """``_quadratic_contacts`` of circles, ellipses, spheres and ellipsoids, batched per
@@ -335,7 +335,7 @@ def contact_solver(barrier: Barrier) -> Solver:
 
 @contact_solver.register
 def _(barrier: QuadraticKeepOut) -> Solver:
-    return _solve_quadratic
+    return solve_quadratic
 
 
 @contact_solver.register
@@ -365,9 +365,8 @@ def keep_out_contacts(
     for a barrier whose gradient has the wrong shape (a malformed barrier).
     """
     groups: dict[Solver, list[int]] = {}
-    solvers = implementations(contact_solver, barriers)  # once per kind
     for i, bar in enumerate(barriers):
-        groups.setdefault(solvers[i](bar), []).append(i)
+        groups.setdefault(resolve(contact_solver, bar.__class__)(bar), []).append(i)
     parts = [
         (rows, solve(d, Q, [barriers[i] for i in rows], [index[i] for i in rows], name))
         for solve, rows in groups.items()

@@ -138,7 +138,7 @@ class Polytope:
         cls, A: Array, b: Array, source: NDArray[np.int64], fallback: NDArray[np.bool_]
     ) -> Polytope:
         """The ``Polytope`` of arrays that passed ``_from_rows``'s test (their maker made it:
-        ``approximation._assemble``) and that nothing else holds (a kernel's fresh outputs,
+        ``row_kernels.assemble``) and that nothing else holds (a kernel's fresh outputs,
         whose memory numba owns, so ``owndata`` is False): frozen as they are, no copy."""
         out = object.__new__(cls)
         for name, arr in (("A", A), ("b", b), ("source", source), ("fallback", fallback)):

@@ -43,6 +43,13 @@ def _broken(exc: BaseException):
     return solver
 
 
+def _break_the_contacts(monkeypatch, exc: BaseException) -> None:
+    """Plant ``exc`` in both ways to the keep-outs' contacts: the stages one by one
+    (``keep_out_contacts``) and the quadratic keep-outs' one compiled call (``quadratic_rows``)."""
+    for name in ("keep_out_contacts", "quadratic_rows"):
+        monkeypatch.setattr(approximation, name, _broken(exc))
+
+
 #: A keep-out whose gradient vanishes everywhere: no tangent row can separate any state from it.
 FLAT = KeepOut(lambda z: 1.0, lambda z: np.zeros(4), lambda z: np.zeros((4, 4)), name="flat")
 
@@ -54,7 +61,7 @@ FLAT = KeepOut(lambda z: 1.0, lambda z: np.zeros(4), lambda z: np.zeros((4, 4)),
 def test_a_bug_in_the_contact_solver_propagates_out_of_the_filter(monkeypatch, make, exc):
     f = make(MODEL)
     assert f.filter(X, U_NOMINAL, [OBSTACLE]).status is FilterStatus.OPTIMAL
-    monkeypatch.setattr(approximation, "keep_out_contacts", _broken(exc))
+    _break_the_contacts(monkeypatch, exc)
     with pytest.raises(type(exc), match=str(exc)):
         f.filter(X, U_NOMINAL, [OBSTACLE])
 
@@ -70,7 +77,7 @@ def test_a_bug_in_the_keep_in_rows_propagates_out_of_the_filter(monkeypatch, mak
 def test_a_bug_under_the_safe_set_propagates_out_of_the_shield(monkeypatch):
     shield = Shield(MODEL, DT)
     shield.step(X, U_NOMINAL, [OBSTACLE, ARENA])
-    monkeypatch.setattr(approximation, "keep_out_contacts", _broken(BugUnderTheSafeSet("bug")))
+    _break_the_contacts(monkeypatch, BugUnderTheSafeSet("bug"))
     with pytest.raises(BugUnderTheSafeSet, match="bug"):
         shield.step(X, U_NOMINAL, [OBSTACLE, ARENA])
 

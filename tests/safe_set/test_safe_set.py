@@ -24,7 +24,7 @@ from fmpc_shield.barriers import (
     MovingBarrier,
     rotation,
 )
-from fmpc_shield.errors import UnsupportedBarrierError
+from fmpc_shield.errors import NoSafeSetError, UnsupportedBarrierError
 from fmpc_shield.safe_set.approximation import (
     DEFAULT_HULL_POINTS,
     Polytope,
@@ -327,3 +327,43 @@ def test_unchecked_entry_gives_the_checked_polytope(scene, reach):
         assert _same_array(getattr(fast, name), getattr(poly, name))
     empty = approximate_safe_set_unchecked(z, (), beta)  # nothing to avoid: no rows
     assert empty.num_rows == 0 and empty.dim == z.size and empty.contains(z)
+
+
+@settings(max_examples=40, deadline=None)
+@given(planar_scene(), st.sampled_from([None, 10.0]), st.booleans())
+def test_the_fused_quadratic_rows_are_the_stages_rows(scene, reach, inside):
+    """A scene whose keep-outs are all quadratic gets its rows from one compiled call
+    (``row_kernels.quadratic_rows``, taken when the caller has checked the keep-ins): the same
+    rows bit for bit, and the same error for a state inside a keep-out, as the stages one by
+    one (``stretch``, the contacts, ``assemble``: the path a caller that has not checked them
+    takes)."""
+    import fmpc_shield.safe_set.approximation as approximation
+
+    z, bars, beta = scene
+    keep_outs = [b for b in bars if not b.keep_in]
+    assume(keep_outs and all(isinstance(b, (Circle, Ellipse)) for b in keep_outs))
+    if inside:  # move z to a keep-out's centre: no safe set
+        z = np.concatenate([keep_outs[0].center, z[2:]])
+    fused, calls = approximation.quadratic_rows, []
+
+    def counted(*args):
+        calls.append(1)
+        return fused(*args)
+
+    approximation.quadratic_rows = counted
+    try:
+        outcomes = []
+        for checked in (True, False):
+            try:
+                poly = approximate_safe_set_unchecked(z, tuple(bars), beta, reach=reach,
+                                                      keep_in_checked=checked)  # fmt: skip
+                outcomes.append(
+                    tuple(getattr(poly, f).tobytes() for f in ("A", "b", "source", "fallback"))
+                )
+            except NoSafeSetError as exc:
+                outcomes.append(str(exc))
+    finally:
+        approximation.quadratic_rows = fused
+    assert len(calls) == 1  # the fused path ran, the stages' path did not call it
+    assert outcomes[0] == outcomes[1]
+    assert isinstance(outcomes[0], str) == inside
