@@ -66,6 +66,9 @@ from fmpc_shield.qp.pruning import CBFRows, StackedPowers
 
 __all__ = ["CondensedMPCQP"]
 
+#: The working set's buffers start with room for this many rows (they grow when short).
+_ROWS = 64
+
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
 
@@ -84,7 +87,9 @@ class CondensedMPCQP:
     Attributes:
         H: ``(nv, nv)`` Hessian; f: ``(nv,)`` linear term.
         A: ``(num_rows, nv)`` dense rows: the CBF rows written by ``update``, then those given
-            by ``add_rows``; upper, lower: ``(nv + num_rows,)`` bounds.
+            by ``add_rows``; upper, lower: ``(nv + num_rows,)`` bounds. With pending rows the
+            three are views of buffers the QP keeps and writes again at the next ``update``
+            (``add_rows`` writes only the rows it adds): copy them to keep them.
         num_variables, num_rows: sizes.
         pending: the step's ``PendingRows`` (None when every row is in ``A``).
     """
@@ -121,6 +126,9 @@ class CondensedMPCQP:
         self.A = np.zeros((0, nv))
         self.upper = np.zeros(nv)
         self.lower = np.zeros(nv)
+        #: The working set's rows and bounds (``A``, ``upper``, ``lower`` are views of their
+        #: leading rows while a step has pending rows): kept between steps, grown when short.
+        self._buffers = (np.empty((_ROWS, nv)), np.empty(nv + _ROWS), np.empty(nv + _ROWS))
         self._T = np.eye(m)
         self._z0 = np.zeros(n)
         self._constant = 0.0
@@ -163,18 +171,22 @@ class CondensedMPCQP:
             constant += float(d @ (self._Phi @ z0))
         starts = np.array(written.starts, dtype=np.int64)
         scalar = self._scalar_v and box.orthogonal
-        self.A, self.upper, self.lower, self._scale = write_step(
+        A, upper, lower, self._scale = write_step(
             self.H, self.f, self._blocks, self._diagonal, scalar, T, np.ascontiguousarray(fv),
             cost.xi, lo, hi, self.xi_max, written.A, written.b, starts,
             self._E_stack, self._M, z0, self.alpha,
         )  # fmt: skip
-        self.num_rows = self.A.shape[0]
+        self.A, self.upper, self.lower, self.num_rows = A, upper, lower, A.shape[0]
         self._T, self._z0, self._constant = T, z0, constant
         self._rows = (written.A, written.b, starts)
         self.pending = None
         if lazy or problem.state is not None:
             pending = rows if lazy else self._no_rows
             self.pending = PendingRows(pending, problem.state, z0, T, self.alpha, self._powers)
+            self._into_buffers(A.shape[0], 0)  # the rows written, then the working set's
+            if A.shape[0]:
+                self.A[...] = A
+            self.upper[...], self.lower[...] = upper, lower
             if not lazy:
                 self.add_rows()
 
@@ -184,12 +196,33 @@ class CondensedMPCQP:
         number of rows added."""
         if self.pending is None:
             return 0
-        A, upper, lower, scale, added = self.pending.append(
-            (self.A, self.upper, self.lower, self._scale), cbf, state
-        )
-        self.A, self.upper, self.lower, self._scale = A, upper, lower, scale
-        self.num_rows = A.shape[0]
+        r = self.num_rows
+        added, scale = self.pending.append(self._buffers, r, self._scale, cbf, state)
+        if added < 0:  # the buffers are short: grown (the rows so far kept), then again
+            self._into_buffers(r, r, -added)
+            added, scale = self.pending.append(self._buffers, r, self._scale, cbf, state)
+        self._scale = scale
+        if added:
+            self._into_buffers(r + added, r + added)
         return added
+
+    def _into_buffers(self, rows: int, keep: int, room: int = 0) -> None:
+        """``A``, ``upper``, ``lower`` as the buffers' leading ``rows``; buffers for at least
+        ``max(rows, room)`` rows first, grown when short (to twice the rows they had at least,
+        the leading ``keep`` rows and their bounds copied)."""
+        A, upper, lower = self._buffers
+        nv, need = self.num_variables, max(rows, room)
+        if need > A.shape[0]:
+            cap = max(need, 2 * A.shape[0])
+            grown = np.empty((cap, nv)), np.empty(nv + cap), np.empty(nv + cap)
+            grown[0][:keep], grown[1][: nv + keep], grown[2][: nv + keep] = (
+                A[:keep],
+                upper[: nv + keep],
+                lower[: nv + keep],
+            )
+            self._buffers = A, upper, lower = grown
+        self.A, self.upper, self.lower = A[:rows], upper[: nv + rows], lower[: nv + rows]
+        self.num_rows = rows
 
     # ------------------------------------------------------------------ use
     def objective(self, x: ArrayLike) -> float:

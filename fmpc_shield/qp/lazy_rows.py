@@ -18,18 +18,20 @@ relative to its size, far below the tolerance an answer is held to (``FEASIBILIT
 
 Compiled kernels (``fmpc_shield._jit``) do the work: ``_prepare`` every pair's bound, ``_scan``
 the excess of a plan, ``_take`` the dense rows of the pairs taken (the Toeplitz band of each
-row computed once); ``_append`` takes them and appends them to the QP's rows in one call,
+row computed once); ``_append`` writes them below the QP's rows in its buffers in one call,
 ``_read`` unpacks an answer, checks it and scans the pending pairs in one.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield.models.flat import StateConstraints
-from fmpc_shield.qp.condensed_kernels import append_rows, band, check_plan, unpack_plan
+from fmpc_shield.qp.condensed_kernels import band, check_plan, unpack_plan
 from fmpc_shield.qp.pruning import CBFRows
 
 __all__ = ["GUESS_TOL", "VIOLATION_TOL", "PendingRows"]
@@ -48,23 +50,27 @@ GUESS_TOL = 1e-2
 
 
 @kernel
+def _count(marked: Mask, every: bool, imposed: Mask, current: Mask) -> int:
+    """The pairs ``(k, j)`` marked (or ``every`` one), imposed and not yet ``current``."""
+    count = 0
+    for k in range(marked.shape[0]):
+        for j in range(marked.shape[1]):
+            count += (every or marked[k, j]) and imposed[k, j] and not current[k, j]
+    return count
+
+
+@kernel
 def _take(
     marked: Mask, every: bool, imposed: Mask, current: Mask, A: Array, rhs: Array, P: Array,
-    T: Array, xi: float,
-) -> tuple[Array, Array]:  # fmt: skip
-    """The dense rows in ``(w, xi)`` and bounds of the pairs ``(k, j)`` marked (or ``every``
-    one), imposed and not yet ``current`` (which they join): ``sum_{p<=k} a_j^T P_{k-p} T w_p +
-    xi xi <= rhs[k, j]``, the band of each row ``j`` computed once."""
+    T: Array, xi: float, rows: Array, upper: Array, lower: Array, r: int, s: int,
+) -> None:  # fmt: skip
+    """Write the dense rows in ``(w, xi)`` of the pairs ``(k, j)`` that ``_count`` counts (they
+    join ``current``) into ``rows`` from row ``r``, and their bounds into ``upper`` (``lower``:
+    ``-inf``) from entry ``s``: ``sum_{p<=k} a_j^T P_{k-p} T w_p + xi xi <= rhs[k, j]``, the band
+    of each row ``j`` computed once."""
     N, _, m = P.shape
-    count = 0
-    for k in range(N):
-        for j in range(A.shape[0]):
-            count += (every or marked[k, j]) and imposed[k, j] and not current[k, j]
-    rows = np.zeros((count, N * m + 1))
-    upper = np.empty(count)
     bands = np.empty((A.shape[0], N * m))
     done = np.zeros(A.shape[0], dtype=np.bool_)
-    r = 0
     for k in range(N):
         for j in range(A.shape[0]):
             if not ((every or marked[k, j]) and imposed[k, j] and not current[k, j]):
@@ -73,12 +79,12 @@ def _take(
                 band(A[j], P, T, bands[j])
                 done[j] = True
             current[k, j] = True
-            for t in range((k + 1) * m):  # element loops: no slice assignment to compile
-                rows[r, t] = bands[j, (N - 1 - k) * m + t]
+            for t in range(N * m):  # element loops: no slice assignment to compile
+                rows[r, t] = bands[j, (N - 1 - k) * m + t] if t < (k + 1) * m else 0.0
             rows[r, N * m] = xi
-            upper[r] = rhs[k, j]
+            upper[s], lower[s] = rhs[k, j], -math.inf
             r += 1
-    return rows, upper
+            s += 1
 
 
 @kernel
@@ -161,29 +167,33 @@ def _scan(
 
 @kernel
 def _append(
-    qA: Array, qupper: Array, qlower: Array, scale: float, cmarked: Mask, cevery: bool,
+    rows: Array, upper: Array, lower: Array, r: int, scale: float, cmarked: Mask, cevery: bool,
     imposed: Mask, cbf_set: Mask, A: Array, cbf_rhs: Array, M: Array, smarked: Mask,
     severy: bool, every_state: Mask, state_set: Mask, G: Array, state_rhs: Array, FG: Array,
     T: Array,
-) -> tuple[Array, Array, Array, float, int]:  # fmt: skip
-    """The QP's rows ``qA`` and bounds with the pairs marked appended (``_take`` of the CBF
-    pairs, then of the state pairs when there are state rows, by ``append_rows``): ``(A, upper,
-    lower, scale, added)``, the QP's own arrays when none is added."""
-    rows, bound = _take(cmarked, cevery, imposed, cbf_set, A, cbf_rhs, M, T, 1.0)
-    if G.shape[0]:
-        more, extra = _take(smarked, severy, every_state, state_set, G, state_rhs, FG, T, 0.0)
-        if extra.size:  # CBF pairs first (element loops: no slice assignment to compile)
-            r, e, w = bound.size, extra.size, rows.shape[1]
-            both, bounds = np.empty((r + e, w)), np.empty(r + e)
-            for i in range(r + e):
-                for j in range(w):
-                    both[i, j] = rows[i, j] if i < r else more[i - r, j]
-                bounds[i] = bound[i] if i < r else extra[i - r]
-            rows, bound = both, bounds
-    if bound.size == 0:
-        return qA, qupper, qlower, scale, 0
-    A2, up, lo, big = append_rows(qA, qupper, qlower, rows, bound, scale)
-    return A2, up, lo, big, bound.size
+) -> tuple[int, float]:  # fmt: skip
+    """Append the pairs marked to the QP's ``r`` rows in the buffers ``rows`` and ``upper``,
+    ``lower`` (the bounds of its variables first: the rows' from entry ``rows.shape[1] + r``):
+    ``_take`` of the CBF pairs, then of the state pairs when there are state rows. Returns the
+    rows added and ``max(scale, 1 + max |bound|)`` over their bounds (a NaN bound leaves
+    ``scale``, as Python's max), or ``(-needed, scale)``, nothing written, when the buffers hold
+    fewer than the ``needed`` rows."""
+    nc = _count(cmarked, cevery, imposed, cbf_set)
+    ns = _count(smarked, severy, every_state, state_set) if G.shape[0] else 0
+    k, s = nc + ns, rows.shape[1] + r
+    if k == 0:
+        return 0, scale
+    if r + k > rows.shape[0] or s + k > upper.size:
+        return -(r + k), scale
+    _take(cmarked, cevery, imposed, cbf_set, A, cbf_rhs, M, T, 1.0, rows, upper, lower, r, s)
+    if ns:  # CBF pairs first
+        _take(smarked, severy, every_state, state_set, G, state_rhs, FG, T, 0.0, rows, upper,
+              lower, r + nc, s + nc)  # fmt: skip
+    big = 0.0
+    for i in range(s, s + k):  # numpy's max of |bound|: a NaN wins
+        v = abs(upper[i])
+        big = v if v > big or v != v else big
+    return k, (1.0 + big if 1.0 + big > scale else scale)
 
 
 @kernel
@@ -275,15 +285,18 @@ class PendingRows:
         return v, z, worst, pending
 
     def append(
-        self, qp_rows: tuple[Array, Array, Array, float], cbf: Mask | None, state: Mask | None
-    ) -> tuple[Array, Array, Array, float, int]:
-        """The QP's ``(A, upper, lower, scale)`` with the dense rows and upper bounds (lower
-        ``-inf``) of the pairs marked (None: every pair) that are not yet in the working set
-        appended, CBF pairs first (``condensed_kernels.append_rows``); they join it. Returns the
-        four and the number of rows added (none: the QP's own arrays)."""
+        self, buffers: tuple[Array, Array, Array], r: int, scale: float, cbf: Mask | None,
+        state: Mask | None,
+    ) -> tuple[int, float]:  # fmt: skip
+        """Append to the QP's ``r`` dense rows in ``buffers`` (``rows``, ``upper``, ``lower``:
+        ``CondensedMPCQP``'s) the rows and upper bounds (lower ``-inf``) of the pairs marked
+        (None: every pair) that are not yet in the working set, CBF pairs first; they join it.
+        Returns the rows added and the QP's scale with their bounds, or ``(-needed, scale)``,
+        nothing changed, when the buffers hold fewer than the ``needed`` rows."""
         self._scanned = None
         cmarked = self.cbf_set if cbf is None else cbf  # (not read when every pair is taken)
         smarked = self.state_set if state is None else state
-        return _append(*qp_rows, cmarked, cbf is None, self._imposed, self.cbf_set, self._A,
-                       self._cbf_rhs, self._M, smarked, state is None, self._every_state,
-                       self.state_set, self._G, self._state_rhs, self._FG, self._T)  # fmt: skip
+        return _append(*buffers, r, scale, cmarked, cbf is None, self._imposed, self.cbf_set,
+                       self._A, self._cbf_rhs, self._M, smarked, state is None,
+                       self._every_state, self.state_set, self._G, self._state_rhs, self._FG,
+                       self._T)  # fmt: skip

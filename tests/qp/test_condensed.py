@@ -170,6 +170,35 @@ def test_read_is_unpack_and_max_violation_bit_for_bit(x, seed):
         assert all(np.array_equal(a, b) for a, b in zip(kept, fresh, strict=True))
 
 
+@HYP
+@given(x=states, seed=st.integers(0, 2**31 - 1))
+def test_the_working_sets_buffers_keep_no_stale_row(x, seed):
+    """One QP reused over several steps (its working set's buffers grown once past their first
+    size, then written again every step), each step's rows added in rounds: the rows and bounds
+    a fresh QP gets from the same rounds, bit for bit, and, once every pair is in, the full
+    form's rows (``update`` without the working set) in their order of steps."""
+    rng = np.random.default_rng(seed)
+    z0 = MODEL.to_flat(x)
+    reused = None
+    for step in range(3):
+        z = z0 + rng.normal(scale=0.5, size=4) * step
+        problem, _ = make_problem("minimal", 30, z, random_rows(rng, z, 6, 30), rng.normal(size=2))
+        reused = reused or CondensedMPCQP(problem.structure)
+        fresh, full = CondensedMPCQP(problem.structure), CondensedMPCQP(problem.structure)
+        full.update(problem)
+        rounds = [rng.random((30, 6)) < 0.3 for _ in range(2)] + [None]  # then every pair
+        for qp in (reused, fresh):
+            qp.update(problem, lazy=True)
+            for marked in rounds:
+                qp.add_rows(marked, None)
+        for name in ("A", "upper", "lower"):
+            assert getattr(reused, name).tobytes() == getattr(fresh, name).tobytes()
+        assert reused.scale() == fresh.scale() and reused.num_rows == full.num_rows
+        nv = full.num_variables
+        key = lambda qp: np.lexsort(np.column_stack([qp.A, qp.upper[nv:]]).T)  # noqa: E731
+        assert reused.A[key(reused)].tobytes() == full.A[key(full)].tobytes()
+
+
 # ------------------------------------------------------------------------------ vs reduced
 def condensed_problem(qp: CondensedMPCQP) -> Problem:
     nv = qp.num_variables
