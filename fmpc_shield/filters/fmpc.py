@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fmpc_shield._validate import finite_array
+from fmpc_shield._validate import all_finite, finite_array
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
 from fmpc_shield.certificates.backup import default_backup
@@ -173,7 +173,7 @@ class _FMPCBase(CheckedEntry):
 
     def _hint(self, u_nominal: Array) -> Array | None:
         """The backup maneuver's hint: the nominal clipped into the box (None without one)."""
-        return self.model.clip_input(u_nominal) if np.all(np.isfinite(u_nominal)) else None
+        return self.model.clip_input(u_nominal) if all_finite(u_nominal) else None
 
     def _input(
         self, x: Array, z: Array, outcome: QPOutcome, barriers: tuple[Barrier, ...], u_nom: Array

@@ -307,10 +307,9 @@ class Ackermann(FlatSystem):
         kernel over the ``(k, 4)`` and ``(k, 2)`` rows, ``|w|`` and ``|w|^3`` by numpy (its
         ``hypot`` and power, as ``_psi_inv``), so the same bits."""
         s = np.hypot(z[:, 2], z[:, 3])
-        if not (s > 0.0).all():
-            return None
         lo, hi = self._bounds
-        return _plan_inputs(z, v, s, s**3, self.a_s, self.b_s, lo, hi)
+        u, moving = _plan_inputs(z, v, s, s**3, self.a_s, self.b_s, lo, hi)
+        return u if moving else None
 
     def _psi_inv(self, z: Array, v: Array) -> Array | None:
         """``psi^-1`` of float arrays ``(..., 4)`` and ``(..., 2)``; None at zero speed."""
@@ -359,14 +358,18 @@ _SINGULAR = "physical_input: the flat map is singular at zero speed (|z[2:4]| = 
 @kernel
 def _plan_inputs(
     z: Array, v: Array, s: Array, s3: Array, a_s: float, b_s: float, lo: Array, hi: Array
-) -> Array:
+) -> tuple[Array, bool]:
     """``np.clip(psi^-1(z_k, v_k), lo, hi)`` for each row (``Ackermann._psi_inv``'s operations
-    in its order, ``s**2`` as numpy's square ``s * s``, ``s = |w|`` and ``s3 = s**3`` given)."""
+    in its order, ``s**2`` as numpy's square ``s * s``, ``s = |w|`` and ``s3 = s**3`` given),
+    and whether every ``s_k > 0`` (else the rows are not computed)."""
     u = np.empty((s.size, 2))
+    for k in range(s.size):
+        if not s[k] > 0.0:  # zero speed (or NaN): psi^-1 is singular
+            return u, False
     for k in range(s.size):
         z3, z4, v1, v2 = z[k, 2], z[k, 3], v[k, 0], v[k, 1]
         s_c = (z3 * v1 + z4 * v2 - a_s * (s[k] * s[k])) / (b_s * s[k])
         kappa = (z3 * v2 - z4 * v1) / s3[k]
         u[k, 0] = s_c if s_c != s_c else min(max(s_c, lo[0]), hi[0])  # np.clip's, NaN kept
         u[k, 1] = kappa if kappa != kappa else min(max(kappa, lo[1]), hi[1])
-    return u
+    return u, True

@@ -166,7 +166,7 @@ class CondensedMPCQP:
             fv = fv + self._Kz @ z0
             constant += 0.5 * float(z0 @ self._Czz @ z0)
         d = cost.z.ravel()
-        if d.any():
+        if np.count_nonzero(d):  # d.any(), without its Python
             fv = fv + self._Gamma.T @ d
             constant += float(d @ (self._Phi @ z0))
         starts = np.array(written.starts, dtype=np.int64)

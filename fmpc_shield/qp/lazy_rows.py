@@ -250,7 +250,8 @@ class PendingRows:
             self._G, self._h = np.ascontiguousarray(state.G), np.ascontiguousarray(state.h)
         out = _prepare(self._A, self._b, self._starts, self._G, self._h, z0, E, F, alpha)
         self._cbf_rhs, self._state_rhs, self._imposed, self._cbf_scale = out
-        self._every_state = np.ones((N, self._h.size), dtype=bool)
+        self._every_state = np.empty((N, self._h.size), dtype=bool)
+        self._every_state.fill(True)  # np.ones, without its Python
         self.cbf_set = np.zeros((N, self._b.size), dtype=bool)
         self.state_set = np.zeros((N, self._h.size), dtype=bool)
         self._scanned: tuple | None = None  # the last scan (its plan, slack, tolerance, result)

@@ -363,7 +363,9 @@ def _keep_in(
         Ae, be = keep_in_rows(bar, n, hull_points)
         A_in.append(Ae)
         b_in.append(be)
-        s_in.append(np.full(be.size, i, dtype=np.int64))
+        source = np.empty(be.size, dtype=np.int64)
+        source.fill(i)  # np.full, without its Python
+        s_in.append(source)
     if len(A_in) == 1:
         return A_in[0], b_in[0], s_in[0]
     if A_in:

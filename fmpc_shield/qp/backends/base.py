@@ -9,6 +9,7 @@ filters hold every backend to that at their boundary (``fmpc_shield.qp.backends.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
@@ -82,6 +83,8 @@ def finite_answer(qp: CheckableQP, x: object) -> Array | None:
     if x is None or np.shape(x) != (qp.num_variables,):  # type: ignore[arg-type]
         return None
     x = np.asarray(x, float)
+    if math.isfinite(x.dot(x)):  # finite entries (an overflow to inf is rechecked)
+        return x
     return x if np.isfinite(x).all() else None
 
 
