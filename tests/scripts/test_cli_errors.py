@@ -106,6 +106,7 @@ CASES = [
     ("bench.py", ["--quick", "--pin-cpu", "-1"], ["--pin-cpu", "'-1'", "CPUs"]),
     ("bench_floor.py", ["--workload", "nope"], ["'nope'", "env", "quadrotor"]),
     ("bench_floor.py", ["--passes", "0"], ["--passes", "'0'", ">= 1"]),
+    ("ppo_inflation.py", ["--rounds", "0"], ["--rounds", "'0'", ">= 1"]),
     ("bench_steps.py", ["--workload", "nope"], ["'nope'", "paper", "quadrotor"]),
     ("bench_steps.py", ["--steps", "0"], ["--steps", "'0'"]),
     ("bench_throughput.py", ["--steps", "-3"], ["--steps", "'-3'", ">= 1"]),
