@@ -169,7 +169,7 @@ class CondensedMPCQP:
         if np.count_nonzero(d):  # d.any(), without its Python
             fv = fv + self._Gamma.T @ d
             constant += float(d @ (self._Phi @ z0))
-        starts = np.array(written.starts, dtype=np.int64)
+        starts = written.start_steps
         scalar = self._scalar_v and box.orthogonal
         A, upper, lower, self._scale = write_step(
             self.H, self.f, self._blocks, self._diagonal, scalar, T, np.ascontiguousarray(fv),

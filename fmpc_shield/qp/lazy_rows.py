@@ -243,7 +243,7 @@ class PendingRows:
         N, n = M.shape[0], z0.size
         self._alpha, self._T, self._M, self._FG = alpha, T, M, FG
         self._A, self._b = np.ascontiguousarray(rows.A), np.ascontiguousarray(rows.b)
-        self._starts = np.array(rows.starts, dtype=np.int64)
+        self._starts = rows.start_steps
         if state is None:
             self._G, self._h = np.zeros((0, n)), np.zeros(0)
         else:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -71,6 +72,12 @@ class CBFRows:
     @property
     def num_rows(self) -> int:
         return int(self.A.shape[0])
+
+    @cached_property
+    def start_steps(self) -> NDArray[np.int64]:
+        """``starts`` as an int64 array, made once (the QP's stages all read it; like ``A`` and
+        ``b``, not to be written)."""
+        return np.array(self.starts, dtype=np.int64)
 
 
 @dataclass(frozen=True, eq=False)

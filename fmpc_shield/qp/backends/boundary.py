@@ -202,7 +202,7 @@ def plan_excess(problem: MPCProblem, v: Array, z: Array, xi: float) -> tuple[flo
     s, rows, inputs, state = problem.structure, problem.rows, problem.inputs, problem.state
     n = s.flat_dim
     G, h = (np.zeros((0, n)), np.zeros(0)) if state is None else (state.G, state.h)
-    starts = np.array(rows.starts, dtype=np.int64)
+    starts = rows.start_steps
     worst, group, row, step = _excess(
         v, z, xi, problem.z0, s.Fd, s.Gd, s.xi_max, s.alpha, rows.A, rows.b, starts,
         inputs.H, inputs.g, G, h,
