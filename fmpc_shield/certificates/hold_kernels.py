@@ -102,24 +102,29 @@ def option_clearances(
         s_ss = (-b_s / a_s) * s_c
         # one call site of each kernel it inlines (pose_ring, arc_scene_clearance: one copy
         # to compile), the scene's arrays written out (a call with *args is not inlined)
+        hv, hx, hy, hth = 0.0, 0.0, 0.0, 0.0  # the last hold's clearance and end
         for o in range(out.shape[1]):
             qx, qy, qth, v = px, py, th, math.inf  # options 0 and 1: a ring from the state
             kt = k_hi if o == 0 else k_lo
             if o >= 2:  # a hold, then its ring from where it ends
                 h, c = (o - 2) // 4, (o - 2) % 4
-                tau = hold_steps[h] * dt
-                L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
                 kh, kt = holds[c]
-                t0 = T[i]
-                v = arc_scene_clearance(
-                    px, py, th, kh, L, t0, t0 + tau, margin, circles, capsules, ellipses,
-                    consts, timed, verts, polys, math.inf,
-                )  # fmt: skip
+                if c != 2:  # c = 2 holds k_zero for as long as c = 1 did: the same arc
+                    tau = hold_steps[h] * dt
+                    L = s_ss * tau + (s - s_ss) * (math.expm1(a_s * tau) / a_s)
+                    t0 = T[i]
+                    hv = arc_scene_clearance(
+                        px, py, th, kh, L, t0, t0 + tau, margin, circles, capsules, ellipses,
+                        consts, timed, verts, polys, math.inf,
+                    )  # fmt: skip
+                    if hv >= 0.0:
+                        hx, hy = arc_point(px, py, th, kh, L)
+                        hth = th + kh * L
+                v = hv
                 if not v >= 0.0:
                     out[i, o] = v
                     continue
-                qx, qy = arc_point(px, py, th, kh, L)
-                qth = th + kh * L
+                qx, qy, qth = hx, hy, hth
             out[i, o] = pose_ring(qx, qy, qth, kt, margin, circles, capsules, ellipses, consts,
                                   timed, verts, polys, v)  # fmt: skip
         if first:  # stop at a certified option: out[i].max() >= 0 (a NaN max is not)
