@@ -44,7 +44,8 @@ state cost (eq. 12) makes it dense, which a dense solver takes as it is. The sam
 the row and reduced forms (same cost, same constraints, same optimum). CBF row ``i`` is imposed
 from step ``starts[i]`` on (``CBFRows``). Compiled kernels (``fmpc_shield.qp.condensed_kernels``)
 write a step's numbers (``write_step``, in the box coordinates of ``unit_box``), add a working
-set's rows (``append_rows``) and read an answer back (``check_plan``, ``unpack_plan``).
+set's rows (``lazy_rows``, into buffers the QP keeps) and read an answer back (``check_plan``,
+``unpack_plan``).
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 ``write_step`` writes a step's numbers (the CBF rows, their bounds, the box bounds, the linear
 term and FMPC-CBF's diagonal blocks; each CBF row's Toeplitz band by ``band``, as the working
 set's rows of ``fmpc_shield.qp.lazy_rows``), ``unit_box`` the box coordinates they are written
-in, ``append_rows`` adds a working set's rows, ``check_plan`` and ``unpack_plan`` read an answer
-back (the largest violation; ``v_k = T w_k`` and the states by the dynamics).
+in, ``widened_scale`` the scale with a working set's rows, ``check_plan`` and ``unpack_plan``
+read an answer back (the largest violation; ``v_k = T w_k`` and the states by the dynamics).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 
-__all__ = ["append_rows", "band", "check_plan", "unit_box", "unpack_plan", "write_step"]
+__all__ = ["band", "check_plan", "unit_box", "unpack_plan", "widened_scale", "write_step"]
 
 Array = NDArray[np.float64]
 
@@ -201,20 +201,11 @@ def unit_box(T: Array, lo: Array, hi: Array) -> tuple[Array, Array, Array]:
 
 
 @kernel
-def append_rows(
-    A: Array, upper: Array, lower: Array, block: Array, bound: Array, scale: float
-) -> tuple[Array, Array, Array, float]:
-    """``A`` and the bounds with the rows ``block`` (upper ``bound``, lower ``-inf``) below
-    them, and ``max(scale, 1 + max |bound|)`` (a NaN bound leaves ``scale``, as Python's max)."""
-    r, nv, k, s = A.shape[0], A.shape[1], bound.size, upper.size
-    A2, up, lo = np.empty((r + k, nv)), np.empty(s + k), np.empty(s + k)
-    for i in range(r + k):  # element loops: a slice assignment compiles numba's broadcasting
-        for j in range(nv):
-            A2[i, j] = A[i, j] if i < r else block[i - r, j]
+def widened_scale(bounds: Array, start: int, stop: int, scale: float) -> float:
+    """``max(scale, 1 + max |bounds[start:stop]|)`` as Python's ``max`` of numpy's (a NaN bound
+    leaves ``scale``): the QP's scale once a working set's rows with those bounds are in."""
     big = 0.0
-    for i in range(s + k):
-        up[i], lo[i] = (upper[i], lower[i]) if i < s else (bound[i - s], -math.inf)
-        if i >= s:  # numpy's max of |bound|: a NaN wins
-            v = abs(bound[i - s])
-            big = v if v > big or v != v else big
-    return A2, up, lo, (1.0 + big if 1.0 + big > scale else scale)
+    for i in range(start, stop):  # numpy's max of |bound|: a NaN wins
+        v = abs(bounds[i])
+        big = v if v > big or v != v else big
+    return 1.0 + big if 1.0 + big > scale else scale

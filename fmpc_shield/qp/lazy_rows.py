@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from fmpc_shield._jit import kernel
 from fmpc_shield.models.flat import StateConstraints
-from fmpc_shield.qp.condensed_kernels import band, check_plan, unpack_plan
+from fmpc_shield.qp.condensed_kernels import band, check_plan, unpack_plan, widened_scale
 from fmpc_shield.qp.pruning import CBFRows
 
 __all__ = ["GUESS_TOL", "VIOLATION_TOL", "PendingRows"]
@@ -189,11 +189,7 @@ def _append(
     if ns:  # CBF pairs first
         _take(smarked, severy, every_state, state_set, G, state_rhs, FG, T, 0.0, rows, upper,
               lower, r + nc, s + nc)  # fmt: skip
-    big = 0.0
-    for i in range(s, s + k):  # numpy's max of |bound|: a NaN wins
-        v = abs(upper[i])
-        big = v if v > big or v != v else big
-    return k, (1.0 + big if 1.0 + big > scale else scale)
+    return k, widened_scale(upper, s, s + k, scale)
 
 
 @kernel

@@ -176,7 +176,7 @@ def test_the_working_sets_buffers_keep_no_stale_row(x, seed):
     """One QP reused over several steps (its working set's buffers grown once past their first
     size, then written again every step), each step's rows added in rounds: the rows and bounds
     a fresh QP gets from the same rounds, bit for bit, and, once every pair is in, the full
-    form's rows (``update`` without the working set) in their order of steps."""
+    form's rows (``update`` without the working set; compared sorted), its bounds to rounding."""
     rng = np.random.default_rng(seed)
     z0 = MODEL.to_flat(x)
     reused = None
@@ -197,6 +197,11 @@ def test_the_working_sets_buffers_keep_no_stale_row(x, seed):
         nv = full.num_variables
         key = lambda qp: np.lexsort(np.column_stack([qp.A, qp.upper[nv:]]).T)  # noqa: E731
         assert reused.A[key(reused)].tobytes() == full.A[key(full)].tobytes()
+        # the pairs' bounds come from PendingRows' own sums: within rounding of the full form's
+        np.testing.assert_allclose(reused.upper[nv:][key(reused)], full.upper[nv:][key(full)],
+                                   rtol=0, atol=1e-11)  # fmt: skip
+        assert reused.upper[:nv].tobytes() == full.upper[:nv].tobytes()
+        assert reused.lower.tobytes() == full.lower.tobytes()  # -inf below every row
 
 
 # ------------------------------------------------------------------------------ vs reduced

@@ -1,6 +1,6 @@
 """The condensed form's small kernels against numpy's own expressions of them, bit for bit:
-the box scaled to unit half-widths (a side of no width included) and the working set's rows
-appended (the scale as Python's ``max`` of numpy's ``abs().max()``, a NaN bound included)."""
+the box scaled to unit half-widths (a side of no width included) and the scale with a working
+set's bounds (Python's ``max`` of numpy's ``abs().max()``, a NaN bound included)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fmpc_shield.qp.condensed_kernels import append_rows, unit_box
+from fmpc_shield.qp.condensed_kernels import unit_box, widened_scale
 
 
 @settings(max_examples=80, deadline=None)
@@ -30,16 +30,14 @@ def test_unit_box_is_numpys_where_and_division(seed, m, flat):
 @settings(max_examples=80, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), r=st.integers(0, 6), k=st.integers(1, 5),
        nan=st.booleans(), scale=st.floats(0.5, 50.0))  # fmt: skip
-def test_append_rows_is_numpys_concatenation_and_scale(seed, r, k, nan, scale):
+def test_widened_scale_is_pythons_max_of_numpys(seed, r, k, nan, scale):
+    """The bounds ``[start, stop)`` of a buffer, the others (the QP's own, larger) not read."""
     rng = np.random.default_rng(seed)
     nv = 7
-    A, block = rng.normal(size=(r, nv)), rng.normal(size=(k, nv))
-    upper, lower = rng.normal(size=nv + r), rng.normal(size=nv + r)
     bound = rng.normal(size=k) * 30.0
     if nan:
         bound[rng.integers(k)] = np.nan
-    A2, up, lo, s = append_rows(A, upper, lower, block, bound, scale)
-    assert A2.tobytes() == np.concatenate([A, block]).tobytes()
-    assert up.tobytes() == np.concatenate([upper, bound]).tobytes()
-    assert lo.tobytes() == np.concatenate([lower, np.full(k, -np.inf)]).tobytes()
+    start = nv + r
+    upper = np.concatenate([rng.normal(size=start) * 1e3, bound, [1e6, np.nan]])
+    s = widened_scale(upper, start, start + k, scale)
     assert s == max(scale, 1.0 + float(np.abs(bound).max()))
