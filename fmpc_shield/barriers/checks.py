@@ -48,11 +48,9 @@ def barrier_tuple(
             break
     else:
         return tuple(barriers)
-    for i, b in enumerate(barriers):
+    for i, b in enumerate(barriers):  # the first entry not allowed, named
         kind = _kind(type(b))
-        if kind == "barrier" or (kind == "moving" and allow_moving):
-            continue
-        if kind == "timed" and allow_timed:
+        if kind in allowed:
             continue
         if kind == "moving":
             raise ArgumentTypeError(

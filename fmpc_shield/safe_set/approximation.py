@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from fmpc_shield._validate import finite_array, positive_float, positive_int
 from fmpc_shield.barriers import Barrier
 from fmpc_shield.barriers.checks import barrier_tuple
-from fmpc_shield.barriers.dispatch import resolve
+from fmpc_shield.barriers.dispatch import implementations
 from fmpc_shield.barriers.fingerprint import fingerprinted
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.contacts import contact_solver, keep_out_contacts, solve_quadratic
@@ -318,23 +318,18 @@ def approximate_safe_set_unchecked(
 def _quadratic_group(
     barriers: Sequence[Barrier], out_idx: list[int], in_idx: list[int]
 ) -> tuple[Array, Array, Array] | None:
-    """``(centers, E, scale)`` of the keep-outs ``out_idx`` when they are one group of
-    ``contacts.solve_quadratic`` (every kind's contact solver that one, one position dimension)
-    and every keep-in is of a fingerprinted type (its rows cannot raise before the keep-outs'
-    contacts would), else None."""
+    """``(centers, E, scale)`` of the keep-outs ``out_idx`` when ``keep_out_contacts`` would give
+    them all to ``contacts.solve_quadratic`` (each one's contact solver, as it picks them) and
+    that takes them in one group (one position dimension), and every keep-in is of a
+    fingerprinted type (its rows cannot raise before the keep-outs' contacts would), else
+    None."""
     for i in in_idx:
         if not fingerprinted(barriers[i]):
             return None
     bars = [barriers[i] for i in out_idx]
-    kinds: set[type] = set()
     dim = bars[0].center.shape[0]  # type: ignore[attr-defined]
-    for b in bars:
-        cls = b.__class__
-        if cls not in kinds:  # the solver of a kind (contacts.contact_solver)
-            if resolve(contact_solver, cls)(b) is not solve_quadratic:
-                return None
-            kinds.add(cls)
-        if b.center.shape[0] != dim:  # type: ignore[attr-defined]
+    for solver, b in zip(implementations(contact_solver, bars), bars, strict=True):
+        if solver(b) is not solve_quadratic or b.center.shape[0] != dim:  # type: ignore[attr-defined]
             return None
     centers = np.array([b.center for b in bars])  # type: ignore[attr-defined]
     E = np.array([b.E for b in bars])  # type: ignore[attr-defined]

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fmpc_shield.barriers import Barrier, Box, ConvexPolygon, QuadraticKeepOut
-from fmpc_shield.barriers.dispatch import barrier_capability, resolve
+from fmpc_shield.barriers.dispatch import barrier_capability, implementations
 from fmpc_shield.errors import InvalidArgumentError, NoSafeSetError
 from fmpc_shield.safe_set.polyhedral_contacts import box_contacts, polygon_contacts
 from fmpc_shield.safe_set.quadratic_contacts import MAX_ITER, quadratic_contacts
@@ -365,8 +365,9 @@ def keep_out_contacts(
     for a barrier whose gradient has the wrong shape (a malformed barrier).
     """
     groups: dict[Solver, list[int]] = {}
+    solvers = implementations(contact_solver, barriers)  # once per kind
     for i, bar in enumerate(barriers):
-        groups.setdefault(resolve(contact_solver, bar.__class__)(bar), []).append(i)
+        groups.setdefault(solvers[i](bar), []).append(i)
     parts = [
         (rows, solve(d, Q, [barriers[i] for i in rows], [index[i] for i in rows], name))
         for solve, rows in groups.items()
