@@ -65,27 +65,33 @@ def env_throughput(steps: int, chunk: int = 100, seed: int = 0) -> dict[str, flo
     return rates
 
 
-def ppo_throughput(rounds: int, n_steps: int | None = None) -> dict[str, Any]:
-    """Training env steps/s of shielded and unshielded PPO (``TrainConfig`` defaults; one
-    rollout of ``n_steps`` per ``learn``), ``rounds`` alternating rollouts each."""
+def ppo_learner(config: Any) -> Any:
+    """A PPO learner of ``config`` (a ``TrainConfig``) on one env of its id, seed 0, on the CPU,
+    torch's threads set to the config's (what ``ppo_throughput`` and ``ppo_inflation`` time)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    from fmpc_shield.agents.config import TrainConfig
     from fmpc_shield.agents.evaluate import make_env
     from fmpc_shield.agents.train import env_spec
 
+    torch.set_num_threads(config.torch_threads)
+    env_id, env_kwargs = env_spec(config)
+    vec = make_vec_env(make_env, n_envs=1, seed=0,
+                       env_kwargs={"env_id": env_id, "env_kwargs": env_kwargs})  # fmt: skip
+    return PPO("MlpPolicy", vec, **config.ppo_arguments(), seed=0, device="cpu",
+               policy_kwargs={"net_arch": list(config.net_arch)})  # fmt: skip
+
+
+def ppo_throughput(rounds: int, n_steps: int | None = None) -> dict[str, Any]:
+    """Training env steps/s of shielded and unshielded PPO (``TrainConfig`` defaults; one
+    rollout of ``n_steps`` per ``learn``), ``rounds`` alternating rollouts each."""
+    from fmpc_shield.agents.config import TrainConfig
+
     base = TrainConfig() if n_steps is None else TrainConfig(n_steps=n_steps, batch_size=n_steps)
-    torch.set_num_threads(base.torch_threads)
     learners, elapsed = {}, {}
     for name, shield in (("shielded", "fmpc_cbf"), ("unshielded", "off")):
-        config = base.replace(shield=shield)
-        env_id, env_kwargs = env_spec(config)
-        vec = make_vec_env(make_env, n_envs=1, seed=0, env_kwargs={"env_id": env_id,
-                           "env_kwargs": env_kwargs})  # fmt: skip
-        learners[name] = PPO("MlpPolicy", vec, **config.ppo_arguments(), seed=0, device="cpu",
-                             policy_kwargs={"net_arch": list(config.net_arch)})  # fmt: skip
+        learners[name] = ppo_learner(base.replace(shield=shield))
         elapsed[name] = 0.0
     for _ in range(rounds):
         for name, model in learners.items():

@@ -1,13 +1,14 @@
 """The shield's step inside PPO's rollouts against the same calls replayed in a plain loop.
 
 A round runs one ``PPO.learn`` rollout of ``n_steps`` (``TrainConfig`` defaults, the car's
-shielded id, one env, as ``bench_throughput.ppo_throughput``) with the env's shield recording
-every ``step_nominal_unchecked`` call and reset, and the time of each call; then a copy of the
-shield, made after a first untimed rollout, replays the recorded calls in a loop of their own
-(once to warm, once timed). The same calls on the same shield state, so what differs is what
-runs between them: the policy's forward pass and SB3's bookkeeping inside ``learn``, nothing in
-the replay. Prints each round's means and medians and the ratio of the means (inside / replay)
-as JSON lines, then the median ratio; ``scripts/bench.py``'s PPO ratio is read with it
+shielded id, one env: ``bench_throughput.ppo_learner``, the learner ``ppo_throughput`` times)
+with the env's shield recording every ``step_nominal_unchecked`` call and reset, and the time
+of each call; then a copy of the shield, made after a first untimed rollout, replays the
+recorded calls in a loop of their own (once to warm, once timed). The same calls on the same
+shield state, so what differs is what runs between them: the policy's forward pass and SB3's
+bookkeeping inside ``learn``, nothing in the replay. Prints each round's means and medians and
+the ratio of the means (inside / replay) as JSON lines, then the median ratio;
+``scripts/bench.py``'s PPO ratio is read with it
 (``docs/results/speed.md``, "Why PPO's ratio lags the env's")::
 
     python scripts/ppo_inflation.py [--rounds 4]
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, beside this script
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # cli_checks, bench_throughput
 
 from cli_checks import positive_int
 
@@ -74,22 +75,14 @@ def _replay(shield: Any, calls: list[tuple | None]) -> np.ndarray:
 
 def measure(rounds: int) -> dict[str, Any]:
     """``rounds`` rounds (module docstring); per round the means and medians (ms) and the ratio."""
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.env_util import make_vec_env
+    from bench_throughput import ppo_learner
 
     from fmpc_shield.agents.config import TrainConfig
-    from fmpc_shield.agents.evaluate import make_env
-    from fmpc_shield.agents.train import env_spec
     from fmpc_shield.wrappers import FMPCShield
 
     config = TrainConfig().replace(shield="fmpc_cbf")
-    torch.set_num_threads(config.torch_threads)
-    env_id, env_kwargs = env_spec(config)
-    vec = make_vec_env(make_env, n_envs=1, seed=0,
-                       env_kwargs={"env_id": env_id, "env_kwargs": env_kwargs})  # fmt: skip
-    model = PPO("MlpPolicy", vec, **config.ppo_arguments(), seed=0, device="cpu",
-                policy_kwargs={"net_arch": list(config.net_arch)})  # fmt: skip
+    model = ppo_learner(config)
+    vec = model.get_env()
     wrapper = vec.envs[0]
     while not isinstance(wrapper, FMPCShield):
         wrapper = wrapper.env
